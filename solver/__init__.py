@@ -1,0 +1,67 @@
+"""tetraloc solvers: array geometry and the numba-jitted direction solvers.
+
+``solver`` imports nothing from ``dsp`` or ``pipelines`` (SPEC section 1).
+
+Main entry points
+-----------------
+regular_tetrahedron, ArrayGeometry, load_array
+    Arrays: the paper's Table 1 tetrahedron, or measured positions from JSON.
+solve, solve_delays
+    Batch of range differences (or delays) -> directions, with quality and flags.
+solve_degraded
+    Three working sensors -> the two mirror solutions (SPEC 3.4).
+range_from_height, angular_rms_bound
+    Range from a height difference; the far-field Cramer-Rao bound.
+"""
+
+from . import flags
+from ._flags import flag_names
+from ._forward import direction_vector, far_field_range_differences, range_differences
+from ._solve import (
+    METHODS,
+    DegradedSolution,
+    Method,
+    Solution,
+    angular_rms_bound,
+    range_from_height,
+    solve,
+    solve_degraded,
+    solve_delays,
+    warmup,
+)
+from .geometry import (
+    VERTEX_NAMES,
+    ArrayGeometry,
+    GeometryError,
+    check_speed,
+    load_array,
+    regular_tetrahedron,
+    tetrahedral_rotations,
+    vertex_up_rotation,
+)
+
+__all__ = [
+    "ArrayGeometry",
+    "GeometryError",
+    "VERTEX_NAMES",
+    "regular_tetrahedron",
+    "load_array",
+    "check_speed",
+    "tetrahedral_rotations",
+    "vertex_up_rotation",
+    "direction_vector",
+    "range_differences",
+    "far_field_range_differences",
+    "Method",
+    "METHODS",
+    "Solution",
+    "DegradedSolution",
+    "solve",
+    "solve_delays",
+    "solve_degraded",
+    "range_from_height",
+    "angular_rms_bound",
+    "warmup",
+    "flags",
+    "flag_names",
+]

@@ -1,0 +1,580 @@
+"""numba kernels of the solvers. They check nothing: the public functions in
+:mod:`solver._solve` validate shapes, dtypes and geometry first.
+
+Each kernel is written once as a plain Python function and compiled twice,
+serial and ``parallel=True`` (``prange`` is ``range`` in the serial build), so
+that ``NUMBA_DISABLE_JIT=1`` runs the very same source as a reference.
+
+Every kernel loops over rows ``n`` of an (N, M) array of range differences in
+metres and writes its outputs in place. Directions are unit vectors from the
+array centroid towards the source; flags are the bits of :mod:`solver._flags`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from ._config import CACHE, FASTMATH
+from ._flags import (
+    AMBIGUOUS,
+    CLIPPED,
+    DEGENERATE,
+    FARFIELD_FALLBACK,
+    INCONSISTENT,
+    INVALID,
+    NO_RANGE,
+)
+
+TWO_PI = 2.0 * math.pi
+EPS = 2.220446049250313e-16  # float64 machine epsilon
+
+
+def _row_is_finite(r, n, m):
+    for k in range(m):
+        v = r[n, k]
+        if not (v - v == 0.0):  # False for NaN and +-inf, also under fastmath without nnan
+            return False
+    return True
+
+
+def _write_direction(x, y, z, n, out_dir, out_ang):
+    """Store a unit vector and its azimuth in [0, 2 pi) and elevation (radians)."""
+    out_dir[n, 0] = x
+    out_dir[n, 1] = y
+    out_dir[n, 2] = z
+    az = math.atan2(y, x)
+    if az < 0.0:
+        az += TWO_PI
+    if az >= TWO_PI:
+        az -= TWO_PI
+    out_ang[n, 0] = az
+    out_ang[n, 1] = math.atan2(z, math.sqrt(x * x + y * y))
+
+
+def _invalidate(n, flag, out_dir, out_ang, out_q, out_flags):
+    for i in range(3):
+        out_dir[n, i] = np.nan
+    out_ang[n, 0] = np.nan
+    out_ang[n, 1] = np.nan
+    out_q[n] = np.nan
+    out_flags[n] = flag
+
+
+def _consistency(rc, m, ux, uy, uz, gram):
+    """sum r'^2 over the same for a far source in direction u: 1 when consistent."""
+    s = 0.0
+    for k in range(m):
+        s += rc[k] * rc[k]
+    e = (
+        ux * (gram[0, 0] * ux + gram[0, 1] * uy + gram[0, 2] * uz)
+        + uy * (gram[1, 0] * ux + gram[1, 1] * uy + gram[1, 2] * uz)
+        + uz * (gram[2, 0] * ux + gram[2, 1] * uy + gram[2, 2] * uz)
+    )
+    return s / e
+
+
+def _farfield_rows(r, pinv, gram, tol, out_dir, out_ang, out_q, out_flags):
+    """Far-field least squares, SPEC 3.2: u = -pinv(S_c) r', normalised.
+
+    r : (N, M) range differences, m.  pinv : (3, M) pseudo-inverse of the
+    centred positions.  gram : (3, 3) S_c^T S_c.  tol : consistency tolerance.
+    """
+    nrows, m = r.shape
+    for n in prange(nrows):
+        rc = np.empty(m)
+        if not _row_is_finite(r, n, m):
+            _invalidate(n, INVALID, out_dir, out_ang, out_q, out_flags)
+            continue
+        mean = 0.0
+        for k in range(m):
+            mean += r[n, k]
+        mean /= m
+        for k in range(m):
+            rc[k] = r[n, k] - mean
+        ux = 0.0
+        uy = 0.0
+        uz = 0.0
+        for k in range(m):
+            ux -= pinv[0, k] * rc[k]
+            uy -= pinv[1, k] * rc[k]
+            uz -= pinv[2, k] * rc[k]
+        norm = math.sqrt(ux * ux + uy * uy + uz * uz)
+        if not norm > 0.0:
+            _invalidate(n, DEGENERATE, out_dir, out_ang, out_q, out_flags)
+            continue
+        ux /= norm
+        uy /= norm
+        uz /= norm
+        _write_direction(ux, uy, uz, n, out_dir, out_ang)
+        q = _consistency(rc, m, ux, uy, uz, gram)
+        out_q[n] = q
+        out_flags[n] = INCONSISTENT if abs(q - 1.0) > tol else 0
+
+
+def _simplex_rows(
+    r, axes, radii, face_pinv, gram, up_mode, tol, out_dir, out_ang, out_q, out_flags, out_up,
+    out_face,
+):
+    """The paper's direct method, SPEC 3.1, written in the array frame.
+
+    axes : (4, 3) unit vectors from the centroid to each vertex.  radii : (4,)
+    their distances.  face_pinv : (4, 3, 4) for each up vertex k, the
+    pseudo-inverse of the opposite face's vertices about the face centre, placed
+    in the columns of the face's sensors (column k is zero): ``-face_pinv[k] @ r``
+    is the source direction projected on the face plane (Eq. 10-13).
+    up_mode : -1 for the best-range vertex (Section 6), else the fixed up vertex.
+    """
+    nrows = r.shape[0]
+    for n in prange(nrows):
+        rc = np.empty(4)
+        if not _row_is_finite(r, n, 4):
+            _invalidate(n, INVALID, out_dir, out_ang, out_q, out_flags)
+            out_up[n] = -1
+            out_face[n] = np.nan
+            continue
+        mean = 0.25 * (r[n, 0] + r[n, 1] + r[n, 2] + r[n, 3])
+        for k in range(4):
+            rc[k] = r[n, k] - mean  # Eq. 7 offset: P at infinity
+        # Eq. 8: elevation of the source over the plane normal to vertex k's axis.
+        up = up_mode
+        if up < 0:
+            best = math.inf
+            for k in range(4):
+                v = abs(rc[k] / radii[k])
+                if v < best:
+                    best = v
+                    up = k
+        flag = 0
+        s = -rc[up] / radii[up]
+        if s > 1.0:
+            s = 1.0
+            flag |= CLIPPED
+        elif s < -1.0:
+            s = -1.0
+            flag |= CLIPPED
+        c = math.sqrt(1.0 - s * s)
+        # Eq. 9-13: bearing in the face plane.
+        hx = 0.0
+        hy = 0.0
+        hz = 0.0
+        for k in range(4):
+            hx -= face_pinv[up, 0, k] * rc[k]
+            hy -= face_pinv[up, 1, k] * rc[k]
+            hz -= face_pinv[up, 2, k] * rc[k]
+        ax = axes[up, 0]
+        ay = axes[up, 1]
+        az = axes[up, 2]
+        along = hx * ax + hy * ay + hz * az
+        hx -= along * ax
+        hy -= along * ay
+        hz -= along * az
+        hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+        # Eq. 14 (corrected): magnitude of the angle to the face plane, arccos(1/S).
+        out_face[n] = math.acos(hn) if hn < 1.0 else 0.0
+        out_up[n] = up
+        if hn > 0.0:
+            ux = s * ax + c * hx / hn
+            uy = s * ay + c * hy / hn
+            uz = s * az + c * hz / hn
+        elif c < 1e-12:
+            ux = s * ax
+            uy = s * ay
+            uz = s * az
+        else:
+            _invalidate(n, DEGENERATE, out_dir, out_ang, out_q, out_flags)
+            continue
+        _write_direction(ux, uy, uz, n, out_dir, out_ang)
+        q = _consistency(rc, 4, ux, uy, uz, gram)
+        out_q[n] = q
+        if abs(q - 1.0) > tol:
+            flag |= INCONSISTENT
+        out_flags[n] = flag
+
+
+def _exact_model_step(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, out):
+    """One Gauss-Newton step of the exact TDOA model in (direction, inverse range).
+
+    The model of d_k = |p - s_k| - |p - s_0| for p = u / kappa is written without
+    cancellation,  d_k = (kappa (|s_k|^2 - |s_0|^2) - 2 u . (s_k - s_0))
+    / (|u - kappa s_k| + |u - kappa s_0|),  which stays well conditioned down to
+    kappa = 0 (a source at infinity). Writes the new (ux, uy, uz, kappa), the
+    residual sum of squares before the step and the variance factor of kappa
+    (``[(J^T J)^-1]_kk``) into ``out``.
+    """
+    # tangent basis t1, t2 at u
+    if abs(uz) < 0.9:
+        t1x = -uy
+        t1y = ux
+        t1z = 0.0
+    else:
+        t1x = 0.0
+        t1y = -uz
+        t1z = uy
+    tn = math.sqrt(t1x * t1x + t1y * t1y + t1z * t1z)
+    t1x /= tn
+    t1y /= tn
+    t1z /= tn
+    t2x = uy * t1z - uz * t1y
+    t2y = uz * t1x - ux * t1z
+    t2z = ux * t1y - uy * t1x
+    a00 = 0.0
+    a01 = 0.0
+    a02 = 0.0
+    a11 = 0.0
+    a12 = 0.0
+    a22 = 0.0
+    b0 = 0.0
+    b1 = 0.0
+    b2 = 0.0
+    rss = 0.0
+    v0x = ux - kappa * pos[0, 0]
+    v0y = uy - kappa * pos[0, 1]
+    v0z = uz - kappa * pos[0, 2]
+    n0 = math.sqrt(v0x * v0x + v0y * v0y + v0z * v0z)
+    for k in range(1, m):
+        ex = pos[k, 0] - pos[0, 0]
+        ey = pos[k, 1] - pos[0, 1]
+        ez = pos[k, 2] - pos[0, 2]
+        vx = ux - kappa * pos[k, 0]
+        vy = uy - kappa * pos[k, 1]
+        vz = uz - kappa * pos[k, 2]
+        nk = math.sqrt(vx * vx + vy * vy + vz * vz)
+        num = kappa * (sq[k] - sq[0]) - 2.0 * (ux * ex + uy * ey + uz * ez)
+        den = nk + n0
+        model = num / den
+        f = model - (rc[k] - rc[0])
+        rss += f * f
+        gx = (-2.0 * ex - model * (vx / nk + v0x / n0)) / den
+        gy = (-2.0 * ey - model * (vy / nk + v0y / n0)) / den
+        gz = (-2.0 * ez - model * (vz / nk + v0z / n0)) / den
+        dd = -(pos[k, 0] * vx + pos[k, 1] * vy + pos[k, 2] * vz) / nk - (
+            pos[0, 0] * v0x + pos[0, 1] * v0y + pos[0, 2] * v0z
+        ) / n0
+        j0 = gx * t1x + gy * t1y + gz * t1z
+        j1 = gx * t2x + gy * t2y + gz * t2z
+        j2 = ((sq[k] - sq[0]) - model * dd) / den
+        a00 += j0 * j0
+        a01 += j0 * j1
+        a02 += j0 * j2
+        a11 += j1 * j1
+        a12 += j1 * j2
+        a22 += j2 * j2
+        b0 += j0 * f
+        b1 += j1 * f
+        b2 += j2 * f
+    s2 = 0.0
+    var_k = np.inf
+    if fix_kappa:
+        det = a00 * a11 - a01 * a01
+        s0 = -(a11 * b0 - a01 * b1) / det
+        s1 = -(a00 * b1 - a01 * b0) / det
+    else:
+        # 3x3 symmetric solve by cofactors
+        c00 = a11 * a22 - a12 * a12
+        c01 = a02 * a12 - a01 * a22
+        c02 = a01 * a12 - a02 * a11
+        c11 = a00 * a22 - a02 * a02
+        c12 = a01 * a02 - a00 * a12
+        c22 = a00 * a11 - a01 * a01
+        det = a00 * c00 + a01 * c01 + a02 * c02
+        s0 = -(c00 * b0 + c01 * b1 + c02 * b2) / det
+        s1 = -(c01 * b0 + c11 * b1 + c12 * b2) / det
+        s2 = -(c02 * b0 + c12 * b1 + c22 * b2) / det
+        var_k = c22 / det
+    nx = ux + s0 * t1x + s1 * t2x
+    ny = uy + s0 * t1y + s1 * t2y
+    nz = uz + s0 * t1z + s1 * t2z
+    nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+    out[0] = nx / nn
+    out[1] = ny / nn
+    out[2] = nz / nn
+    out[3] = kappa + s2
+    out[4] = rss
+    out[5] = var_k
+
+
+def _exact_refine(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, iters, out):
+    """Gauss-Newton iterations from a start; leaves the result in ``out`` as above."""
+    out[0] = ux
+    out[1] = uy
+    out[2] = uz
+    out[3] = kappa
+    for _ in range(iters):
+        _exact_model_step(rc, pos, sq, m, out[0], out[1], out[2], out[3], fix_kappa, out)
+        if not (out[0] == out[0]) or (out[3] < 0.0 and not fix_kappa and out[3] < -1.0):
+            break
+    # residual and kappa variance at the final point (a zero-length step)
+    _exact_model_step(rc, pos, sq, m, out[0], out[1], out[2], out[3], fix_kappa, out)
+
+
+def _exact_rows(
+    r, pos, ainv, sq, pinv, gram, sigma, tol, out_dir, out_ang, out_q, out_flags, out_range,
+    out_alt, out_alt_range,
+):
+    """Near-field solve, SPEC 3.3: closed form for a start, then Gauss-Newton in
+    (direction, inverse range); range only where it is observable.
+
+    pos : (M, 3) positions about the centroid.  ainv : (3, M-1) pseudo-inverse of
+    the rows 2 (s_k - s_0).  sq : (M,) |s_k|^2.  sigma : (N,) range-difference
+    noise in metres (0: round-off only), which decides whether the inverse range
+    differs from zero by more than three standard deviations.  out_alt,
+    out_alt_range : the other solution where two fit (flag AMBIGUOUS), else NaN.
+    """
+    nrows, m = r.shape
+    scale = 0.0
+    for k in range(m):
+        scale = max(scale, math.sqrt(sq[k]))
+    for n in prange(nrows):
+        rc = np.empty(m)
+        work = np.empty(6)
+        best = np.empty(6)
+        alt = np.empty(6)
+        for i in range(3):
+            out_alt[n, i] = np.nan
+        out_alt_range[n] = np.nan
+        if not _row_is_finite(r, n, m):
+            _invalidate(n, INVALID, out_dir, out_ang, out_q, out_flags)
+            out_range[n] = np.nan
+            continue
+        mean = 0.0
+        for k in range(m):
+            mean += r[n, k]
+        mean /= m
+        amax = 0.0
+        for k in range(m):
+            rc[k] = r[n, k] - mean
+            amax = max(amax, abs(rc[k]))
+        # far-field start (least squares), used when the closed form has no root
+        fx = 0.0
+        fy = 0.0
+        fz = 0.0
+        for k in range(m):
+            fx -= pinv[0, k] * rc[k]
+            fy -= pinv[1, k] * rc[k]
+            fz -= pinv[2, k] * rc[k]
+        fn = math.sqrt(fx * fx + fy * fy + fz * fz)
+        if not fn > 0.0:
+            _invalidate(n, DEGENERATE, out_dir, out_ang, out_q, out_flags)
+            out_range[n] = np.nan
+            continue
+        fx /= fn
+        fy /= fn
+        fz /= fn
+        # closed form: p = mv + r0 nv, r0 = |p - s_0| a root of a quadratic
+        mx = 0.0
+        my = 0.0
+        mz = 0.0
+        nx = 0.0
+        ny = 0.0
+        nz = 0.0
+        for k in range(1, m):
+            d = rc[k] - rc[0]
+            b = sq[k] - sq[0] - d * d
+            g = 2.0 * d
+            mx += ainv[0, k - 1] * b
+            my += ainv[1, k - 1] * b
+            mz += ainv[2, k - 1] * b
+            nx -= ainv[0, k - 1] * g
+            ny -= ainv[1, k - 1] * g
+            nz -= ainv[2, k - 1] * g
+        wx = mx - pos[0, 0]
+        wy = my - pos[0, 1]
+        wz = mz - pos[0, 2]
+        qa = nx * nx + ny * ny + nz * nz - 1.0
+        qb = wx * nx + wy * ny + wz * nz
+        qc = wx * wx + wy * wy + wz * wz
+        disc = qb * qb - qa * qc
+        x1 = np.nan
+        x2 = np.nan
+        if disc >= 0.0:
+            sd = math.sqrt(disc)
+            t = -(qb + math.copysign(sd, qb))
+            if qa != 0.0:
+                x1 = t / qa
+            if t != 0.0:
+                x2 = qc / t
+        # noise floor of the range differences: the given sigma, or round-off
+        sig = max(sigma[n], 4.0 * EPS * (amax + scale))
+        # refine from each admissible start; keep the distinct converged solutions
+        nsol = 0
+        flag = 0
+        sx = 0.0
+        sy = 0.0
+        sz = 0.0
+        sk = 0.0
+        for start in range(3):
+            if start < 2:
+                x = x1 if start == 0 else x2
+                if not _admissible(x, rc, m):
+                    continue
+                px = mx + x * nx
+                py = my + x * ny
+                pz = mz + x * nz
+                pn = math.sqrt(px * px + py * py + pz * pz)
+                if not pn > 0.0:
+                    continue
+                _exact_refine(rc, pos, sq, m, px / pn, py / pn, pz / pn, 1.0 / pn, False, 8, work)
+            else:
+                # from the far field: finds the far solution when round-off in the
+                # quadratic's leading coefficient has lost it (very distant sources)
+                _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, False, 8, work)
+                if work[3] < 0.0 or not (work[3] == work[3]):
+                    # beyond infinity is infinity: the far-field fit with kappa = 0,
+                    # a candidate only if it fits the differences to their noise
+                    vk = work[5]
+                    _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 4, work)
+                    work[3] = 0.0
+                    work[5] = vk
+                    if work[4] > 4.0 * m * sig * sig:
+                        continue
+            if not (work[0] == work[0]) or not (work[3] == work[3]) or work[3] < 0.0:
+                continue
+            if work[4] > 1e4 * m * sig * sig:
+                continue  # did not converge to a solution of the equations
+            if nsol == 0:
+                for i in range(6):
+                    best[i] = work[i]
+                nsol = 1
+                continue
+            kstd = sig * math.sqrt(max(best[5], work[5]))
+            same = (
+                abs(work[0] - best[0]) + abs(work[1] - best[1]) + abs(work[2] - best[2]) < 1e-7
+                and abs(work[3] - best[3]) <= 1e-9 * best[3] + 10.0 * kstd
+            )
+            if same:
+                continue
+            # Two sources give the same three independent differences: a property of
+            # four sensors, not of the solver. Keep the one nearer the far-field
+            # least-squares direction (the other lies close to the array, or is a
+            # twin near a direction where the range is barely observable); report both.
+            flag |= AMBIGUOUS
+            nsol = 2
+            if work[0] * fx + work[1] * fy + work[2] * fz > best[0] * fx + best[1] * fy + best[2] * fz:
+                for i in range(6):
+                    alt[i] = best[i]
+                    best[i] = work[i]
+            else:
+                for i in range(6):
+                    alt[i] = work[i]
+        if nsol == 2:
+            for i in range(3):
+                out_alt[n, i] = alt[i]
+            out_alt_range[n] = 1.0 / alt[3] if alt[3] > 0.0 else np.inf
+        else:
+            for i in range(3):
+                out_alt[n, i] = np.nan
+            out_alt_range[n] = np.nan
+        if nsol == 0:
+            _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, False, 8, best)
+        kappa = best[3]
+        kstd = sig * math.sqrt(best[5]) if best[5] > 0.0 else np.inf
+        if kappa == kappa and kappa > kstd:
+            # keep the near-field direction also where the range is too uncertain to
+            # report: while kappa exceeds its own noise, setting it to 0 would add a
+            # far-field bias larger than that noise
+            sx = best[0]
+            sy = best[1]
+            sz = best[2]
+            if kappa > 3.0 * kstd:
+                out_range[n] = 1.0 / kappa
+            else:
+                out_range[n] = np.nan
+                flag |= NO_RANGE
+        else:
+            # no source at a range distinguishable from infinity fits: far field
+            # (kappa = 0), no range
+            flag |= FARFIELD_FALLBACK | NO_RANGE
+            _exact_refine(rc, pos, sq, m, best[0], best[1], best[2], 0.0, True, 4, work)
+            sx = work[0]
+            sy = work[1]
+            sz = work[2]
+            out_range[n] = np.nan
+        if not (sx == sx):
+            _invalidate(n, DEGENERATE, out_dir, out_ang, out_q, out_flags)
+            out_range[n] = np.nan
+            continue
+        _write_direction(sx, sy, sz, n, out_dir, out_ang)
+        q = _consistency(rc, m, sx, sy, sz, gram)
+        out_q[n] = q
+        if abs(q - 1.0) > tol and flag & FARFIELD_FALLBACK:
+            flag |= INCONSISTENT
+        out_flags[n] = flag
+
+
+def _admissible(x, rc, m):
+    if not (x == x) or x < 0.0 or math.isinf(x):
+        return False
+    # allow for round-off in the differences, relative to the range itself
+    slack = 1e-9 * (1.0 + x)
+    for k in range(1, m):
+        if x + (rc[k] - rc[0]) < -slack:
+            return False
+    return True
+
+
+def _face_rows(r, face_pinv, normal, out_up, out_down, out_flags):
+    """Three-sensor (degraded) mode, SPEC 3.4: both mirror solutions.
+
+    r : (N, 3) range differences of one face.  face_pinv : (3, 3) pseudo-inverse
+    of the face's positions about its centre.  normal : (3,) unit face normal.
+    """
+    nrows = r.shape[0]
+    for n in prange(nrows):
+        if not _row_is_finite(r, n, 3):
+            for i in range(3):
+                out_up[n, i] = np.nan
+                out_down[n, i] = np.nan
+            out_flags[n] = INVALID
+            continue
+        mean = (r[n, 0] + r[n, 1] + r[n, 2]) / 3.0
+        vx = 0.0
+        vy = 0.0
+        vz = 0.0
+        for k in range(3):
+            q = r[n, k] - mean
+            vx -= face_pinv[0, k] * q
+            vy -= face_pinv[1, k] * q
+            vz -= face_pinv[2, k] * q
+        hn2 = vx * vx + vy * vy + vz * vz
+        flag = AMBIGUOUS
+        if hn2 > 1.0:
+            hn = math.sqrt(hn2)
+            vx /= hn
+            vy /= hn
+            vz /= hn
+            h = 0.0
+            flag |= CLIPPED
+        else:
+            h = math.sqrt(1.0 - hn2)
+        if hn2 == 0.0 and h == 0.0:
+            flag = DEGENERATE
+        out_up[n, 0] = vx + h * normal[0]
+        out_up[n, 1] = vy + h * normal[1]
+        out_up[n, 2] = vz + h * normal[2]
+        out_down[n, 0] = vx - h * normal[0]
+        out_down[n, 1] = vy - h * normal[1]
+        out_down[n, 2] = vz - h * normal[2]
+        out_flags[n] = flag
+
+
+def _compile(fn, parallel):
+    return njit(fastmath=FASTMATH, cache=CACHE, parallel=parallel, nogil=True)(fn)
+
+
+_inline = njit(fastmath=FASTMATH, cache=CACHE, inline="always")
+_row_is_finite = _inline(_row_is_finite)
+_write_direction = _inline(_write_direction)
+_invalidate = _inline(_invalidate)
+_consistency = _inline(_consistency)
+_admissible = _inline(_admissible)
+_exact_model_step = _inline(_exact_model_step)
+_exact_refine = _inline(_exact_refine)
+
+#: (serial, parallel) builds of each row kernel
+farfield = (_compile(_farfield_rows, False), _compile(_farfield_rows, True))
+simplex = (_compile(_simplex_rows, False), _compile(_simplex_rows, True))
+exact = (_compile(_exact_rows, False), _compile(_exact_rows, True))
+face = (_compile(_face_rows, False), _compile(_face_rows, True))

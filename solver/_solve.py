@@ -1,0 +1,612 @@
+"""Checked public solvers in front of the numba kernels of :mod:`solver._kernels`."""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, fields
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import _kernels as K
+from ._flags import AMBIGUOUS, DEGENERATE, DEGRADED, INVALID, NO_DIRECTION
+from .geometry import ArrayGeometry, GeometryError, check_speed
+
+__all__ = [
+    "Method",
+    "METHODS",
+    "Solution",
+    "DegradedSolution",
+    "solve",
+    "solve_delays",
+    "solve_degraded",
+    "range_from_height",
+    "angular_rms_bound",
+    "warmup",
+]
+
+Method = Literal["simplex", "farfield", "exact"]
+METHODS: tuple[str, ...] = ("simplex", "farfield", "exact")
+
+#: Rows from which the parallel build of a kernel is used.
+PARALLEL_MIN_ROWS = 20_000
+#: Default tolerance on the far-field consistency ratio before a row is flagged.
+CONSISTENCY_TOL = 0.25
+
+
+@dataclass(frozen=True)
+class Solution:
+    """Directions solved from a batch of range differences.
+
+    Arrays have one entry per input row (shape (N,), ``direction`` (N, 3)); a
+    single row in gives 0-d arrays and ``direction`` of shape (3,).
+
+    Attributes
+    ----------
+    method : str
+        ``"simplex"``, ``"farfield"`` or ``"exact"``.
+    direction : ndarray
+        Unit vector from the array centroid towards the source, array frame.
+    azimuth : ndarray
+        Bearing in radians, in [0, 2 pi), from +x towards +y.
+    elevation : ndarray
+        Radians above the xy-plane, in [-pi/2, pi/2].
+    range_m : ndarray
+        Distance from the centroid in metres where observable (``exact`` only),
+        else NaN.
+    consistency : ndarray
+        Far-field consistency ratio (SPEC 3.6): 1 for a clean far source.
+    flags : ndarray of uint16
+        Bits of :mod:`solver.flags`; 0 is a clean solve. Rows with NaN or inf
+        input have the ``INVALID`` bit and NaN outputs.
+    up_vertex : ndarray of int8
+        ``simplex``: the vertex read as "up" (0..3 = a..d); -1 otherwise.
+    face_elevation : ndarray
+        ``simplex``: magnitude of the angle to the face plane from Eq. 14
+        (corrected), radians, a check on the vertex elevation; NaN otherwise.
+    azimuth_std, elevation_std : ndarray
+        Standard deviations in radians for the given delay noise, NaN when
+        none was given.
+    range_std_m : ndarray
+        Standard deviation of ``range_m`` in metres (``exact`` with noise), else NaN.
+    alt_direction, alt_range_m : ndarray
+        ``exact``: where two sources explain the delays equally well (flag
+        ``AMBIGUOUS``; with four sensors this happens, mostly for sources within
+        a few array sizes), the solution not chosen; NaN elsewhere.
+    """
+
+    method: str
+    direction: NDArray[np.float64]
+    azimuth: NDArray[np.float64]
+    elevation: NDArray[np.float64]
+    range_m: NDArray[np.float64]
+    consistency: NDArray[np.float64]
+    flags: NDArray[np.uint16]
+    up_vertex: NDArray[np.int8]
+    face_elevation: NDArray[np.float64]
+    azimuth_std: NDArray[np.float64]
+    elevation_std: NDArray[np.float64]
+    range_std_m: NDArray[np.float64]
+    alt_direction: NDArray[np.float64]
+    alt_range_m: NDArray[np.float64]
+
+    @property
+    def ok(self) -> NDArray[np.bool_]:
+        """True where a direction was found (no ``INVALID`` or ``DEGENERATE`` bit)."""
+        return (self.flags & NO_DIRECTION) == 0
+
+    def __len__(self) -> int:
+        return 1 if self.flags.ndim == 0 else int(self.flags.shape[0])
+
+    def _squeezed(self) -> Solution:
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        for k, v in kw.items():
+            if isinstance(v, np.ndarray):
+                kw[k] = v[0]
+        return Solution(**kw)
+
+
+@dataclass(frozen=True)
+class DegradedSolution:
+    """Three-sensor solve (SPEC 3.4): a direction and its mirror in the face plane.
+
+    Attributes
+    ----------
+    direction : ndarray, shape (N, 3)
+        The chosen unit vector: the one the hint picks, else the one on the side
+        the face normal points to (flagged ``AMBIGUOUS``).
+    mirror : ndarray, shape (N, 3)
+        The other solution, reflected in the face plane.
+    azimuth, elevation : ndarray, shape (N,)
+        Angles of ``direction`` in radians.
+    face_angle : ndarray, shape (N,)
+        Magnitude of the angle between the source direction and the face plane.
+    normal : ndarray, shape (3,)
+        Unit normal of the face; ``direction`` is on its side when unresolved.
+    flags : ndarray of uint16
+        ``DEGRADED`` always; ``AMBIGUOUS`` where no hint resolved the mirror.
+    """
+
+    direction: NDArray[np.float64]
+    mirror: NDArray[np.float64]
+    azimuth: NDArray[np.float64]
+    elevation: NDArray[np.float64]
+    face_angle: NDArray[np.float64]
+    normal: NDArray[np.float64]
+    flags: NDArray[np.uint16]
+
+    @property
+    def resolved(self) -> NDArray[np.bool_]:
+        """True where the up/down ambiguity was resolved by a hint."""
+        return (self.flags & (AMBIGUOUS | NO_DIRECTION)) == 0
+
+
+# -- prepared geometry --------------------------------------------------------------
+@dataclass(frozen=True)
+class _Prepared:
+    centred: NDArray[np.float64]
+    pinv: NDArray[np.float64]
+    gram: NDArray[np.float64]
+    scale_m: float
+
+
+@functools.lru_cache(maxsize=64)
+def _prepared(geometry: ArrayGeometry) -> _Prepared:
+    s = np.ascontiguousarray(geometry.centred_m)
+    return _Prepared(s, np.ascontiguousarray(np.linalg.pinv(s)), s.T @ s, geometry.aperture_m)
+
+
+@functools.lru_cache(maxsize=64)
+def _prepared_simplex(geometry: ArrayGeometry):
+    geometry.require_tetrahedron()
+    s = geometry.centred_m
+    radii = np.linalg.norm(s, axis=1)
+    axes = s / radii[:, None]
+    face_pinv = np.zeros((4, 3, 4))
+    for k in range(4):
+        others = [j for j in range(4) if j != k]
+        w = s[others] - s[others].mean(axis=0)
+        face_pinv[k][:, others] = np.linalg.pinv(w)
+    return np.ascontiguousarray(axes), radii, face_pinv
+
+
+@functools.lru_cache(maxsize=64)
+def _prepared_exact(geometry: ArrayGeometry):
+    s = geometry.centred_m
+    a = 2.0 * (s[1:] - s[0])
+    return np.ascontiguousarray(np.linalg.pinv(a)), np.sum(s * s, axis=1)
+
+
+def _check_rows(x: ArrayLike, m: int, what: str, unit: str) -> tuple[NDArray[np.float64], bool]:
+    try:
+        arr = np.asarray(x)
+    except Exception as exc:  # pragma: no cover - numpy's own message is clear
+        raise TypeError(f"{what} must be an array of numbers in {unit}: {exc}") from None
+    if arr.dtype.kind == "c":
+        raise TypeError(f"{what} must be real numbers in {unit}; got complex values")
+    if arr.dtype.kind not in "fiub":
+        try:
+            arr = arr.astype(np.float64)
+        except (TypeError, ValueError):
+            raise TypeError(
+                f"{what} must be an array of numbers in {unit}; got dtype {arr.dtype}"
+            ) from None
+    single = arr.ndim == 1
+    if single:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != m:
+        raise ValueError(
+            f"{what} must have shape (N, {m}) or ({m},): one {unit} value per sensor of the "
+            f"{m}-sensor array; got shape {np.shape(x)}"
+        )
+    return np.ascontiguousarray(arr, dtype=np.float64), single
+
+
+def _pick(kernels, nrows: int, parallel: bool | None):
+    use = nrows >= PARALLEL_MIN_ROWS if parallel is None else bool(parallel)
+    return kernels[1] if use else kernels[0]
+
+
+def _run(
+    r: NDArray[np.float64],
+    geometry: ArrayGeometry,
+    method: str,
+    up: int,
+    tol: float,
+    parallel: bool | None,
+    sigma: NDArray[np.float64] | None = None,
+) -> dict[str, NDArray]:
+    n, m = r.shape
+    prep = _prepared(geometry)
+    out = {
+        "direction": np.empty((n, 3)),
+        "angles": np.empty((n, 2)),
+        "consistency": np.empty(n),
+        "flags": np.zeros(n, dtype=np.uint16),
+        "up_vertex": np.full(n, -1, dtype=np.int8),
+        "face_elevation": np.full(n, np.nan),
+        "range_m": np.full(n, np.nan),
+        "alt_direction": np.full((n, 3), np.nan),
+        "alt_range_m": np.full(n, np.nan),
+    }
+    if n == 0:
+        return out
+    if method == "farfield":
+        _pick(K.farfield, n, parallel)(
+            r, prep.pinv, prep.gram, tol, out["direction"], out["angles"], out["consistency"],
+            out["flags"],
+        )
+    elif method == "simplex":
+        axes, radii, face_pinv = _prepared_simplex(geometry)
+        _pick(K.simplex, n, parallel)(
+            r, axes, radii, face_pinv, prep.gram, up, tol, out["direction"], out["angles"],
+            out["consistency"], out["flags"], out["up_vertex"], out["face_elevation"],
+        )
+    else:
+        ainv, sq = _prepared_exact(geometry)
+        sig = np.zeros(n) if sigma is None else np.ascontiguousarray(sigma, dtype=np.float64)
+        _pick(K.exact, n, parallel)(
+            r, prep.centred, ainv, sq, prep.pinv, prep.gram, sig, tol, out["direction"],
+            out["angles"], out["consistency"], out["flags"], out["range_m"],
+            out["alt_direction"], out["alt_range_m"],
+        )
+    return out
+
+
+def _check_method(method: str, geometry: ArrayGeometry) -> None:
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+    if geometry.n_sensors < 4 or geometry.is_coplanar:
+        raise GeometryError(
+            f"method {method!r} needs a 3-D array of at least 4 sensors not all in one plane; "
+            f"this one has {geometry.n_sensors}"
+            + (" in one plane" if geometry.n_sensors >= 4 else "")
+            + ". Use solve_degraded() for three sensors"
+        )
+    if method == "simplex":
+        geometry.require_tetrahedron()
+
+
+def solve(
+    range_diffs_m: ArrayLike,
+    geometry: ArrayGeometry,
+    method: Method = "farfield",
+    *,
+    up_vertex: int | Literal["best"] = "best",
+    sigma_m: ArrayLike | None = None,
+    consistency_tol: float = CONSISTENCY_TOL,
+    parallel: bool | None = None,
+) -> Solution:
+    """Direction (and, with ``method="exact"``, range) of a source from range differences.
+
+    Parameters
+    ----------
+    range_diffs_m : array_like, shape (N, M) or (M,)
+        r_k = c * tau_k in metres: how much farther the source is from sensor k
+        than from a common reference. Any common offset per row is allowed.
+        Rows with NaN or inf come back flagged ``INVALID``, with NaN outputs.
+    geometry : ArrayGeometry
+        The array; M sensors, not all in one plane.
+    method : {"farfield", "simplex", "exact"}
+        ``"farfield"``: least squares for any geometry (SPEC 3.2), the efficient
+        estimator for a far source. ``"simplex"``: the paper's direct method
+        (SPEC 3.1), regular tetrahedron only. ``"exact"``: closed-form near-field
+        solve with range, far-field fallback (SPEC 3.3).
+    up_vertex : "best" or int in 0..3
+        ``simplex``: which vertex to read as "up"; ``"best"`` picks, per row, the
+        vertex whose reading is nearest its equator (Section 6).
+    sigma_m : float or array_like of shape (N,), optional
+        Standard deviation of the independent range-difference noise in metres
+        (c times the delay noise). When given, ``azimuth_std``,
+        ``elevation_std`` (and ``range_std_m`` for ``exact``) are propagated
+        through the solver to first order.
+    consistency_tol : float >= 0
+        Rows whose far-field consistency ratio differs from 1 by more get the
+        ``INCONSISTENT`` flag (for ``exact``, only when it fell back to far field).
+    parallel : bool, optional
+        Use the multi-threaded kernel (default: for batches of 20,000 rows or more).
+
+    Returns
+    -------
+    Solution
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from solver import regular_tetrahedron, far_field_range_differences, direction_vector
+    >>> g = regular_tetrahedron(0.5)
+    >>> r = far_field_range_differences(direction_vector(np.radians(30), np.radians(10)), g)
+    >>> s = solve(r, g, "simplex")
+    >>> round(float(np.degrees(s.azimuth)), 9), round(float(np.degrees(s.elevation)), 9)
+    (30.0, 10.0)
+    """
+    if not isinstance(geometry, ArrayGeometry):
+        raise TypeError(
+            f"geometry must be an ArrayGeometry (e.g. regular_tetrahedron(0.5)); got {geometry!r}"
+        )
+    _check_method(method, geometry)
+    up = _check_up(up_vertex)
+    tol = float(consistency_tol)
+    if not tol >= 0:
+        raise ValueError(f"consistency_tol must be >= 0; got {consistency_tol!r}")
+    r, single = _check_rows(range_diffs_m, geometry.n_sensors, "range_diffs_m", "metres")
+    n = r.shape[0]
+    sig = None
+    if sigma_m is not None:
+        sig = np.ascontiguousarray(
+            np.broadcast_to(np.asarray(sigma_m, dtype=np.float64), (n,))
+        )
+        if np.any(~(np.isfinite(sig) & (sig >= 0))):
+            raise ValueError(f"sigma_m must be finite and >= 0 metres; got {sigma_m!r}")
+    out = _run(r, geometry, method, up, tol, parallel, sig)
+    az_std = np.full(n, np.nan)
+    el_std = np.full(n, np.nan)
+    rng_std = np.full(n, np.nan)
+    if sig is not None and n:
+        az_std, el_std, rng_std = _propagate(r, geometry, method, up, out, sig, parallel)
+    sol = Solution(
+        method=method,
+        direction=out["direction"],
+        azimuth=out["angles"][:, 0].copy(),
+        elevation=out["angles"][:, 1].copy(),
+        range_m=out["range_m"],
+        consistency=out["consistency"],
+        flags=out["flags"],
+        up_vertex=out["up_vertex"],
+        face_elevation=out["face_elevation"],
+        azimuth_std=az_std,
+        elevation_std=el_std,
+        range_std_m=rng_std,
+        alt_direction=out["alt_direction"],
+        alt_range_m=out["alt_range_m"],
+    )
+    return sol._squeezed() if single else sol
+
+
+def _check_up(up_vertex) -> int:
+    if isinstance(up_vertex, str):
+        if up_vertex != "best":
+            raise ValueError(f"up_vertex must be 'best' or a vertex 0..3; got {up_vertex!r}")
+        return -1
+    if up_vertex not in (0, 1, 2, 3):
+        raise ValueError(f"up_vertex must be 'best' or a vertex 0..3 (a..d); got {up_vertex!r}")
+    return int(up_vertex)
+
+
+def _propagate(r, geometry, method, up, out, sig, parallel):
+    """First-order covariance of the direction by central differences of the kernel."""
+    n, m = r.shape
+    h = 1e-6 * _prepared(geometry).scale_m
+    jac = np.empty((n, 3, m))
+    jr = np.empty((n, m))
+    for k in range(m):
+        rp = r.copy()
+        rm = r.copy()
+        rp[:, k] += h
+        rm[:, k] -= h
+        op = _run(rp, geometry, method, up, math.inf, parallel, sig)
+        om = _run(rm, geometry, method, up, math.inf, parallel, sig)
+        jac[:, :, k] = (op["direction"] - om["direction"]) / (2 * h)
+        jr[:, k] = (op["range_m"] - om["range_m"]) / (2 * h)
+    az, el = out["angles"][:, 0], out["angles"][:, 1]
+    e_az = np.stack([-np.sin(az), np.cos(az), np.zeros_like(az)], axis=1)
+    e_el = np.stack([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)], axis=1)
+    g_az = np.einsum("ni,nik->nk", e_az, jac)
+    g_el = np.einsum("ni,nik->nk", e_el, jac)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        az_std = sig * np.linalg.norm(g_az, axis=1) / np.cos(el)
+    el_std = sig * np.linalg.norm(g_el, axis=1)
+    rng_std = sig * np.linalg.norm(jr, axis=1)
+    return az_std, el_std, rng_std
+
+
+def angular_rms_bound(
+    geometry: ArrayGeometry, sigma_m: float, direction: ArrayLike | None = None
+) -> float | NDArray[np.float64]:
+    """Cramer-Rao bound on the far-field angular RMS error, radians (SPEC 3.2).
+
+    For independent Gaussian range-difference noise of standard deviation
+    ``sigma_m`` (metres), the covariance of the efficient (least-squares)
+    direction estimate is ``C = sigma^2 pinv(S_c) pinv(S_c)^T``; its angular RMS
+    error towards ``u`` is ``sqrt(trace((I - u u^T) C))``. Without a direction,
+    the mean over all directions, ``sqrt(2/3 trace(C))``: for the regular
+    tetrahedron ``sqrt(3/2) * sigma_m / R`` whatever the direction.
+
+    Parameters
+    ----------
+    geometry : ArrayGeometry
+    sigma_m : float >= 0
+        Range-difference noise in metres (speed times delay noise).
+    direction : array_like of shape (..., 3), optional
+        Unit vectors towards the source.
+    """
+    p = _prepared(geometry).pinv
+    c = p @ p.T
+    if direction is None:
+        return float(sigma_m * math.sqrt(2.0 / 3.0 * np.trace(c)))
+    u = np.asarray(direction, dtype=np.float64)
+    t = np.trace(c) - np.einsum("...i,ij,...j->...", u, c, u)
+    return sigma_m * np.sqrt(t)
+
+
+def solve_delays(
+    delays_s: ArrayLike,
+    geometry: ArrayGeometry,
+    speed_m_s: float,
+    method: Method = "farfield",
+    *,
+    sigma_s: ArrayLike | None = None,
+    **kwargs,
+) -> Solution:
+    """:func:`solve` for delays in seconds: r_k = ``speed_m_s`` * tau_k.
+
+    Parameters
+    ----------
+    delays_s : array_like, shape (N, M) or (M,)
+        Arrival time at each sensor minus that at a common reference, seconds.
+    speed_m_s : float > 0
+        Speed of propagation, m/s (343 in air at 20 C, about 1482 in water).
+    sigma_s : float or array_like, optional
+        Delay noise standard deviation in seconds, for the uncertainty outputs.
+    **kwargs
+        Passed to :func:`solve` (``up_vertex``, ``consistency_tol``, ``parallel``).
+    """
+    c = check_speed(speed_m_s)
+    r, single = _check_rows(delays_s, geometry.n_sensors, "delays_s", "seconds")
+    sig = None if sigma_s is None else c * np.asarray(sigma_s, dtype=np.float64)
+    return solve(r[0] * c if single else r * c, geometry, method, sigma_m=sig, **kwargs)
+
+
+def _face_normal(geometry: ArrayGeometry, sensors: list[int]) -> NDArray[np.float64]:
+    s = geometry.centred_m
+    p = s[sensors]
+    nrm = np.cross(p[1] - p[0], p[2] - p[0])
+    nrm /= np.linalg.norm(nrm)
+    rest = [k for k in range(geometry.n_sensors) if k not in sensors]
+    if rest:
+        # towards the sensors left out (for a tetrahedron face: towards the opposite vertex)
+        if np.dot(s[rest].mean(axis=0) - p.mean(axis=0), nrm) < 0:
+            nrm = -nrm
+    elif nrm[2] < 0 or (nrm[2] == 0 and (nrm[1] < 0 or (nrm[1] == 0 and nrm[0] < 0))):
+        nrm = -nrm
+    return nrm
+
+
+def solve_degraded(
+    range_diffs_m: ArrayLike,
+    geometry: ArrayGeometry,
+    sensors: tuple[int, int, int] | None = None,
+    *,
+    height_sign: ArrayLike | None = None,
+    previous: ArrayLike | None = None,
+    parallel: bool | None = None,
+) -> DegradedSolution:
+    """Direction from three sensors (one face), with its mirror in the face plane (SPEC 3.4).
+
+    Parameters
+    ----------
+    range_diffs_m : array_like, shape (N, 3) or (3,), or (N, M) with ``sensors``
+        Range differences of the three working sensors, metres.
+    geometry : ArrayGeometry
+        The array. With more than three sensors, ``sensors`` names the face.
+    sensors : three ints, optional
+        Which sensors work (e.g. ``(0, 1, 2)``: d is shielded). Required when the
+        array has more than three sensors.
+    height_sign : float or array_like of shape (N,), optional
+        Sign of the source's height over the array (z in the array frame), e.g.
+        from exchanged altimeter readings (paper Section 3.4-3.5): picks the
+        mirror whose z has that sign where the two differ.
+    previous : array_like, shape (3,) or (N, 3), optional
+        A previous direction estimate: picks the mirror nearer to it.
+
+    Returns
+    -------
+    DegradedSolution
+    """
+    m = geometry.n_sensors
+    if sensors is None:
+        if m != 3:
+            raise ValueError(
+                f"the array has {m} sensors; name the three working ones with sensors=(i, j, k)"
+            )
+        sensors = (0, 1, 2)
+    idx = [int(k) for k in sensors]
+    if len(idx) != 3 or len(set(idx)) != 3 or not all(0 <= k < m for k in idx):
+        raise ValueError(f"sensors must be three distinct indices below {m}; got {sensors!r}")
+    arr = np.asarray(range_diffs_m)
+    if arr.shape[-1:] == (m,) and m != 3:
+        arr = arr[..., idx]
+    r, single = _check_rows(arr, 3, "range_diffs_m", "metres")
+    face = geometry.subset(idx)
+    w = face.centred_m
+    normal = _face_normal(geometry, idx)
+    fp = np.ascontiguousarray(np.linalg.pinv(w))
+    n = r.shape[0]
+    up = np.empty((n, 3))
+    down = np.empty((n, 3))
+    flags = np.zeros(n, dtype=np.uint16)
+    if n:
+        _pick(K.face, n, parallel)(r, fp, normal, up, down, flags)
+    flags |= DEGRADED
+    choose_down = np.zeros(n, dtype=bool)
+    resolved = np.zeros(n, dtype=bool)
+    if previous is not None:
+        prev = np.broadcast_to(np.asarray(previous, dtype=np.float64), (n, 3))
+        du = np.einsum("ni,ni->n", up, prev)
+        dd = np.einsum("ni,ni->n", down, prev)
+        ok = np.isfinite(du) & np.isfinite(dd) & (du != dd)
+        choose_down |= ok & (dd > du)
+        resolved |= ok
+    if height_sign is not None:
+        hs = np.broadcast_to(np.asarray(height_sign, dtype=np.float64), (n,))
+        zu, zd = up[:, 2], down[:, 2]
+        ok = ~resolved & (np.sign(zu) != np.sign(zd)) & (hs != 0) & np.isfinite(hs)
+        choose_down |= ok & (np.sign(zd) == np.sign(hs))
+        resolved |= ok
+    flags[resolved] &= np.uint16(~AMBIGUOUS & 0xFFFF)
+    # a perfectly in-plane source has no mirror: not ambiguous
+    same = np.all(up == down, axis=1) & ((flags & (INVALID | DEGENERATE)) == 0)
+    flags[same] &= np.uint16(~AMBIGUOUS & 0xFFFF)
+    direction = np.where(choose_down[:, None], down, up)
+    mirror = np.where(choose_down[:, None], up, down)
+    az = np.mod(np.arctan2(direction[:, 1], direction[:, 0]), 2 * np.pi)
+    el = np.arctan2(direction[:, 2], np.hypot(direction[:, 0], direction[:, 1]))
+    face_angle = np.abs(np.arcsin(np.clip(np.einsum("ni,i->n", direction, normal), -1, 1)))
+    sol = DegradedSolution(direction, mirror, az, el, face_angle, normal, flags)
+    if single:
+        return DegradedSolution(
+            direction[0], mirror[0], az[0], el[0], face_angle[0], normal, flags[0]
+        )
+    return sol
+
+
+def range_from_height(
+    height_m: ArrayLike,
+    elevation: ArrayLike,
+    *,
+    min_elevation: float = math.radians(1.0),
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Range from a height difference and an elevation: R = h / sin(theta) (SPEC 3.5).
+
+    Parameters
+    ----------
+    height_m : array_like
+        Height of the source over the array, metres (e.g. from altimeters).
+    elevation : array_like
+        Elevation of the source in radians.
+    min_elevation : float
+        Below this magnitude of elevation (radians, default 1 degree) the range
+        is reported as not observable instead of dividing by nearly zero.
+
+    Returns
+    -------
+    range_m : ndarray
+        Range in metres; NaN where not observable.
+    observable : ndarray of bool
+        False where the elevation is too small, or height and elevation disagree
+        in sign (the source cannot be above the array and seen below it).
+    """
+    h = np.asarray(height_m, dtype=np.float64)
+    el = np.asarray(elevation, dtype=np.float64)
+    s = np.sin(el)
+    obs = np.isfinite(h) & np.isfinite(s) & (np.abs(el) >= min_elevation)
+    obs &= (np.sign(h) == np.sign(s)) | (h == 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rng = np.where(obs, h / np.where(obs, s, 1.0), np.nan)
+    return rng, obs
+
+
+def warmup() -> None:
+    """Compile every kernel (serial and parallel builds) now, so no later call waits for it."""
+    from .geometry import regular_tetrahedron
+
+    g = regular_tetrahedron(0.5)
+    r = np.zeros((2, 4))
+    r[:, 0] = 0.1
+    for method in METHODS:
+        for par in (False, True):
+            solve(r, g, method, parallel=par)
+    for par in (False, True):
+        solve_degraded(r[:, :3], g, (0, 1, 2), parallel=par)
