@@ -30,6 +30,66 @@ from ._flags import (
 
 TWO_PI = 2.0 * math.pi
 EPS = 2.220446049250313e-16  # float64 machine epsilon
+_TAN_PI_8 = 0.41421356237309503
+_PI_4 = math.pi / 4.0
+_PI_2 = math.pi / 2.0
+# atan(t) = t + t z P(z), z = t^2, |t| <= tan(pi/8): coefficients from tools/fit_atan.py
+# (Chebyshev fit, worst relative error 1.1e-16 in float64)
+_ATAN_P = (
+    -0.3333333333333333,
+    0.19999999999999804,
+    -0.14285714285659828,
+    0.11111111105155447,
+    -0.09090908753500877,
+    0.07692296375032143,
+    -0.06666424885738255,
+    0.05878928997834775,
+    -0.05230454270650244,
+    0.04551593220626549,
+    -0.034570561981427744,
+    0.016285756855221028,
+)
+
+
+def _atan2(y, x):
+    """atan2 to within about one ulp, with no call into libm.
+
+    numba's math.atan2 calls the C library once per element (~17 ns here),
+    three times slower than numpy's SIMD arctan2; this polynomial form inlines
+    into the kernels. Checked against numpy.arctan2 in tests/test_solver_atan.py.
+    """
+    ax = abs(x)
+    ay = abs(y)
+    swap = ay > ax
+    num = ax if swap else ay
+    den = ay if swap else ax
+    if den == 0.0:
+        a = 0.0
+    else:
+        a = num / den
+    big = a > _TAN_PI_8
+    t = (a - 1.0) / (a + 1.0) if big else a
+    z = t * t
+    p = _ATAN_P[11]
+    p = p * z + _ATAN_P[10]
+    p = p * z + _ATAN_P[9]
+    p = p * z + _ATAN_P[8]
+    p = p * z + _ATAN_P[7]
+    p = p * z + _ATAN_P[6]
+    p = p * z + _ATAN_P[5]
+    p = p * z + _ATAN_P[4]
+    p = p * z + _ATAN_P[3]
+    p = p * z + _ATAN_P[2]
+    p = p * z + _ATAN_P[1]
+    p = p * z + _ATAN_P[0]
+    r = t + t * z * p
+    if big:
+        r += _PI_4
+    if swap:
+        r = _PI_2 - r
+    if x < 0.0:
+        r = math.pi - r
+    return math.copysign(r, y)
 
 
 def _row_is_finite(r, n, m):
@@ -40,27 +100,36 @@ def _row_is_finite(r, n, m):
     return True
 
 
-def _write_direction(x, y, z, n, out_dir, out_ang):
+def _write_direction(x, y, z, n, out_dir, out_az, out_el):
     """Store a unit vector and its azimuth in [0, 2 pi) and elevation (radians)."""
     out_dir[n, 0] = x
     out_dir[n, 1] = y
     out_dir[n, 2] = z
-    az = math.atan2(y, x)
+    az = _atan2(y, x)
     if az < 0.0:
         az += TWO_PI
     if az >= TWO_PI:
         az -= TWO_PI
-    out_ang[n, 0] = az
-    out_ang[n, 1] = math.atan2(z, math.sqrt(x * x + y * y))
+    out_az[n] = az
+    out_el[n] = _atan2(z, math.sqrt(x * x + y * y))
 
 
-def _invalidate(n, flag, out_dir, out_ang, out_q, out_flags):
+def _invalidate(n, flag, out_dir, out_az, out_el, out_q, out_flags):
     for i in range(3):
         out_dir[n, i] = np.nan
-    out_ang[n, 0] = np.nan
-    out_ang[n, 1] = np.nan
+    out_az[n] = np.nan
+    out_el[n] = np.nan
     out_q[n] = np.nan
     out_flags[n] = flag
+
+
+def _quad(ux, uy, uz, gram):
+    """u^T S_c^T S_c u: sum r'^2 that a far source in direction u would give."""
+    return (
+        ux * (gram[0, 0] * ux + gram[0, 1] * uy + gram[0, 2] * uz)
+        + uy * (gram[1, 0] * ux + gram[1, 1] * uy + gram[1, 2] * uz)
+        + uz * (gram[2, 0] * ux + gram[2, 1] * uy + gram[2, 2] * uz)
+    )
 
 
 def _consistency(rc, m, ux, uy, uz, gram):
@@ -68,15 +137,10 @@ def _consistency(rc, m, ux, uy, uz, gram):
     s = 0.0
     for k in range(m):
         s += rc[k] * rc[k]
-    e = (
-        ux * (gram[0, 0] * ux + gram[0, 1] * uy + gram[0, 2] * uz)
-        + uy * (gram[1, 0] * ux + gram[1, 1] * uy + gram[1, 2] * uz)
-        + uz * (gram[2, 0] * ux + gram[2, 1] * uy + gram[2, 2] * uz)
-    )
-    return s / e
+    return s / _quad(ux, uy, uz, gram)
 
 
-def _farfield_rows(r, pinv, gram, tol, out_dir, out_ang, out_q, out_flags):
+def _farfield_rows(r, pinv, gram, tol, out_dir, out_az, out_el, out_q, out_flags):
     """Far-field least squares, SPEC 3.2: u = -pinv(S_c) r', normalised.
 
     r : (N, M) range differences, m.  pinv : (3, M) pseudo-inverse of the
@@ -84,38 +148,38 @@ def _farfield_rows(r, pinv, gram, tol, out_dir, out_ang, out_q, out_flags):
     """
     nrows, m = r.shape
     for n in prange(nrows):
-        rc = np.empty(m)
         if not _row_is_finite(r, n, m):
-            _invalidate(n, INVALID, out_dir, out_ang, out_q, out_flags)
+            _invalidate(n, INVALID, out_dir, out_az, out_el, out_q, out_flags)
             continue
         mean = 0.0
         for k in range(m):
             mean += r[n, k]
         mean /= m
-        for k in range(m):
-            rc[k] = r[n, k] - mean
         ux = 0.0
         uy = 0.0
         uz = 0.0
+        ss = 0.0
         for k in range(m):
-            ux -= pinv[0, k] * rc[k]
-            uy -= pinv[1, k] * rc[k]
-            uz -= pinv[2, k] * rc[k]
+            v = r[n, k] - mean
+            ss += v * v
+            ux -= pinv[0, k] * v
+            uy -= pinv[1, k] * v
+            uz -= pinv[2, k] * v
         norm = math.sqrt(ux * ux + uy * uy + uz * uz)
         if not norm > 0.0:
-            _invalidate(n, DEGENERATE, out_dir, out_ang, out_q, out_flags)
+            _invalidate(n, DEGENERATE, out_dir, out_az, out_el, out_q, out_flags)
             continue
         ux /= norm
         uy /= norm
         uz /= norm
-        _write_direction(ux, uy, uz, n, out_dir, out_ang)
-        q = _consistency(rc, m, ux, uy, uz, gram)
+        _write_direction(ux, uy, uz, n, out_dir, out_az, out_el)
+        q = ss / _quad(ux, uy, uz, gram)
         out_q[n] = q
         out_flags[n] = INCONSISTENT if abs(q - 1.0) > tol else 0
 
 
 def _simplex_rows(
-    r, axes, radii, face_pinv, gram, up_mode, tol, out_dir, out_ang, out_q, out_flags, out_up,
+    r, axes, radii, face_pinv, gram, up_mode, tol, out_dir, out_az, out_el, out_q, out_flags, out_up,
     out_face,
 ):
     """The paper's direct method, SPEC 3.1, written in the array frame.
@@ -129,26 +193,26 @@ def _simplex_rows(
     """
     nrows = r.shape[0]
     for n in prange(nrows):
-        rc = np.empty(4)
         if not _row_is_finite(r, n, 4):
-            _invalidate(n, INVALID, out_dir, out_ang, out_q, out_flags)
+            _invalidate(n, INVALID, out_dir, out_az, out_el, out_q, out_flags)
             out_up[n] = -1
             out_face[n] = np.nan
             continue
-        mean = 0.25 * (r[n, 0] + r[n, 1] + r[n, 2] + r[n, 3])
-        for k in range(4):
-            rc[k] = r[n, k] - mean  # Eq. 7 offset: P at infinity
+        mean = 0.25 * (r[n, 0] + r[n, 1] + r[n, 2] + r[n, 3])  # Eq. 7 offset: P at infinity
         # Eq. 8: elevation of the source over the plane normal to vertex k's axis.
         up = up_mode
-        if up < 0:
-            best = math.inf
-            for k in range(4):
-                v = abs(rc[k] / radii[k])
-                if v < best:
-                    best = v
+        best = math.inf
+        ss = 0.0
+        for k in range(4):
+            v = r[n, k] - mean
+            ss += v * v
+            if up_mode < 0:
+                e = abs(v / radii[k])
+                if e < best:
+                    best = e
                     up = k
         flag = 0
-        s = -rc[up] / radii[up]
+        s = -(r[n, up] - mean) / radii[up]
         if s > 1.0:
             s = 1.0
             flag |= CLIPPED
@@ -161,9 +225,10 @@ def _simplex_rows(
         hy = 0.0
         hz = 0.0
         for k in range(4):
-            hx -= face_pinv[up, 0, k] * rc[k]
-            hy -= face_pinv[up, 1, k] * rc[k]
-            hz -= face_pinv[up, 2, k] * rc[k]
+            v = r[n, k] - mean
+            hx -= face_pinv[up, 0, k] * v
+            hy -= face_pinv[up, 1, k] * v
+            hz -= face_pinv[up, 2, k] * v
         ax = axes[up, 0]
         ay = axes[up, 1]
         az = axes[up, 2]
@@ -184,10 +249,10 @@ def _simplex_rows(
             uy = s * ay
             uz = s * az
         else:
-            _invalidate(n, DEGENERATE, out_dir, out_ang, out_q, out_flags)
+            _invalidate(n, DEGENERATE, out_dir, out_az, out_el, out_q, out_flags)
             continue
-        _write_direction(ux, uy, uz, n, out_dir, out_ang)
-        q = _consistency(rc, 4, ux, uy, uz, gram)
+        _write_direction(ux, uy, uz, n, out_dir, out_az, out_el)
+        q = ss / _quad(ux, uy, uz, gram)
         out_q[n] = q
         if abs(q - 1.0) > tol:
             flag |= INCONSISTENT
@@ -311,8 +376,8 @@ def _exact_refine(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, iters, out):
 
 
 def _exact_rows(
-    r, pos, ainv, sq, pinv, gram, sigma, tol, out_dir, out_ang, out_q, out_flags, out_range,
-    out_alt, out_alt_range,
+    r, pos, ainv, sq, pinv, gram, sigma, kmax, tol, out_dir, out_az, out_el, out_q, out_flags,
+    out_range, out_alt, out_alt_range,
 ):
     """Near-field solve, SPEC 3.3: closed form for a start, then Gauss-Newton in
     (direction, inverse range); range only where it is observable.
@@ -320,7 +385,8 @@ def _exact_rows(
     pos : (M, 3) positions about the centroid.  ainv : (3, M-1) pseudo-inverse of
     the rows 2 (s_k - s_0).  sq : (M,) |s_k|^2.  sigma : (N,) range-difference
     noise in metres (0: round-off only), which decides whether the inverse range
-    differs from zero by more than three standard deviations.  out_alt,
+    differs from zero by more than three standard deviations.  kmax : largest
+    admissible inverse range (1 / the caller's minimum range).  out_alt,
     out_alt_range : the other solution where two fit (flag AMBIGUOUS), else NaN.
     """
     nrows, m = r.shape
@@ -336,7 +402,7 @@ def _exact_rows(
             out_alt[n, i] = np.nan
         out_alt_range[n] = np.nan
         if not _row_is_finite(r, n, m):
-            _invalidate(n, INVALID, out_dir, out_ang, out_q, out_flags)
+            _invalidate(n, INVALID, out_dir, out_az, out_el, out_q, out_flags)
             out_range[n] = np.nan
             continue
         mean = 0.0
@@ -357,7 +423,7 @@ def _exact_rows(
             fz -= pinv[2, k] * rc[k]
         fn = math.sqrt(fx * fx + fy * fy + fz * fz)
         if not fn > 0.0:
-            _invalidate(n, DEGENERATE, out_dir, out_ang, out_q, out_flags)
+            _invalidate(n, DEGENERATE, out_dir, out_az, out_el, out_q, out_flags)
             out_range[n] = np.nan
             continue
         fx /= fn
@@ -432,6 +498,8 @@ def _exact_rows(
                         continue
             if not (work[0] == work[0]) or not (work[3] == work[3]) or work[3] < 0.0:
                 continue
+            if work[3] > kmax:
+                continue  # nearer than the caller's minimum range
             if work[4] > 1e4 * m * sig * sig:
                 continue  # did not converge to a solution of the equations
             if nsol == 0:
@@ -493,10 +561,10 @@ def _exact_rows(
             sz = work[2]
             out_range[n] = np.nan
         if not (sx == sx):
-            _invalidate(n, DEGENERATE, out_dir, out_ang, out_q, out_flags)
+            _invalidate(n, DEGENERATE, out_dir, out_az, out_el, out_q, out_flags)
             out_range[n] = np.nan
             continue
-        _write_direction(sx, sy, sz, n, out_dir, out_ang)
+        _write_direction(sx, sy, sz, n, out_dir, out_az, out_el)
         q = _consistency(rc, m, sx, sy, sz, gram)
         out_q[n] = q
         if abs(q - 1.0) > tol and flag & FARFIELD_FALLBACK:
@@ -565,9 +633,11 @@ def _compile(fn, parallel):
 
 
 _inline = njit(fastmath=FASTMATH, cache=CACHE, inline="always")
+_atan2 = _inline(_atan2)
 _row_is_finite = _inline(_row_is_finite)
 _write_direction = _inline(_write_direction)
 _invalidate = _inline(_invalidate)
+_quad = _inline(_quad)
 _consistency = _inline(_consistency)
 _admissible = _inline(_admissible)
 _exact_model_step = _inline(_exact_model_step)

@@ -217,42 +217,59 @@ def _run(
     tol: float,
     parallel: bool | None,
     sigma: NDArray[np.float64] | None = None,
+    min_range_m: float = 0.0,
 ) -> dict[str, NDArray]:
     n, m = r.shape
     prep = _prepared(geometry)
     out = {
         "direction": np.empty((n, 3)),
-        "angles": np.empty((n, 2)),
+        "azimuth": np.empty(n),
+        "elevation": np.empty(n),
         "consistency": np.empty(n),
         "flags": np.zeros(n, dtype=np.uint16),
-        "up_vertex": np.full(n, -1, dtype=np.int8),
-        "face_elevation": np.full(n, np.nan),
-        "range_m": np.full(n, np.nan),
-        "alt_direction": np.full((n, 3), np.nan),
-        "alt_range_m": np.full(n, np.nan),
+        # outputs a method does not compute: read-only views, no memory per row
+        "up_vertex": _constant(-1, (n,), np.int8),
+        "face_elevation": _constant(np.nan, (n,)),
+        "range_m": _constant(np.nan, (n,)),
+        "alt_direction": _constant(np.nan, (n, 3)),
+        "alt_range_m": _constant(np.nan, (n,)),
     }
+    if method == "simplex":
+        out["up_vertex"] = np.full(n, -1, dtype=np.int8)
+        out["face_elevation"] = np.empty(n)
+    elif method == "exact":
+        out["range_m"] = np.empty(n)
+        out["alt_direction"] = np.empty((n, 3))
+        out["alt_range_m"] = np.empty(n)
     if n == 0:
         return out
     if method == "farfield":
         _pick(K.farfield, n, parallel)(
-            r, prep.pinv, prep.gram, tol, out["direction"], out["angles"], out["consistency"],
+            r, prep.pinv, prep.gram, tol, out["direction"], out["azimuth"], out["elevation"], out["consistency"],
             out["flags"],
         )
     elif method == "simplex":
         axes, radii, face_pinv = _prepared_simplex(geometry)
         _pick(K.simplex, n, parallel)(
-            r, axes, radii, face_pinv, prep.gram, up, tol, out["direction"], out["angles"],
-            out["consistency"], out["flags"], out["up_vertex"], out["face_elevation"],
+            r, axes, radii, face_pinv, prep.gram, up, tol, out["direction"], out["azimuth"],
+            out["elevation"], out["consistency"], out["flags"], out["up_vertex"],
+            out["face_elevation"],
         )
     else:
         ainv, sq = _prepared_exact(geometry)
         sig = np.zeros(n) if sigma is None else np.ascontiguousarray(sigma, dtype=np.float64)
         _pick(K.exact, n, parallel)(
-            r, prep.centred, ainv, sq, prep.pinv, prep.gram, sig, tol, out["direction"],
-            out["angles"], out["consistency"], out["flags"], out["range_m"],
+            r, prep.centred, ainv, sq, prep.pinv, prep.gram, sig,
+            1.0 / min_range_m if min_range_m > 0 else np.inf, tol, out["direction"],
+            out["azimuth"], out["elevation"], out["consistency"], out["flags"], out["range_m"],
             out["alt_direction"], out["alt_range_m"],
         )
     return out
+
+
+def _constant(value, shape, dtype=np.float64) -> NDArray:
+    """A read-only array of one value that takes no memory per element."""
+    return np.broadcast_to(np.asarray(value, dtype=dtype), shape)
 
 
 def _check_method(method: str, geometry: ArrayGeometry) -> None:
@@ -276,6 +293,7 @@ def solve(
     *,
     up_vertex: int | Literal["best"] = "best",
     sigma_m: ArrayLike | None = None,
+    min_range_m: float = 0.0,
     consistency_tol: float = CONSISTENCY_TOL,
     parallel: bool | None = None,
 ) -> Solution:
@@ -302,6 +320,11 @@ def solve(
         (c times the delay noise). When given, ``azimuth_std``,
         ``elevation_std`` (and ``range_std_m`` for ``exact``) are propagated
         through the solver to first order.
+    min_range_m : float >= 0
+        ``exact``: sources nearer than this to the centroid are not considered.
+        With four sensors, a second source position often fits the same delays
+        (mostly within a few array sizes of the centroid; flag ``AMBIGUOUS``);
+        a known minimum range removes it.
     consistency_tol : float >= 0
         Rows whose far-field consistency ratio differs from 1 by more get the
         ``INCONSISTENT`` flag (for ``exact``, only when it fell back to far field).
@@ -331,6 +354,9 @@ def solve(
     tol = float(consistency_tol)
     if not tol >= 0:
         raise ValueError(f"consistency_tol must be >= 0; got {consistency_tol!r}")
+    mr = float(min_range_m)
+    if not (math.isfinite(mr) and mr >= 0):
+        raise ValueError(f"min_range_m must be a finite distance >= 0 in metres; got {min_range_m!r}")
     r, single = _check_rows(range_diffs_m, geometry.n_sensors, "range_diffs_m", "metres")
     n = r.shape[0]
     sig = None
@@ -340,17 +366,15 @@ def solve(
         )
         if np.any(~(np.isfinite(sig) & (sig >= 0))):
             raise ValueError(f"sigma_m must be finite and >= 0 metres; got {sigma_m!r}")
-    out = _run(r, geometry, method, up, tol, parallel, sig)
-    az_std = np.full(n, np.nan)
-    el_std = np.full(n, np.nan)
-    rng_std = np.full(n, np.nan)
+    out = _run(r, geometry, method, up, tol, parallel, sig, mr)
+    az_std = el_std = rng_std = _constant(np.nan, (n,))
     if sig is not None and n:
-        az_std, el_std, rng_std = _propagate(r, geometry, method, up, out, sig, parallel)
+        az_std, el_std, rng_std = _propagate(r, geometry, method, up, out, sig, parallel, mr)
     sol = Solution(
         method=method,
         direction=out["direction"],
-        azimuth=out["angles"][:, 0].copy(),
-        elevation=out["angles"][:, 1].copy(),
+        azimuth=out["azimuth"],
+        elevation=out["elevation"],
         range_m=out["range_m"],
         consistency=out["consistency"],
         flags=out["flags"],
@@ -375,7 +399,7 @@ def _check_up(up_vertex) -> int:
     return int(up_vertex)
 
 
-def _propagate(r, geometry, method, up, out, sig, parallel):
+def _propagate(r, geometry, method, up, out, sig, parallel, min_range_m):
     """First-order covariance of the direction by central differences of the kernel."""
     n, m = r.shape
     h = 1e-6 * _prepared(geometry).scale_m
@@ -386,11 +410,11 @@ def _propagate(r, geometry, method, up, out, sig, parallel):
         rm = r.copy()
         rp[:, k] += h
         rm[:, k] -= h
-        op = _run(rp, geometry, method, up, math.inf, parallel, sig)
-        om = _run(rm, geometry, method, up, math.inf, parallel, sig)
+        op = _run(rp, geometry, method, up, math.inf, parallel, sig, min_range_m)
+        om = _run(rm, geometry, method, up, math.inf, parallel, sig, min_range_m)
         jac[:, :, k] = (op["direction"] - om["direction"]) / (2 * h)
         jr[:, k] = (op["range_m"] - om["range_m"]) / (2 * h)
-    az, el = out["angles"][:, 0], out["angles"][:, 1]
+    az, el = out["azimuth"], out["elevation"]
     e_az = np.stack([-np.sin(az), np.cos(az), np.zeros_like(az)], axis=1)
     e_el = np.stack([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)], axis=1)
     g_az = np.einsum("ni,nik->nk", e_az, jac)
