@@ -259,7 +259,7 @@ def exact_sources(r: np.ndarray, positions: np.ndarray) -> list[np.ndarray]:
     return out
 
 
-def _polish(p: np.ndarray, s: np.ndarray, d: np.ndarray, iters: int = 3) -> np.ndarray:
+def _polish(p: np.ndarray, s: np.ndarray, d: np.ndarray, iters: int = 5) -> np.ndarray:
     """Newton steps on |p - s_k| - |p - s_0| = d_k (k = 1..3) from the closed-form root.
 
     The closed form loses digits where its quadratic is badly conditioned; a few
@@ -269,7 +269,10 @@ def _polish(p: np.ndarray, s: np.ndarray, d: np.ndarray, iters: int = 3) -> np.n
     for _ in range(iters):
         v = p - s
         dist = np.linalg.norm(v, axis=1)
-        f = dist[1:] - dist[0] - d
+        # |p - s_k| - |p - s_0| as a difference of squares over a sum: no
+        # cancellation for distant roots
+        num = np.sum(s[1:] ** 2, axis=1) - s[0] @ s[0] - 2.0 * (s[1:] - s[0]) @ p
+        f = num / (dist[1:] + dist[0]) - d
         J = v[1:] / dist[1:, None] - v[0] / dist[0]
         try:
             step = np.linalg.solve(J, f)
