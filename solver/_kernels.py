@@ -56,7 +56,7 @@ def _atan2(y, x):
 
     numba's math.atan2 calls the C library once per element (~17 ns here),
     three times slower than numpy's SIMD arctan2; this polynomial form inlines
-    into the kernels. Checked against numpy.arctan2 in tests/test_solver_atan.py.
+    into the kernels. Checked against numpy.arctan2 in tests/test_kernels_atan.py.
     """
     ax = abs(x)
     ay = abs(y)
@@ -470,7 +470,6 @@ def _exact_rows(
         sx = 0.0
         sy = 0.0
         sz = 0.0
-        sk = 0.0
         for start in range(3):
             if start < 2:
                 x = x1 if start == 0 else x2

@@ -28,7 +28,7 @@ def main():
     a = mp.matrix([[z**j for j in range(n)] for z in nodes])
     c = mp.lu_solve(a, mp.matrix(vals))
     coef = [float(c[j]) for j in range(n)]
-    print("coefficients (z^0 .. z^%d):" % DEG)
+    print(f"coefficients (z^0 .. z^{DEG}):")
     for v in coef:
         print(f"    {v!r},")
     # check the float64 evaluation
