@@ -1,0 +1,93 @@
+"""Monte-Carlo check of SPEC 3.2 (Cramer-Rao bound) and of the reported uncertainties."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import solver_reference as ref
+
+from solver import angular_rms_bound, regular_tetrahedron, solve
+
+G = regular_tetrahedron(0.5)
+P = G.positions_m
+R = G.circumradius_m
+
+TRIALS = 20000
+SIGMA_M = 1e-4  # sigma / R = 3.3e-4: small enough that second-order effects are ~1e-4 relative
+#: A sample RMS over N trials of a 2-dof chi-square has relative standard error
+#: 1 / (2 sqrt(N)) = 0.35 % for N = 20000, a sample standard deviation 1/sqrt(2N) = 0.5 %;
+#: 3 % is 6 to 8 standard errors: a real discrepancy fails, chance does not.
+MC_RTOL = 0.03
+#: The reported standard deviations are first-order propagation by central
+#: differences (step 1e-6 of the aperture): exact to ~1e-6 for a linear estimator.
+PROPAGATION_RTOL = 1e-3
+
+
+def noisy_rows(u, seed):
+    rng = np.random.default_rng(seed)
+    r = ref.plane_wave(u, P)
+    return r + rng.normal(scale=SIGMA_M, size=(TRIALS, 4))
+
+
+def test_farfield_total_angular_rms_is_the_cramer_rao_bound():
+    rng = np.random.default_rng(50)
+    u = ref.unit(rng.normal(size=(TRIALS, 3)))  # a fresh direction each trial
+    r = ref.plane_wave(u, P) + rng.normal(scale=SIGMA_M, size=(TRIALS, 4))
+    sol = solve(r, G, "farfield")
+    rms = float(np.sqrt(np.mean(ref.angle_between(sol.direction, u) ** 2)))
+    bound = math.sqrt(1.5) * SIGMA_M / R
+    ratio = rms / bound
+    assert abs(ratio - 1.0) <= MC_RTOL, (
+        f"MC angular RMS {rms:.5g} rad vs sqrt(3/2) sigma/R = {bound:.5g}: ratio {ratio:.4f}"
+    )
+    # the library's bound says the same, averaged and per direction
+    assert math.isclose(angular_rms_bound(G, SIGMA_M), bound, rel_tol=1e-12)
+    per = angular_rms_bound(G, SIGMA_M, u[:10])
+    assert np.allclose(per, bound, rtol=1e-12, atol=0), per
+
+
+@pytest.mark.parametrize("az_deg,el_deg", [(30.0, 20.0), (200.0, -50.0), (95.0, 5.0)])
+def test_farfield_reported_std_matches_monte_carlo(az_deg, el_deg):
+    az, el = math.radians(az_deg), math.radians(el_deg)
+    u = ref.direction(az, el)
+    sol = solve(noisy_rows(u, 51), G, "farfield", sigma_m=SIGMA_M)
+    per_axis = math.sqrt(0.75) * SIGMA_M / R
+    daz = np.angle(np.exp(1j * (sol.azimuth - az)))  # wrapped
+    mc_az = float(np.std(daz)) * math.cos(el)
+    mc_el = float(np.std(sol.elevation - el))
+    for name, v in [("azimuth*cos(el)", mc_az), ("elevation", mc_el)]:
+        assert abs(v / per_axis - 1) <= MC_RTOL, (
+            f"MC {name} std {v:.5g} rad vs sqrt(3/4) sigma/R = {per_axis:.5g}: "
+            f"ratio {v / per_axis:.4f}"
+        )
+    rep_az = sol.azimuth_std * np.cos(sol.elevation)
+    rep_el = sol.elevation_std
+    for name, v in [("azimuth_std*cos(el)", rep_az), ("elevation_std", rep_el)]:
+        worst = float(np.max(np.abs(v / per_axis - 1)))
+        assert worst <= MC_RTOL, f"reported {name} off sqrt(3/4) sigma/R by {worst:.4f}"
+    # reported at the noiseless point: first-order exact
+    clean = solve(ref.plane_wave(u, P), G, "farfield", sigma_m=SIGMA_M)
+    for name, v in [("azimuth_std*cos(el)", clean.azimuth_std * math.cos(el)),
+                    ("elevation_std", clean.elevation_std)]:
+        assert abs(v / per_axis - 1) <= PROPAGATION_RTOL, f"{name}: {v / per_axis:.6f}"
+    # and reported vs Monte-Carlo spread
+    assert abs(float(np.median(rep_az)) / mc_az - 1) <= MC_RTOL
+    assert abs(float(np.median(rep_el)) / mc_el - 1) <= MC_RTOL
+
+
+def test_simplex_reported_std_matches_its_own_monte_carlo():
+    """The propagation goes through the kernel: it must also hold for the paper's method."""
+    az, el = math.radians(40.0), math.radians(15.0)
+    u = ref.direction(az, el)
+    sol = solve(noisy_rows(u, 52), G, "simplex", up_vertex=3, sigma_m=SIGMA_M)
+    mc_az = float(np.std(np.angle(np.exp(1j * (sol.azimuth - az)))))
+    mc_el = float(np.std(sol.elevation - el))
+    rep_az = float(np.median(sol.azimuth_std))
+    rep_el = float(np.median(sol.elevation_std))
+    assert abs(rep_az / mc_az - 1) <= MC_RTOL, f"azimuth: reported {rep_az:.5g} MC {mc_az:.5g}"
+    assert abs(rep_el / mc_el - 1) <= MC_RTOL, f"elevation: reported {rep_el:.5g} MC {mc_el:.5g}"
+    # the paper's method is not efficient: no better than the bound
+    rms = float(np.sqrt(np.mean(ref.angle_between(sol.direction, u) ** 2)))
+    assert rms >= (1 - MC_RTOL) * math.sqrt(1.5) * SIGMA_M / R
