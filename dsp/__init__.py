@@ -1,0 +1,143 @@
+"""tetraloc front end: from four-channel sample blocks to per-channel delays.
+
+``dsp`` takes plain numpy arrays (blocks of shape (n_samples, n_channels),
+float64, as soundfile gives; sensor positions (M, 3) in metres; speeds in
+m/s) and returns plain numpy arrays. It imports nothing from ``pipelines``
+and does not need ``solver``.
+
+Delay sign convention
+---------------------
+``tau_k`` is the arrival time at channel k minus a reference (the fused
+delays have ``sum_k tau_k = 0``). A pair delay ``tau_ij = tau_i - tau_j`` is
+positive when channel i receives *later* than channel j. Pairs come in
+``numpy.triu_indices(M, 1)`` order: (0,1), (0,2), (0,3), (1,2), (1,3), (2,3).
+For a far source in direction u, ``tau_k = -(u . s_k) / c + const``.
+
+The customer's chain (SPEC 4) and the functions for each step
+--------------------------------------------------------------
+Health      :func:`channel_health` -- RMS, clipping, dead and non-finite
+            channels (choose the 3-sensor mode from ``ok``).
+Conditioning :func:`remove_dc`, :func:`bandpass` (zero-phase by default),
+            :class:`StreamingBandpass` (causal, state across blocks),
+            :func:`design_bandpass`.
+Limiter     :func:`limit` -- hard (sign) or soft (tanh) limiting of IF-band
+            signals, unit modulus for complex baseband (FM capture, impulse
+            suppression); :func:`robust_scale`.
+Gating      :func:`detect_pings` -- onsets of a pulse train (adaptive
+            threshold, hold-off, re-arm before the next expected pulse);
+            :func:`first_arrivals`, :func:`gate`, :func:`gate_window` -- the
+            Section 7.1 gate from the first event on any channel;
+            :func:`energy_envelope`.
+Broadband   :func:`pair_delays` -- GCC (PHAT, SCOT, Roth, HT, none) on all
+            pairs, lags bounded by :func:`pair_max_lags_s`, unbiased
+            sub-sample refinement; :func:`gcc_delay`, :func:`gcc` for one pair.
+Narrowband  :func:`pinger_delays` -- carrier phase on the leading edge with
+            whole-cycle resolution; its steps :func:`baseband`,
+            :func:`estimate_carrier_hz`, :func:`phase_pair_delays`,
+            :func:`leading_edge_times`, :func:`resolve_cycles`.
+Fusion      :func:`fuse_pair_delays` -- six pair delays to four channel
+            delays, with residual RMS and loop closures;
+            :func:`far_field_consistency` (SPEC 3.6);
+            :func:`channel_pairs`, :func:`loop_closures`.
+
+A broadband block, end to end::
+
+    import dsp
+    x = dsp.bandpass(dsp.remove_dc(block), fs_hz, 300.0, 12_000.0)
+    pd = dsp.pair_delays(x, fs_hz, max_lag_s=dsp.pair_max_lags_s(pos_m, c, margin_s=2 / fs_hz),
+                         weighting="phat", band_hz=(300.0, 12_000.0))
+    fused = dsp.fuse_pair_delays(pd.delays_s)   # fused.delays_s -> solver.solve_delays
+
+Call :func:`warmup` once before a live stream opens so that no numba
+compilation lands in the first block.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .filters import StreamingBandpass, bandpass, design_bandpass, remove_dc
+from .fusion import FusedDelays, far_field_consistency, fuse_pair_delays, loop_closures
+from .gating import Gate, detect_pings, energy_envelope, first_arrivals, gate, gate_window
+from .gcc import (
+    WEIGHTINGS,
+    PairDelays,
+    Refine,
+    Weighting,
+    channel_pairs,
+    gcc,
+    gcc_delay,
+    pair_delays,
+    pair_max_lags_s,
+)
+from .health import ChannelHealth, channel_health
+from .limiter import LimiterMode, limit, robust_scale
+from .phase import (
+    CycleResolution,
+    PingerDelays,
+    baseband,
+    estimate_carrier_hz,
+    leading_edge_times,
+    phase_pair_delays,
+    pinger_delays,
+    resolve_cycles,
+)
+
+__all__ = [
+    # health
+    "ChannelHealth",
+    "channel_health",
+    # conditioning
+    "remove_dc",
+    "design_bandpass",
+    "bandpass",
+    "StreamingBandpass",
+    # limiter
+    "LimiterMode",
+    "limit",
+    "robust_scale",
+    # gating
+    "energy_envelope",
+    "detect_pings",
+    "first_arrivals",
+    "Gate",
+    "gate_window",
+    "gate",
+    # broadband delays
+    "Weighting",
+    "WEIGHTINGS",
+    "Refine",
+    "channel_pairs",
+    "pair_max_lags_s",
+    "PairDelays",
+    "pair_delays",
+    "gcc_delay",
+    "gcc",
+    # narrowband delays
+    "baseband",
+    "estimate_carrier_hz",
+    "phase_pair_delays",
+    "leading_edge_times",
+    "CycleResolution",
+    "resolve_cycles",
+    "PingerDelays",
+    "pinger_delays",
+    # fusion
+    "FusedDelays",
+    "fuse_pair_delays",
+    "loop_closures",
+    "far_field_consistency",
+    "warmup",
+]
+
+
+def warmup() -> None:
+    """Compile every numba kernel of ``dsp`` now (a few seconds the first time; cached)."""
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((256, 4))
+    channel_health(x)
+    detect_pings(x, 1000.0, holdoff_s=0.01)
+    first_arrivals(x, 1000.0, mode="zero_crossing")
+    pair_delays(x, 1000.0, max_lag_s=0.005)
+    pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float64) * 0.05
+    resolve_cycles(np.zeros(4), np.zeros(4), 10_000.0, pos, 343.0)

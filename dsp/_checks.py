@@ -1,0 +1,145 @@
+"""Input checks shared by the public dsp functions.
+
+Every checker returns a contiguous float64 (or complex128) array or a float and
+raises with a message that repeats the bad value and says what is accepted.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+
+def check_fs(fs_hz: float) -> float:
+    """``fs_hz`` as a float after checking it is a finite positive rate in Hz."""
+    try:
+        fs = float(fs_hz)
+    except (TypeError, ValueError):
+        raise TypeError(f"fs_hz must be a sampling rate in Hz; got {fs_hz!r}") from None
+    if not math.isfinite(fs) or fs <= 0.0:
+        raise ValueError(f"fs_hz must be a finite positive sampling rate in Hz; got {fs_hz!r}")
+    return fs
+
+
+def check_positive(value: float, name: str, unit: str, *, allow_zero: bool = False) -> float:
+    """``value`` as a finite float > 0 (or >= 0 with ``allow_zero``)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number in {unit}; got {value!r}") from None
+    if not math.isfinite(v) or v < 0.0 or (v == 0.0 and not allow_zero):
+        need = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be a finite number {need} in {unit}; got {value!r}")
+    return v
+
+
+def check_speed(speed_m_s: float) -> float:
+    """A finite positive propagation speed in m/s."""
+    try:
+        c = float(speed_m_s)
+    except (TypeError, ValueError):
+        raise TypeError(f"speed_m_s must be a number in m/s; got {speed_m_s!r}") from None
+    if not math.isfinite(c) or c <= 0.0:
+        raise ValueError(
+            "speed_m_s must be a finite positive speed in m/s (343 in air, about 1482 in "
+            f"water); got {speed_m_s!r}"
+        )
+    return c
+
+
+def check_block(
+    block: ArrayLike,
+    *,
+    name: str = "block",
+    min_samples: int = 1,
+    min_channels: int = 1,
+    allow_complex: bool = False,
+    require_finite: bool = True,
+) -> NDArray:
+    """A (n_samples, n_channels) block as a C-contiguous float64 (or complex128) array."""
+    try:
+        a = np.asarray(block)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be an array of samples: {exc}") from None
+    if a.ndim != 2:
+        raise ValueError(
+            f"{name} has shape {a.shape}; expected (n_samples, n_channels) as soundfile gives "
+            "(use block[:, None] for a single channel)"
+        )
+    if np.iscomplexobj(a):
+        if not allow_complex:
+            raise TypeError(
+                f"{name} is complex; this function takes real samples (use limit() for complex "
+                "baseband, or pass block.real)"
+            )
+        a = np.ascontiguousarray(a, dtype=np.complex128)
+    else:
+        if not (np.issubdtype(a.dtype, np.number) or a.dtype == np.bool_):
+            raise TypeError(f"{name} must hold numbers; got dtype {a.dtype}")
+        a = np.ascontiguousarray(a, dtype=np.float64)
+    n, m = a.shape
+    if m < min_channels:
+        hint = " (is it transposed? pass block.T)" if n >= min_channels and n < m else ""
+        raise ValueError(f"{name} has {m} channel(s); this needs at least {min_channels}{hint}")
+    if n < min_samples:
+        hint = " (is it transposed? pass block.T)" if m >= min_samples else ""
+        raise ValueError(f"{name} has {n} sample(s) per channel; this needs at least {min_samples}{hint}")
+    if require_finite and not np.all(np.isfinite(a)):
+        bad = np.flatnonzero(~np.all(np.isfinite(a), axis=0)).tolist()
+        raise ValueError(
+            f"{name} has NaN or inf samples on channel(s) {bad}; check channel_health() and "
+            "drop or repair those channels first"
+        )
+    return a
+
+
+def check_signal(x: ArrayLike, name: str, min_samples: int = 2) -> NDArray[np.float64]:
+    """A finite real 1-D signal as contiguous float64."""
+    a = np.asarray(x)
+    if np.iscomplexobj(a):
+        raise TypeError(f"{name} is complex; pass a real signal")
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    if a.ndim != 1:
+        raise ValueError(f"{name} has shape {a.shape}; expected a 1-D signal (one channel)")
+    if a.shape[0] < min_samples:
+        raise ValueError(f"{name} has {a.shape[0]} samples; need at least {min_samples}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} has {int(np.sum(~np.isfinite(a)))} NaN or inf samples")
+    return a
+
+
+def check_positions(positions_m: ArrayLike, n_channels: int | None = None) -> NDArray[np.float64]:
+    """Sensor positions (M, 3) in metres, finite and distinct."""
+    try:
+        p = np.ascontiguousarray(positions_m, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"positions_m must be an (M, 3) array of metres: {exc}") from None
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 2:
+        raise ValueError(f"positions_m has shape {p.shape}; expected (M, 3) in metres with M >= 2")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"positions_m must be finite metres; got {p.tolist()}")
+    if n_channels is not None and p.shape[0] != n_channels:
+        raise ValueError(
+            f"positions_m has {p.shape[0]} sensors but the block has {n_channels} channels; "
+            "give one position per channel, in channel order"
+        )
+    d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
+    d[np.diag_indices_from(d)] = np.inf
+    if d.min() <= 0.0:
+        raise ValueError(f"positions_m has two sensors at the same place: {p.tolist()}")
+    return p
+
+
+def check_window(start: int | None, stop: int | None, n: int, name: str = "window") -> tuple[int, int]:
+    """Clip a sample window [start, stop) to [0, n) and check it is not empty."""
+    s = 0 if start is None else int(start)
+    e = n if stop is None else int(stop)
+    s2, e2 = max(s, 0), min(e, n)
+    if e2 - s2 < 2:
+        raise ValueError(
+            f"{name} [{start}, {stop}) holds {max(e2 - s2, 0)} sample(s) of a {n}-sample block; "
+            "give start < stop inside the block"
+        )
+    return s2, e2

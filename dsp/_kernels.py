@@ -1,0 +1,315 @@
+"""numba kernels of the front end. They check nothing: the public functions of
+the other ``dsp`` modules validate shapes, dtypes and units first.
+
+Each kernel is written once as a plain Python function and compiled with
+``njit(...)(f)``; the plain function stays available as ``f.py_func`` and runs
+the very same source under ``NUMBA_DISABLE_JIT=1``. Independent numpy
+references live in ``tests/``.
+
+Samples are indexed ``x[n, k]``: sample n of channel k (soundfile's layout).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from solver._config import CACHE, FASTMATH
+
+
+def _health_stats(x, clip_level, out):
+    """Per-channel sums for :func:`dsp.channel_health`.
+
+    x : (N, M) float64.  clip_level : samples with ``|x| >= clip_level`` count
+    as clipped.  out : (M, 5) float64, per channel: sum of squares of the finite
+    samples, number of finite samples, number clipped, number non-finite, peak
+    ``|x|`` over the finite samples.
+    """
+    n, m = x.shape
+    for k in range(m):
+        s2 = 0.0
+        nf = 0.0
+        nc = 0.0
+        nbad = 0.0
+        peak = 0.0
+        for i in range(n):
+            v = x[i, k]
+            if not (v - v == 0.0):  # NaN or inf, also under fastmath without nnan
+                nbad += 1.0
+                continue
+            a = abs(v)
+            s2 += v * v
+            nf += 1.0
+            if a >= clip_level:
+                nc += 1.0
+            if a > peak:
+                peak = a
+        out[k, 0] = s2
+        out[k, 1] = nf
+        out[k, 2] = nc
+        out[k, 3] = nbad
+        out[k, 4] = peak
+
+
+def _detect_onsets(env, ratio, low_ratio, noise0, alpha, holdoff, period, guard, max_back, out):
+    """Adaptive-threshold onset detector with hold-off and periodic re-arm.
+
+    env : (N,) smoothed power envelope (>= 0).  A detection fires at the first
+    armed sample with ``env > ratio * noise``; the onset reported is the start
+    of the run of samples above ``low_ratio * noise`` that leads up to it (at
+    most ``max_back`` samples back).  ``noise`` starts at ``noise0`` and follows
+    the envelope with weight ``alpha`` while armed and below threshold. After
+    an onset j the detector is closed until ``j + period - guard`` when
+    ``period > 0`` (re-armed just before the next expected pulse), else until
+    ``j + holdoff``. Writes onsets into ``out`` and returns how many.
+    """
+    n = env.shape[0]
+    noise = noise0
+    count = 0
+    rearm = 0
+    for i in range(n):
+        if i < rearm:
+            continue
+        e = env[i]
+        if e > ratio * noise:
+            low = low_ratio * noise
+            j = i
+            lim = i - max_back
+            if lim < rearm:
+                lim = rearm
+            if lim < 0:
+                lim = 0
+            while j > lim and env[j - 1] > low:
+                j -= 1
+            if count < out.shape[0]:
+                out[count] = j
+                count += 1
+            if period > 0:
+                rearm = j + period - guard
+            else:
+                rearm = j + holdoff
+            if rearm <= i:
+                rearm = i + 1
+        else:
+            noise += alpha * (e - noise)
+    return count
+
+
+def _first_crossings(env, level, start, stop, out):
+    """First upward crossing of ``level[k]`` by ``env[:, k]`` in [start, stop).
+
+    A crossing needs a sample below the level before it (a channel that starts
+    above the level, e.g. inside a pulse or a filter's edge transient, has to
+    drop below first). Writes the crossing as a fractional sample index
+    (linear interpolation between the samples either side) or NaN when there
+    is none.
+    """
+    m = env.shape[1]
+    for k in range(m):
+        out[k] = np.nan
+        lv = level[k]
+        below = False
+        for i in range(start, stop):
+            if env[i, k] < lv:
+                below = True
+            elif below:
+                a = env[i - 1, k]
+                b = env[i, k]
+                out[k] = (i - 1) + (lv - a) / (b - a) if b > a else float(i)
+                break
+
+
+def _zero_crossings_after(x, after, stop, out):
+    """First zero crossing of ``x[:, k]`` at or after the fractional index ``after[k]``.
+
+    Linear interpolation between the two samples of opposite sign (or the
+    sample that is exactly zero); NaN when ``after[k]`` is NaN or none is found
+    before ``stop``.
+    """
+    m = x.shape[1]
+    for k in range(m):
+        out[k] = np.nan
+        a = after[k]
+        if not (a == a):
+            continue
+        i0 = int(math.floor(a))
+        if i0 < 0:
+            i0 = 0
+        for i in range(i0 + 1, stop):
+            p = x[i - 1, k]
+            q = x[i, k]
+            if q == 0.0:
+                out[k] = float(i)
+                break
+            if (p < 0.0 and q > 0.0) or (p > 0.0 and q < 0.0):
+                t = (i - 1) + p / (p - q)
+                if t >= a:
+                    out[k] = t
+                    break
+
+
+def _interp_corr(psi_re, psi_im, omega, coef, tau):
+    """Band-limited interpolated correlation and its two derivatives at lag ``tau`` (samples).
+
+    f(tau) = sum_k coef_k Re(psi_k exp(j omega_k tau)).
+    """
+    f0 = 0.0
+    f1 = 0.0
+    f2 = 0.0
+    for k in range(omega.shape[0]):
+        w = omega[k]
+        ph = w * tau
+        cs = math.cos(ph)
+        sn = math.sin(ph)
+        re = psi_re[k] * cs - psi_im[k] * sn
+        im = psi_re[k] * sn + psi_im[k] * cs
+        c = coef[k]
+        f0 += c * re
+        f1 -= c * w * im
+        f2 -= c * w * w * re
+    return f0, f1, f2
+
+
+def _gcc_refine(psi_re, psi_im, omega, coef, tau0, lo, hi, iters, out_tau, out_val):
+    """Maximise the band-limited interpolated GCC of each pair near its integer peak.
+
+    psi_re, psi_im : (P, K) weighted cross-spectrum on the rfft bins.
+    omega : (K,) bin frequencies in radians per sample.  coef : (K,) bin
+    weights (2 for interior bins, 1 at DC, 0 at Nyquist).  tau0 : (P,) integer
+    peak lags (samples).  lo, hi : (P,) lag bounds (samples).  Safeguarded
+    Newton iterations on f'(tau) = 0, kept within one sample of ``tau0`` and
+    within [lo, hi]. Writes the lag and f at the lag.
+    """
+    npair = psi_re.shape[0]
+    for p in range(npair):
+        a = tau0[p] - 1.0
+        b = tau0[p] + 1.0
+        if a < lo[p]:
+            a = lo[p]
+        if b > hi[p]:
+            b = hi[p]
+        tau = tau0[p]
+        if tau < a:
+            tau = a
+        if tau > b:
+            tau = b
+        for _ in range(iters):
+            f0, f1, f2 = _interp_corr(psi_re[p], psi_im[p], omega, coef, tau)
+            if f2 < 0.0:
+                step = -f1 / f2
+            else:
+                step = 0.25 if f1 > 0.0 else -0.25
+            if step > 0.5:
+                step = 0.5
+            elif step < -0.5:
+                step = -0.5
+            new = tau + step
+            if new < a:
+                new = a
+            if new > b:
+                new = b
+            done = abs(new - tau) < 1e-10
+            tau = new
+            if done:
+                break
+        f0, f1, f2 = _interp_corr(psi_re[p], psi_im[p], omega, coef, tau)
+        out_tau[p] = tau
+        out_val[p] = f0
+
+
+def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax, out_n, out_stats):
+    """Whole-cycle choice for carrier-phase delays (one channel is the reference).
+
+    fine : (M,) per-channel phase delays in seconds, known modulo ``period``.
+    coarse : (M,) envelope (group) delays in seconds.  pinv : (3, M)
+    pseudo-inverse of the sensor positions about their centroid.  bound :
+    (M, M) largest admissible |tau_i - tau_j| in seconds.  kmax : (M,) integer
+    search half-range per channel (entry 0 unused: channel 0 is the reference).
+
+    For every integer vector n (n_0 = 0, |n_k| <= kmax_k) whose delays
+    ``fine_k - fine_0 + n_k period`` respect all pair bounds, the cost is
+    ``w_coarse * sum (tau'_k - coarse'_k)^2 + w_q * (q - 1)^2`` (primes: mean
+    removed; q = speed * |pinv tau'|, the far-field consistency, 1 for a plane
+    wave). Writes the best n into ``out_n`` and (best cost, runner-up cost, q of
+    the best, number of admissible vectors) into ``out_stats``.
+    """
+    m = fine.shape[0]
+    n = np.zeros(m, dtype=np.int64)
+    tau = np.empty(m)
+    cm = 0.0
+    for k in range(m):
+        cm += coarse[k]
+    cm /= m
+    for k in range(1, m):
+        n[k] = -kmax[k]
+    best = np.inf
+    second = np.inf
+    bq = np.nan
+    count = 0.0
+    for k in range(m):
+        out_n[k] = 0
+    while True:
+        for k in range(m):
+            tau[k] = fine[k] - fine[0] + n[k] * period
+        ok = True
+        for i in range(m):
+            for j in range(i + 1, m):
+                if abs(tau[i] - tau[j]) > bound[i, j]:
+                    ok = False
+        if ok:
+            count += 1.0
+            tm = 0.0
+            for k in range(m):
+                tm += tau[k]
+            tm /= m
+            chi = 0.0
+            for k in range(m):
+                d = (tau[k] - tm) - (coarse[k] - cm)
+                chi += d * d
+            g2 = 0.0
+            for r in range(3):
+                g = 0.0
+                for k in range(m):
+                    g += pinv[r, k] * (tau[k] - tm)
+                g2 += g * g
+            q = speed * math.sqrt(g2)
+            cost = w_coarse * chi + w_q * (q - 1.0) * (q - 1.0)
+            if cost < best:
+                second = best
+                best = cost
+                bq = q
+                for k in range(m):
+                    out_n[k] = n[k]
+            elif cost < second:
+                second = cost
+        k = 1
+        while k < m:
+            n[k] += 1
+            if n[k] <= kmax[k]:
+                break
+            n[k] = -kmax[k]
+            k += 1
+        if k >= m:
+            break
+    out_stats[0] = best
+    out_stats[1] = second
+    out_stats[2] = bq
+    out_stats[3] = count
+
+
+def _compile(fn):
+    return njit(fastmath=FASTMATH, cache=CACHE, nogil=True)(fn)
+
+
+_interp_corr = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_corr)
+
+health_stats = _compile(_health_stats)
+detect_onsets = _compile(_detect_onsets)
+first_crossings = _compile(_first_crossings)
+zero_crossings_after = _compile(_zero_crossings_after)
+gcc_refine = _compile(_gcc_refine)
+cycle_search = _compile(_cycle_search)
+
+__all__: list[str] = []

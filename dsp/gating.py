@@ -1,0 +1,355 @@
+"""Ping detection and first-arrival gating (paper Section 7.1).
+
+The gate waits for the first event on any channel (a pulse's leading edge, or
+the first zero crossing after an onset), opens every channel for the longest
+transit time across the array plus a margin (and, for phase estimation, a
+short leading-edge window), and ignores what comes later: reflections
+(multipath) arrive after the direct path and fall outside it. For a pulsed
+source with a repetition period the detector stays closed until just before
+the next expected pulse.
+
+All times returned are sample indices into the block given (int for onsets,
+fractional float for arrival times); divide by ``fs_hz`` for seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.ndimage import uniform_filter1d
+
+from . import _kernels as K
+from ._checks import check_block, check_fs, check_positive, check_window
+
+__all__ = [
+    "energy_envelope",
+    "detect_pings",
+    "first_arrivals",
+    "Gate",
+    "gate_window",
+    "gate",
+]
+
+#: Percentile of the envelope taken as the initial noise floor (pulses are
+#: expected to fill less than this fraction of a block).
+_NOISE_PERCENTILE = 25.0
+
+
+def _samples(t_s: float, fs: float) -> int:
+    return int(round(t_s * fs))
+
+
+def energy_envelope(
+    block: ArrayLike, fs_hz: float, *, smooth_s: float = 2e-4, combine: bool = True
+) -> NDArray[np.float64]:
+    """Smoothed power envelope: moving average of ``x^2`` over ``smooth_s`` (centred).
+
+    Parameters
+    ----------
+    block : array_like, shape (n_samples, n_channels)
+        Real samples, band-passed around the signal.
+    fs_hz : float > 0
+        Sampling rate in Hz.
+    smooth_s : float > 0
+        Averaging length in seconds (about the pulse's rise time).
+    combine : bool
+        ``True``: sum over channels, shape (n_samples,) (best detection SNR);
+        ``False``: per channel, shape (n_samples, n_channels).
+
+    Returns
+    -------
+    ndarray
+        Power in squared sample units.
+    """
+    x = check_block(block)
+    fs = check_fs(fs_hz)
+    L = max(1, _samples(check_positive(smooth_s, "smooth_s", "s"), fs))
+    p = x * x
+    if combine:
+        p = p.sum(axis=1)
+    return uniform_filter1d(p, L, axis=0, mode="nearest")
+
+
+def detect_pings(
+    block: ArrayLike,
+    fs_hz: float,
+    *,
+    period_s: float | None = None,
+    holdoff_s: float | None = None,
+    threshold_db: float = 10.0,
+    smooth_s: float = 2e-4,
+    noise_tau_s: float = 0.05,
+    rearm_guard_s: float | None = None,
+    noise_power: float | None = None,
+) -> NDArray[np.int64]:
+    """Onsets of pulses (pings) by an energy detector with an adaptive threshold.
+
+    The channel-summed power envelope (:func:`energy_envelope`) is compared
+    with ``threshold_db`` above a running noise floor, which follows the
+    envelope (time constant ``noise_tau_s``) while no pulse is present. A
+    detection is traced back to where the envelope left the noise (3 dB above
+    the floor). The detector then stays closed: until just before the next
+    expected pulse (``period_s - rearm_guard_s``) when the repetition period is
+    given, else for ``holdoff_s`` -- so echoes of a ping are not new pings.
+
+    Parameters
+    ----------
+    block : array_like, shape (n_samples, n_channels)
+        Real samples, band-passed around the pinger frequency.
+    fs_hz : float > 0
+        Sampling rate in Hz.
+    period_s : float > 0, optional
+        Pulse repetition period in seconds.
+    holdoff_s : float > 0, optional
+        Closed time after an onset when ``period_s`` is not given (default
+        50 ms); also the shortest time between onsets.
+    threshold_db : float > 0
+        Detection threshold in dB (power) above the noise floor.
+    smooth_s : float > 0
+        Envelope smoothing in seconds (about the rise time of the pulse).
+    noise_tau_s : float > 0
+        Time constant of the noise-floor tracker in seconds.
+    rearm_guard_s : float >= 0, optional
+        How long before the next expected pulse to re-arm (default 10 % of
+        ``period_s``).
+    noise_power : float > 0, optional
+        Starting noise floor (power, squared sample units, summed over
+        channels), e.g. carried over from the previous block. Default: the
+        25th percentile of the block's envelope.
+
+    Returns
+    -------
+    ndarray of int64
+        Onset sample indices, increasing.
+    """
+    fs = check_fs(fs_hz)
+    env = energy_envelope(block, fs, smooth_s=smooth_s)
+    thr = check_positive(threshold_db, "threshold_db", "dB")
+    tau = check_positive(noise_tau_s, "noise_tau_s", "s")
+    if period_s is not None:
+        per = check_positive(period_s, "period_s", "s")
+        guard = 0.1 * per if rearm_guard_s is None else check_positive(
+            rearm_guard_s, "rearm_guard_s", "s", allow_zero=True
+        )
+        if guard >= per:
+            raise ValueError(
+                f"rearm_guard_s = {guard:g} s must be shorter than period_s = {per:g} s"
+            )
+        period_n = max(1, _samples(per, fs))
+        guard_n = _samples(guard, fs)
+        hold_n = period_n - guard_n
+    else:
+        hold = 0.05 if holdoff_s is None else check_positive(holdoff_s, "holdoff_s", "s")
+        period_n, guard_n = 0, 0
+        hold_n = max(1, _samples(hold, fs))
+    if noise_power is None:
+        noise0 = float(np.percentile(env, _NOISE_PERCENTILE))
+    else:
+        noise0 = check_positive(noise_power, "noise_power", "squared sample units")
+    noise0 = max(noise0, np.finfo(np.float64).tiny)
+    alpha = 1.0 - np.exp(-1.0 / (tau * fs))
+    max_back = 4 * max(1, _samples(smooth_s, fs))
+    out = np.empty(env.shape[0] // max(1, hold_n) + 2, dtype=np.int64)
+    count = K.detect_onsets(
+        env, 10.0 ** (thr / 10.0), 10.0 ** 0.3, noise0, alpha, hold_n, period_n, guard_n,
+        max_back, out,
+    )
+    return out[:count].copy()
+
+
+def first_arrivals(
+    block: ArrayLike,
+    fs_hz: float,
+    *,
+    mode: Literal["edge", "zero_crossing"] = "edge",
+    threshold_db: float = 10.0,
+    level: float | ArrayLike | None = None,
+    peak_db: float | None = None,
+    smooth_s: float = 2e-4,
+    start: int | None = None,
+    stop: int | None = None,
+) -> NDArray[np.float64]:
+    """Arrival time of the first event on each channel, fractional sample index.
+
+    Parameters
+    ----------
+    block : array_like, shape (n_samples, n_channels)
+        Real samples, band-passed around the signal.
+    fs_hz : float > 0
+        Sampling rate in Hz.
+    mode : {"edge", "zero_crossing"}
+        ``"edge"``: where the channel's smoothed power envelope first crosses
+        the level (a pulse's leading edge). ``"zero_crossing"``: the first zero
+        crossing of the samples after that edge (the paper's event).
+    threshold_db : float > 0
+        Level above the channel's noise floor (25th-percentile power) in dB,
+        when ``level`` is not given.
+    level : float or array_like (n_channels,), optional
+        Absolute power level(s) in squared sample units.
+    peak_db : float > 0, optional
+        Raise the level to at least the strongest envelope power in
+        [start, stop) minus ``peak_db`` dB (on a strong pulse the edge is then
+        found on the pulse itself, not on a filter's pre-response).
+    smooth_s : float > 0
+        Envelope smoothing in seconds.
+    start, stop : int, optional
+        Search only samples [start, stop) (e.g. after a detected onset).
+
+    Returns
+    -------
+    ndarray, shape (n_channels,)
+        Fractional sample indices into ``block``; NaN where nothing crossed.
+    """
+    x = check_block(block)
+    fs = check_fs(fs_hz)
+    s, e = check_window(start, stop, x.shape[0])
+    env = energy_envelope(x, fs, smooth_s=smooth_s, combine=False)
+    if level is None:
+        thr = check_positive(threshold_db, "threshold_db", "dB")
+        lv = np.percentile(env, _NOISE_PERCENTILE, axis=0) * 10.0 ** (thr / 10.0)
+    else:
+        lv = np.broadcast_to(np.asarray(level, dtype=np.float64), (x.shape[1],)).copy()
+        if not np.all(np.isfinite(lv)) or np.any(lv <= 0):
+            raise ValueError(f"level must be positive powers per channel; got {lv.tolist()}")
+    if peak_db is not None:
+        rel = check_positive(peak_db, "peak_db", "dB")
+        lv = np.maximum(lv, env[s:e].max() * 10.0 ** (-rel / 10.0))
+    t = np.empty(x.shape[1])
+    K.first_crossings(np.ascontiguousarray(env), lv, s, e, t)
+    if mode == "edge":
+        return t
+    if mode != "zero_crossing":
+        raise ValueError(f"mode must be 'edge' or 'zero_crossing'; got {mode!r}")
+    z = np.empty(x.shape[1])
+    K.zero_crossings_after(x, t, e, z)
+    return z
+
+
+@dataclass(frozen=True)
+class Gate:
+    """A gate: the samples [start, stop) of the block that hold the direct arrival.
+
+    Attributes
+    ----------
+    start, stop : int
+        Sample indices into the block (stop exclusive).
+    first_sample : float
+        Fractional sample index of the first event on any channel.
+    first_channel : int
+        The channel on which it occurred.
+    arrivals : ndarray, shape (n_channels,)
+        Each channel's first event (fractional samples, NaN if none).
+    """
+
+    start: int
+    stop: int
+    first_sample: float
+    first_channel: int
+    arrivals: NDArray[np.float64]
+
+    def apply(self, block: ArrayLike) -> NDArray:
+        """The gated samples ``block[start:stop]``."""
+        return np.asarray(block)[self.start : self.stop]
+
+
+def gate_window(
+    first_sample: float,
+    fs_hz: float,
+    max_transit_s: float,
+    *,
+    margin_s: float = 0.0,
+    window_s: float = 0.0,
+    pre_s: float = 0.0,
+    n_samples: int | None = None,
+) -> tuple[int, int]:
+    """Sample window of the Section 7.1 gate opened by an event at ``first_sample``.
+
+    The gate runs from ``first_sample - pre_s`` to ``first_sample +
+    max_transit_s + margin_s + window_s``: every channel has received the
+    direct arrival by then, and later arrivals (multipath) are left out.
+
+    Parameters
+    ----------
+    first_sample : float
+        Sample index of the first event on any channel.
+    fs_hz : float > 0
+        Sampling rate in Hz.
+    max_transit_s : float >= 0
+        Longest transit time across the array, ``max |s_i - s_j| / c`` in s.
+    margin_s : float >= 0
+        Extra open time in seconds (filter rise time, position errors).
+    window_s : float >= 0
+        Leading-edge integration time after the transit, seconds (phase and
+        correlation estimates need some cycles; keep it shorter than the
+        earliest echo's excess delay).
+    pre_s : float >= 0
+        Time before the event to include, seconds (the onset's rise).
+    n_samples : int, optional
+        Block length to clip the window to.
+
+    Returns
+    -------
+    (start, stop) : tuple of int
+    """
+    fs = check_fs(fs_hz)
+    f = float(first_sample)
+    if not np.isfinite(f):
+        raise ValueError(f"first_sample must be a finite sample index; got {first_sample!r}")
+    tr = check_positive(max_transit_s, "max_transit_s", "s", allow_zero=True)
+    mg = check_positive(margin_s, "margin_s", "s", allow_zero=True)
+    wn = check_positive(window_s, "window_s", "s", allow_zero=True)
+    pre = check_positive(pre_s, "pre_s", "s", allow_zero=True)
+    start = int(np.floor(f - pre * fs))
+    stop = int(np.ceil(f + (tr + mg + wn) * fs)) + 1
+    if n_samples is not None:
+        start = max(start, 0)
+        stop = min(stop, int(n_samples))
+    return start, stop
+
+
+def gate(
+    block: ArrayLike,
+    fs_hz: float,
+    max_transit_s: float,
+    *,
+    margin_s: float = 0.0,
+    window_s: float = 0.0,
+    pre_s: float = 0.0,
+    mode: Literal["edge", "zero_crossing"] = "edge",
+    threshold_db: float = 10.0,
+    peak_db: float | None = 20.0,
+    smooth_s: float = 2e-4,
+    start: int | None = None,
+    stop: int | None = None,
+) -> Gate | None:
+    """Find the first event on any channel and the gate it opens (Section 7.1).
+
+    Parameters
+    ----------
+    block, fs_hz, mode, threshold_db, peak_db, smooth_s, start, stop
+        As for :func:`first_arrivals` (``start`` is typically an onset from
+        :func:`detect_pings` minus a little).
+    max_transit_s, margin_s, window_s, pre_s
+        As for :func:`gate_window`.
+
+    Returns
+    -------
+    Gate or None
+        None when no channel has an event in [start, stop).
+    """
+    x = check_block(block)
+    t = first_arrivals(
+        x, fs_hz, mode=mode, threshold_db=threshold_db, peak_db=peak_db, smooth_s=smooth_s,
+        start=start, stop=stop,
+    )
+    if not np.any(np.isfinite(t)):
+        return None
+    k = int(np.nanargmin(t))
+    s, e = gate_window(
+        t[k], fs_hz, max_transit_s, margin_s=margin_s, window_s=window_s, pre_s=pre_s,
+        n_samples=x.shape[0],
+    )
+    return Gate(s, e, float(t[k]), k, t)

@@ -1,0 +1,407 @@
+"""Generalised cross-correlation delays on all channel pairs.
+
+Sign convention (used throughout ``dsp``)
+-----------------------------------------
+``tau_k`` is the arrival time at channel k minus a reference time, and the
+pair delay of channels (i, j) is ``tau_ij = tau_i - tau_j``: positive when
+channel i receives *later* than channel j. With ``x_i(t) = s(t - tau_i)`` the
+cross-correlation ``R_ij(l) = sum_n x_i[n] x_j[n - l]`` peaks at
+``l = tau_ij * fs``, and the cross-spectrum ``X_i conj(X_j)`` has phase
+``-omega tau_ij``.
+
+Pairs are ordered as ``numpy.triu_indices(M, 1)``: for four channels
+(0,1), (0,2), (0,3), (1,2), (1,3), (2,3).
+
+Sub-sample refinement
+---------------------
+Three-point parabolic interpolation of the correlation peak is biased towards
+the nearest integer lag (by up to a tenth of a sample for a broadband PHAT
+peak). The default ``refine="sinc"`` instead maximises the band-limited
+interpolation of the GCC itself, ``f(tau) = sum_k c_k Re(Psi_k exp(j omega_k
+tau))`` over the rfft bins, by safeguarded Newton steps from the integer peak:
+for a delayed copy its maximum is the delay exactly, whatever the fraction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import fft as sfft
+from scipy.ndimage import uniform_filter1d
+
+from . import _kernels as K
+from ._checks import check_block, check_fs, check_positions, check_signal, check_speed
+
+__all__ = [
+    "Weighting",
+    "WEIGHTINGS",
+    "Refine",
+    "channel_pairs",
+    "pair_max_lags_s",
+    "PairDelays",
+    "pair_delays",
+    "gcc",
+    "gcc_delay",
+]
+
+Weighting = Literal["none", "phat", "scot", "roth", "ht"]
+#: GCC weightings: none (plain cross-correlation, "cc" is an alias), PHAT (phase
+#: transform), SCOT (smoothed coherence transform), Roth (1 / reference auto
+#: spectrum), HT (Hannan-Thomson / maximum likelihood).
+WEIGHTINGS: tuple[str, ...] = ("none", "phat", "scot", "roth", "ht")
+Refine = Literal["sinc", "parabolic", "none"]
+
+#: Newton iterations of the sinc refinement (converges in 3-5).
+_REFINE_ITERS = 20
+#: Largest squared coherence used by the HT weighting (avoids 1 / 0).
+_HT_MAX_COH2 = 0.999
+
+
+def channel_pairs(n_channels: int) -> NDArray[np.intp]:
+    """The channel pairs (i, j), i < j, in ``numpy.triu_indices`` order, shape (P, 2).
+
+    >>> channel_pairs(4).tolist()
+    [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]
+    """
+    if int(n_channels) != n_channels or n_channels < 2:
+        raise ValueError(f"n_channels must be an integer >= 2; got {n_channels!r}")
+    i, j = np.triu_indices(int(n_channels), 1)
+    return np.stack([i, j], axis=1).astype(np.intp)
+
+
+def pair_max_lags_s(
+    positions_m: ArrayLike, speed_m_s: float, *, margin_s: float = 0.0
+) -> NDArray[np.float64]:
+    """Largest physical delay of each pair, ``|s_i - s_j| / c + margin_s``, in seconds.
+
+    Parameters
+    ----------
+    positions_m : array_like, shape (M, 3)
+        Sensor positions in metres, in channel order.
+    speed_m_s : float > 0
+        Propagation speed in m/s.
+    margin_s : float >= 0
+        Added to every bound (position and speed uncertainty, near field).
+
+    Returns
+    -------
+    ndarray, shape (P,)
+        One bound per pair, in :func:`channel_pairs` order.
+    """
+    p = check_positions(positions_m)
+    c = check_speed(speed_m_s)
+    m = float(margin_s)
+    if not np.isfinite(m) or m < 0:
+        raise ValueError(f"margin_s must be a finite time >= 0 in seconds; got {margin_s!r}")
+    pr = channel_pairs(p.shape[0])
+    return np.linalg.norm(p[pr[:, 0]] - p[pr[:, 1]], axis=1) / c + m
+
+
+@dataclass(frozen=True)
+class PairDelays:
+    """Delays of every channel pair of one block.
+
+    Attributes
+    ----------
+    delays_s : ndarray, shape (P,)
+        ``tau_i - tau_j`` in seconds for each pair (i, j) of ``pairs``.
+    peak : ndarray, shape (P,)
+        Normalised GCC value at the delay, <= 1 (1: the weighted spectra agree
+        perfectly; for PHAT it is the mean phase coherence over the band).
+    at_bound : ndarray of bool, shape (P,)
+        The maximum lay on the geometric lag bound (the estimate is clipped
+        there: suspect).
+    pairs : ndarray of int, shape (P, 2)
+        The (i, j) channel indices.
+    weighting : str
+        The GCC weighting used.
+    """
+
+    delays_s: NDArray[np.float64]
+    peak: NDArray[np.float64]
+    at_bound: NDArray[np.bool_]
+    pairs: NDArray[np.intp]
+    weighting: str
+
+
+def _check_weighting(weighting: str) -> str:
+    w = "none" if weighting == "cc" else weighting
+    if w not in WEIGHTINGS:
+        raise ValueError(
+            f"weighting must be one of {', '.join(WEIGHTINGS)} (or 'cc' for none); got {weighting!r}"
+        )
+    return w
+
+
+def _band_mask(freqs_hz, band_hz, fs):
+    if band_hz is None:
+        return np.ones(freqs_hz.shape, dtype=bool)
+    try:
+        lo, hi = (float(v) for v in band_hz)
+    except (TypeError, ValueError):
+        raise TypeError(f"band_hz must be (low_hz, high_hz); got {band_hz!r}") from None
+    if not (0.0 <= lo < hi <= fs / 2.0):
+        raise ValueError(
+            f"band_hz must satisfy 0 <= low < high <= fs/2 = {fs / 2:g} Hz; got {band_hz!r}"
+        )
+    return (freqs_hz >= lo) & (freqs_hz <= hi)
+
+
+def _weighted_cross_spectra(X, pairs, weighting, smooth_bins):
+    """Psi_p = W_p X_i conj(X_j) for each pair p = (i, j); X has shape (K, M)."""
+    i, j = pairs[:, 0], pairs[:, 1]
+    G = X[:, i] * np.conj(X[:, j])  # (K, P)
+    if weighting == "none":
+        return G.T
+    tiny = np.finfo(np.float64).tiny
+    if weighting == "phat":
+        mag = np.abs(G)
+        eps = 1e-12 * max(float(mag.max()), tiny)
+        return (G / (mag + eps)).T
+    auto = np.abs(X) ** 2
+    if smooth_bins > 1:
+        auto = uniform_filter1d(auto, smooth_bins, axis=0, mode="nearest")
+    eps = 1e-12 * max(float(auto.max()), tiny)
+    if weighting == "scot":
+        return (G / np.sqrt((auto[:, i] + eps) * (auto[:, j] + eps))).T
+    if weighting == "roth":
+        return (G / (auto[:, j] + eps)).T
+    # ht: Hannan-Thomson / ML, W = gamma^2 / ((1 - gamma^2) |G|)
+    Gs = G
+    if smooth_bins > 1:
+        Gs = uniform_filter1d(G.real, smooth_bins, axis=0, mode="nearest") + 1j * uniform_filter1d(
+            G.imag, smooth_bins, axis=0, mode="nearest"
+        )
+    coh2 = np.abs(Gs) ** 2 / ((auto[:, i] + eps) * (auto[:, j] + eps))
+    coh2 = np.clip(coh2, 0.0, _HT_MAX_COH2)
+    mag = np.abs(G)
+    return (G * coh2 / ((1.0 - coh2) * (mag + 1e-12 * max(float(mag.max()), tiny)))).T
+
+
+def _lag_bounds(max_lag_s, n_pairs, fs, n):
+    if max_lag_s is None:
+        return np.full(n_pairs, float(n - 1))
+    b = np.asarray(max_lag_s, dtype=np.float64)
+    if b.ndim == 0:
+        b = np.full(n_pairs, float(b))
+    if b.shape != (n_pairs,):
+        raise ValueError(
+            f"max_lag_s must be a scalar or one bound per pair ({n_pairs}); got shape {b.shape} "
+            "(pair_max_lags_s() gives the geometric bounds)"
+        )
+    if not np.all(np.isfinite(b)) or np.any(b < 0):
+        raise ValueError(f"max_lag_s must be finite times >= 0 in seconds; got {b.tolist()}")
+    return np.minimum(b * fs, float(n - 1))
+
+
+def _delays_from_spectra(psi, nfft, lag_bounds, refine):
+    """Integer peak search within the bounds, then sub-sample refinement (samples)."""
+    n_pairs = psi.shape[0]
+    r = sfft.irfft(psi, nfft, axis=1)
+    coef = np.full(psi.shape[1], 2.0)
+    coef[0] = 1.0
+    if nfft % 2 == 0:
+        coef[-1] = 0.0  # psi's Nyquist bin is zeroed by the caller
+    norm = np.sum(coef * np.abs(psi), axis=1)
+    norm = np.where(norm > 0, norm, 1.0)
+    tau0 = np.empty(n_pairs)
+    for p in range(n_pairs):
+        L = int(np.floor(lag_bounds[p])) + 1
+        L = min(L, nfft // 2 - 1)
+        lags = np.arange(-L, L + 1)
+        vals = r[p, lags % nfft]
+        tau0[p] = lags[int(np.argmax(vals))]
+    lo = -lag_bounds
+    hi = lag_bounds.copy()
+    if refine == "none":
+        tau = np.clip(tau0, lo, hi)
+        val = r[np.arange(n_pairs), np.round(tau).astype(np.int64) % nfft] * nfft
+    elif refine == "parabolic":
+        t0 = tau0.astype(np.int64)
+        ym = r[np.arange(n_pairs), (t0 - 1) % nfft]
+        y0 = r[np.arange(n_pairs), t0 % nfft]
+        yp = r[np.arange(n_pairs), (t0 + 1) % nfft]
+        den = ym - 2.0 * y0 + yp
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = np.where(den < 0, 0.5 * (ym - yp) / den, 0.0)
+        tau = np.clip(tau0 + np.clip(d, -0.5, 0.5), lo, hi)
+        val = (y0 - 0.25 * (ym - yp) * d) * nfft
+    elif refine == "sinc":
+        keep = np.flatnonzero(np.any(psi != 0, axis=0) & (coef > 0))
+        omega = 2.0 * np.pi * keep / nfft
+        ps = psi[:, keep]
+        tau = np.empty(n_pairs)
+        val = np.empty(n_pairs)
+        K.gcc_refine(
+            np.ascontiguousarray(ps.real), np.ascontiguousarray(ps.imag), omega, coef[keep],
+            tau0, lo, hi, _REFINE_ITERS, tau, val,
+        )
+    else:
+        raise ValueError(f"refine must be 'sinc', 'parabolic' or 'none'; got {refine!r}")
+    at_bound = np.abs(tau) >= lag_bounds - 1e-9
+    return tau, val / norm, at_bound
+
+
+def _smooth_bins(smooth_bins, nfft, n):
+    if smooth_bins is None:
+        return 2 * int(np.ceil(4.0 * nfft / n)) + 1  # about 8 independent cells of the block
+    if int(smooth_bins) != smooth_bins or smooth_bins < 1:
+        raise ValueError(f"smooth_bins must be a positive integer; got {smooth_bins!r}")
+    return int(smooth_bins)
+
+
+def pair_delays(
+    block: ArrayLike,
+    fs_hz: float,
+    *,
+    max_lag_s: float | ArrayLike | None = None,
+    weighting: Weighting = "phat",
+    band_hz: tuple[float, float] | None = None,
+    refine: Refine = "sinc",
+    smooth_bins: int | None = None,
+) -> PairDelays:
+    """GCC delays ``tau_i - tau_j`` of every channel pair of a block.
+
+    Parameters
+    ----------
+    block : array_like, shape (n_samples, n_channels)
+        Real, finite samples (gated, filtered) with n_channels >= 2.
+    fs_hz : float > 0
+        Sampling rate in Hz.
+    max_lag_s : float or array_like of shape (P,), optional
+        Largest admissible ``|tau_ij|`` in seconds per pair, normally
+        :func:`pair_max_lags_s` (geometry bound ``|s_i - s_j| / c`` plus a
+        margin). Default: no bound beyond the block length.
+    weighting : {"phat", "scot", "roth", "ht", "none"}
+        GCC weighting of the cross-spectrum ("cc" is accepted for "none").
+        PHAT suits broadband sources and reverberation; SCOT and HT weight by
+        coherence (spectra smoothed over ``smooth_bins``); Roth divides by the
+        auto-spectrum of channel j.
+    band_hz : (low_hz, high_hz), optional
+        Use only the bins of this band (recommended with PHAT: bins without
+        signal otherwise count as much as bins with it).
+    refine : {"sinc", "parabolic", "none"}
+        Sub-sample refinement: maximum of the band-limited interpolated GCC
+        (unbiased, default), three-point parabola (biased, for comparison), or
+        the integer lag.
+    smooth_bins : int, optional
+        Width in rfft bins of the spectral smoothing for SCOT, Roth and HT
+        (default about 8 frequency cells of the block).
+
+    Returns
+    -------
+    PairDelays
+        ``delays_s`` in seconds, positive when channel i receives later.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> s = rng.standard_normal(1000)
+    >>> block = np.stack([s[3:803], s[0:800]], axis=1)  # channel 1 is 3 samples late
+    >>> round(float(pair_delays(block, 1000.0).delays_s[0]), 6)
+    -0.003
+    """
+    x = check_block(block, min_channels=2, min_samples=4)
+    fs = check_fs(fs_hz)
+    w = _check_weighting(weighting)
+    n, m = x.shape
+    pairs = channel_pairs(m)
+    bounds = _lag_bounds(max_lag_s, len(pairs), fs, n)
+    nfft = sfft.next_fast_len(2 * n - 1, real=True)
+    X = sfft.rfft(x, nfft, axis=0)
+    freqs = np.arange(X.shape[0]) * fs / nfft
+    mask = _band_mask(freqs, band_hz, fs)
+    psi = _weighted_cross_spectra(X, pairs, w, _smooth_bins(smooth_bins, nfft, n))
+    psi = np.where(mask[None, :], psi, 0.0)
+    if nfft % 2 == 0:
+        psi[:, -1] = 0.0
+    tau, peak, at_bound = _delays_from_spectra(psi, nfft, bounds, refine)
+    return PairDelays(tau / fs, peak, at_bound, pairs, w)
+
+
+def gcc_delay(
+    x: ArrayLike,
+    y: ArrayLike,
+    fs_hz: float,
+    *,
+    max_lag_s: float | None = None,
+    weighting: Weighting = "phat",
+    band_hz: tuple[float, float] | None = None,
+    refine: Refine = "sinc",
+) -> tuple[float, float]:
+    """Delay of ``x`` relative to ``y`` (positive when x arrives later), seconds, and its peak.
+
+    One-pair form of :func:`pair_delays` for two 1-D signals of equal length.
+    """
+    a = check_signal(x, "x", 4)
+    b = check_signal(y, "y", 4)
+    if a.shape != b.shape:
+        raise ValueError(f"x and y must have the same length; got {a.shape[0]} and {b.shape[0]}")
+    r = pair_delays(
+        np.stack([a, b], axis=1), fs_hz, max_lag_s=max_lag_s, weighting=weighting,
+        band_hz=band_hz, refine=refine,
+    )
+    return float(r.delays_s[0]), float(r.peak[0])
+
+
+def gcc(
+    x: ArrayLike,
+    y: ArrayLike,
+    fs_hz: float,
+    *,
+    weighting: Weighting = "phat",
+    band_hz: tuple[float, float] | None = None,
+    max_lag_s: float | None = None,
+    upsample: int = 1,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The weighted cross-correlation of ``x`` against ``y`` on a lag grid (for inspection).
+
+    Parameters
+    ----------
+    x, y : array_like, shape (n,)
+        Real signals of equal length.
+    fs_hz : float > 0
+        Sampling rate in Hz.
+    weighting, band_hz
+        As for :func:`pair_delays`.
+    max_lag_s : float, optional
+        Half-width of the lag grid in seconds (default the whole block).
+    upsample : int >= 1
+        Grid points per sample (band-limited interpolation by zero padding).
+
+    Returns
+    -------
+    lags_s : ndarray
+        Lags in seconds; the peak is at ``tau_x - tau_y``.
+    values : ndarray
+        Normalised GCC (1 at a perfect match).
+    """
+    a = check_signal(x, "x", 4)
+    b = check_signal(y, "y", 4)
+    if a.shape != b.shape:
+        raise ValueError(f"x and y must have the same length; got {a.shape[0]} and {b.shape[0]}")
+    fs = check_fs(fs_hz)
+    if int(upsample) != upsample or upsample < 1:
+        raise ValueError(f"upsample must be a positive integer; got {upsample!r}")
+    n = a.shape[0]
+    nfft = sfft.next_fast_len(2 * n - 1, real=True)
+    X = sfft.rfft(np.stack([a, b], axis=1), nfft, axis=0)
+    freqs = np.arange(X.shape[0]) * fs / nfft
+    psi = _weighted_cross_spectra(
+        X, channel_pairs(2), _check_weighting(weighting), _smooth_bins(None, nfft, n)
+    )[0]
+    psi = np.where(_band_mask(freqs, band_hz, fs), psi, 0.0)
+    if nfft % 2 == 0:
+        psi[-1] = 0.0
+    coef = np.full(psi.shape, 2.0)
+    coef[0] = 1.0
+    norm = np.sum(coef * np.abs(psi)) or 1.0
+    up = int(upsample)
+    r = sfft.irfft(psi, nfft * up) * (nfft * up) / norm
+    L = (n - 1) if max_lag_s is None else min(int(np.ceil(float(max_lag_s) * fs)), n - 1)
+    lags = np.arange(-L * up, L * up + 1)
+    return lags / (fs * up), r[lags % (nfft * up)]

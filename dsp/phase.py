@@ -1,0 +1,512 @@
+"""Carrier-phase delays of narrowband pingers, with whole-cycle resolution.
+
+A pinger at carrier f gives on channel k, after mixing to complex baseband,
+``b_k(t) = a(t - tau_k) exp(-j 2 pi f tau_k)`` (times a common factor), so the
+pair product ``b_i conj(b_j)`` has phase ``-2 pi f tau_ij``: the carrier phase
+difference measures ``tau_ij`` modulo one period ``T = 1 / f``, far more
+finely than the envelope does. When the sensor spacing exceeds half a
+wavelength, ``|tau_ij|`` can exceed ``T / 2`` and the whole number of cycles
+must be chosen:
+
+1. the per-channel phase delays are made mutually consistent (one reference
+   channel, pair residuals wrapped and fused by least squares);
+2. the envelope's leading edge on each channel gives a coarse (group) delay;
+3. every vector of whole cycles whose pair delays respect the geometry
+   (``|tau_ij| <= |s_i - s_j| / c + margin``) is scored by its distance to the
+   coarse delays and by the SPEC 3.6 far-field consistency (a plane wave
+   across the given sensor positions has slowness ``1 / c``); the best wins,
+   and the runner-up's score is reported as the ambiguity margin.
+
+Delays follow the package convention: ``tau_ij = tau_i - tau_j``, positive
+when channel i receives later. A carrier that is off its nominal value scales
+all delays by the same factor, which leaves the direction unchanged (only the
+consistency moves); ``refine_carrier`` estimates it from the data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy import signal
+
+from . import _kernels as K
+from ._checks import (
+    check_block,
+    check_fs,
+    check_positions,
+    check_positive,
+    check_speed,
+    check_window,
+)
+from .fusion import fuse_pair_delays
+from .gating import gate_window
+from .gcc import channel_pairs
+
+__all__ = [
+    "baseband",
+    "estimate_carrier_hz",
+    "phase_pair_delays",
+    "leading_edge_times",
+    "CycleResolution",
+    "resolve_cycles",
+    "PingerDelays",
+    "pinger_delays",
+]
+
+#: Percentile of |b|^2 taken as each channel's noise floor in the gate search.
+_NOISE_PERCENTILE = 25.0
+
+
+def _wrap(x, period):
+    """Wrap into [-period / 2, period / 2)."""
+    return (x + 0.5 * period) % period - 0.5 * period
+
+
+def baseband(
+    block: ArrayLike,
+    fs_hz: float,
+    carrier_hz: float,
+    bandwidth_hz: float,
+    *,
+    order: int = 4,
+) -> NDArray[np.complex128]:
+    """Complex baseband of each channel around ``carrier_hz`` (zero-phase low-pass).
+
+    ``b_k[n] = LP{2 x_k[n] exp(-j 2 pi carrier_hz n / fs_hz)}``, so a tone of
+    amplitude A at the carrier gives ``|b_k| = A``.
+
+    Parameters
+    ----------
+    block : array_like, shape (n_samples, n_channels)
+        Real samples.
+    fs_hz : float > 0
+        Sampling rate in Hz.
+    carrier_hz : float, 0 < carrier_hz < fs_hz / 2
+        Mixing frequency in Hz.
+    bandwidth_hz : float > 0
+        Two-sided bandwidth kept, Hz (low-pass cut-off ``bandwidth_hz / 2``).
+    order : int
+        Butterworth order of the low-pass (applied forward and backward).
+
+    Returns
+    -------
+    ndarray of complex128, shape (n_samples, n_channels)
+    """
+    x = check_block(block, min_samples=2)
+    fs = check_fs(fs_hz)
+    f0 = check_positive(carrier_hz, "carrier_hz", "Hz")
+    bw = check_positive(bandwidth_hz, "bandwidth_hz", "Hz")
+    if f0 >= fs / 2:
+        raise ValueError(f"carrier_hz = {f0:g} Hz must be below fs_hz / 2 = {fs / 2:g} Hz")
+    if bw / 2 >= min(f0, fs / 2 - f0):
+        raise ValueError(
+            f"bandwidth_hz = {bw:g} Hz is too wide for a carrier at {f0:g} Hz sampled at {fs:g} Hz; "
+            f"keep it below {2 * min(f0, fs / 2 - f0):g} Hz"
+        )
+    n = np.arange(x.shape[0])
+    mix = 2.0 * np.exp(-2j * np.pi * (f0 / fs) * n)
+    y = x * mix[:, None]
+    sos = signal.butter(int(order), bw / 2, btype="lowpass", fs=fs, output="sos")
+    padlen = min(3 * (2 * len(sos) + 1), x.shape[0] - 1)
+    re = signal.sosfiltfilt(sos, y.real, axis=0, padlen=padlen)
+    im = signal.sosfiltfilt(sos, y.imag, axis=0, padlen=padlen)
+    return re + 1j * im
+
+
+def _check_bb(bb) -> NDArray[np.complex128]:
+    b = check_block(bb, name="baseband", allow_complex=True, min_channels=2)
+    if not np.iscomplexobj(b):
+        raise TypeError("baseband must be complex (the output of dsp.baseband)")
+    return b
+
+
+def estimate_carrier_hz(
+    bb: ArrayLike,
+    fs_hz: float,
+    carrier_hz: float,
+    *,
+    start: int | None = None,
+    stop: int | None = None,
+) -> float:
+    """Actual carrier frequency from the phase advance of the baseband, in Hz.
+
+    ``carrier_hz + fs_hz / (2 pi) * angle(sum_n,k b[n+1, k] conj(b[n, k]))``
+    over samples [start, stop): the mixing frequency plus the mean rotation.
+    """
+    b = _check_bb(bb)
+    fs = check_fs(fs_hz)
+    f0 = check_positive(carrier_hz, "carrier_hz", "Hz")
+    s, e = check_window(start, stop, b.shape[0])
+    seg = b[s:e]
+    z = np.sum(seg[1:] * np.conj(seg[:-1]))
+    return f0 + fs * float(np.angle(z)) / (2.0 * np.pi)
+
+
+def phase_pair_delays(
+    bb: ArrayLike,
+    carrier_hz: float,
+    *,
+    start: int | None = None,
+    stop: int | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Wrapped carrier-phase delays of every pair over samples [start, stop).
+
+    Parameters
+    ----------
+    bb : array_like of complex, shape (n_samples, n_channels)
+        Complex baseband (:func:`baseband`).
+    carrier_hz : float > 0
+        The carrier frequency, Hz (converts phase to time).
+    start, stop : int, optional
+        The gate (leading edge, before any echo).
+
+    Returns
+    -------
+    delays_s : ndarray, shape (P,)
+        ``tau_i - tau_j`` modulo the period, wrapped into [-T/2, T/2), seconds.
+    coherence : ndarray, shape (P,)
+        ``|sum b_i conj b_j| / sqrt(sum |b_i|^2 sum |b_j|^2)``, 0..1 (1: one
+        clean tone; an echo inside the gate or noise lowers it).
+    """
+    b = _check_bb(bb)
+    f = check_positive(carrier_hz, "carrier_hz", "Hz")
+    s, e = check_window(start, stop, b.shape[0])
+    seg = b[s:e]
+    pr = channel_pairs(b.shape[1])
+    z = np.sum(seg[:, pr[:, 0]] * np.conj(seg[:, pr[:, 1]]), axis=0)
+    pw = np.sum(np.abs(seg) ** 2, axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        coh = np.abs(z) / np.sqrt(pw[pr[:, 0]] * pw[pr[:, 1]])
+    period = 1.0 / f
+    return _wrap(-np.angle(z) / (2.0 * np.pi * f), period), np.nan_to_num(coh)
+
+
+def _consistent_channel_phases(wrapped_pair_s, m, period):
+    """Per-channel delays modulo the period from wrapped pair delays (channel 0 reference)."""
+    pr = channel_pairs(m)
+    idx = {tuple(p): n for n, p in enumerate(pr.tolist())}
+    f = np.zeros(m)
+    for k in range(1, m):
+        f[k] = -wrapped_pair_s[idx[(0, k)]]
+    unwrapped = f[pr[:, 0]] - f[pr[:, 1]] + _wrap(
+        wrapped_pair_s - (f[pr[:, 0]] - f[pr[:, 1]]), period
+    )
+    return fuse_pair_delays(unwrapped)
+
+
+def leading_edge_times(
+    bb: ArrayLike,
+    *,
+    start: int | None = None,
+    stop: int | None = None,
+    fraction: float = 0.5,
+    plateau_from: int | None = None,
+) -> NDArray[np.float64]:
+    """Where each channel's envelope ``|b_k|`` first reaches ``fraction`` of its plateau.
+
+    Parameters
+    ----------
+    bb : array_like of complex, shape (n_samples, n_channels)
+        Complex baseband.
+    start, stop : int, optional
+        The gate [start, stop).
+    fraction : float in (0, 1)
+        Level of the crossing relative to the plateau (0.5: half amplitude).
+    plateau_from : int, optional
+        The plateau level is the 90th percentile of ``|b_k|`` over
+        [plateau_from, stop) (default: over the whole gate).
+
+    Returns
+    -------
+    ndarray, shape (n_channels,)
+        Fractional sample indices into ``bb``; NaN where there is no crossing.
+    """
+    b = _check_bb(bb)
+    s, e = check_window(start, stop, b.shape[0])
+    if not 0.0 < float(fraction) < 1.0:
+        raise ValueError(f"fraction must be in (0, 1); got {fraction!r}")
+    mag = np.abs(b)
+    p0 = s if plateau_from is None else min(max(int(plateau_from), s), e - 1)
+    plateau = np.percentile(mag[p0:e], 90.0, axis=0)
+    out = np.empty(b.shape[1])
+    K.first_crossings(np.ascontiguousarray(mag), float(fraction) * plateau, s, e, out)
+    return out
+
+
+@dataclass(frozen=True)
+class CycleResolution:
+    """Whole-cycle choice for carrier-phase delays.
+
+    Attributes
+    ----------
+    delays_s : ndarray, shape (M,)
+        Per-channel delays with the chosen cycles, sum zero, seconds.
+    cycles : ndarray of int, shape (M,)
+        Whole periods added to each channel's phase delay (channel 0: 0).
+    cost : float
+        Score of the choice (chi-square-like: coarse misfit over
+        ``coarse_sigma_s`` squared plus consistency misfit over
+        ``consistency_sigma`` squared); ``inf`` when no vector fits the geometry.
+    runner_up_cost : float
+        Score of the next best vector (``inf`` when there is none); a margin
+        ``runner_up_cost - cost`` of a few units or less means ambiguous.
+    consistency : float
+        Far-field consistency ``c |g|`` of the chosen delays (1 for a plane wave).
+    n_candidates : int
+        Cycle vectors that respect the geometric bounds.
+    """
+
+    delays_s: NDArray[np.float64]
+    cycles: NDArray[np.int64]
+    cost: float
+    runner_up_cost: float
+    consistency: float
+    n_candidates: int
+
+    @property
+    def margin(self) -> float:
+        """``runner_up_cost - cost``: how clearly the choice won."""
+        return self.runner_up_cost - self.cost
+
+
+def resolve_cycles(
+    phase_delays_s: ArrayLike,
+    coarse_delays_s: ArrayLike,
+    carrier_hz: float,
+    positions_m: ArrayLike,
+    speed_m_s: float,
+    *,
+    coarse_sigma_s: float | None = None,
+    consistency_sigma: float = 0.05,
+    margin_s: float | None = None,
+) -> CycleResolution:
+    """Choose the whole cycles of per-channel carrier-phase delays.
+
+    Parameters
+    ----------
+    phase_delays_s : array_like, shape (M,)
+        Per-channel delays known modulo the period ``1 / carrier_hz``, seconds.
+    coarse_delays_s : array_like, shape (M,)
+        Unambiguous but coarse delays (envelope leading edges), seconds; any
+        common offset.
+    carrier_hz : float > 0
+        Carrier frequency in Hz.
+    positions_m : array_like, shape (M, 3)
+        Sensor positions in metres, channel order.
+    speed_m_s : float > 0
+        Propagation speed in m/s.
+    coarse_sigma_s : float > 0, optional
+        Standard deviation of the coarse delays, seconds (default a quarter period).
+    consistency_sigma : float > 0
+        Tolerance on the far-field consistency ``c |g|`` (speed and position
+        errors, near field).
+    margin_s : float >= 0, optional
+        Slack on the geometric pair bounds, seconds (default a tenth of a period).
+
+    Returns
+    -------
+    CycleResolution
+    """
+    f = check_positive(carrier_hz, "carrier_hz", "Hz")
+    period = 1.0 / f
+    fine = np.asarray(phase_delays_s, dtype=np.float64)
+    coarse = np.asarray(coarse_delays_s, dtype=np.float64)
+    if fine.ndim != 1 or coarse.shape != fine.shape:
+        raise ValueError(
+            f"phase_delays_s and coarse_delays_s must both have shape (M,); got {fine.shape} "
+            f"and {coarse.shape}"
+        )
+    if not (np.all(np.isfinite(fine)) and np.all(np.isfinite(coarse))):
+        raise ValueError(
+            f"delays must be finite; got phase {fine.tolist()} and coarse {coarse.tolist()} "
+            "(NaN coarse delays mean no leading edge was found in the gate)"
+        )
+    p = check_positions(positions_m, fine.shape[0])
+    c = check_speed(speed_m_s)
+    sig_c = period / 4.0 if coarse_sigma_s is None else check_positive(
+        coarse_sigma_s, "coarse_sigma_s", "s"
+    )
+    sig_q = check_positive(consistency_sigma, "consistency_sigma", "(dimensionless)")
+    mg = period / 10.0 if margin_s is None else check_positive(margin_s, "margin_s", "s", allow_zero=True)
+    m = fine.shape[0]
+    if m > 8:
+        raise ValueError(f"resolve_cycles searches all cycle vectors; {m} channels is too many (<= 8)")
+    dist = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
+    bound = dist / c + mg
+    pinv = np.ascontiguousarray(np.linalg.pinv(p - p.mean(axis=0)))
+    kmax = np.ceil(bound[0] / period).astype(np.int64) + 1
+    n_out = np.zeros(m, dtype=np.int64)
+    stats = np.empty(4)
+    K.cycle_search(fine, coarse, period, pinv, bound, c, 1.0 / sig_c**2, 1.0 / sig_q**2, kmax,
+                   n_out, stats)
+    tau = fine - fine[0] + n_out * period
+    tau -= tau.mean()
+    return CycleResolution(tau, n_out, float(stats[0]), float(stats[1]), float(stats[2]),
+                           int(stats[3]))
+
+
+@dataclass(frozen=True)
+class PingerDelays:
+    """Delays of one ping from its carrier phase.
+
+    Attributes
+    ----------
+    delays_s : ndarray, shape (M,)
+        Per-channel delays, sum zero, seconds (feed to ``solver.solve_delays``).
+    pair_delays_s : ndarray, shape (P,)
+        ``tau_i - tau_j`` from ``delays_s``.
+    coarse_delays_s : ndarray, shape (M,)
+        Envelope leading-edge delays, sum zero, seconds.
+    resolution : CycleResolution
+        The whole-cycle choice and its scores.
+    coherence : ndarray, shape (P,)
+        Pair phase coherence in the gate (see :func:`phase_pair_delays`).
+    residual_rms_s : float
+        RMS misfit of the wrapped pair phases to the per-channel phases, seconds.
+    max_loop_closure_s : float
+        Largest loop closure of the (consistently unwrapped) pair phase delays, seconds.
+    carrier_hz : float
+        Carrier used to turn phase into time (estimated if asked).
+    start, stop : int
+        The gate used, sample indices into the block.
+    """
+
+    delays_s: NDArray[np.float64]
+    pair_delays_s: NDArray[np.float64]
+    coarse_delays_s: NDArray[np.float64]
+    resolution: CycleResolution
+    coherence: NDArray[np.float64]
+    residual_rms_s: float
+    max_loop_closure_s: float
+    carrier_hz: float
+    start: int
+    stop: int
+
+
+def pinger_delays(
+    block: ArrayLike,
+    fs_hz: float,
+    carrier_hz: float,
+    positions_m: ArrayLike,
+    speed_m_s: float,
+    *,
+    bandwidth_hz: float | None = None,
+    window: tuple[int, int] | None = None,
+    window_s: float = 3e-4,
+    margin_s: float = 5e-5,
+    pre_s: float = 1e-4,
+    threshold_db: float = 12.0,
+    peak_db: float = 20.0,
+    start: int | None = None,
+    stop: int | None = None,
+    refine_carrier: bool = True,
+    coarse_sigma_s: float | None = None,
+    consistency_sigma: float = 0.05,
+) -> PingerDelays:
+    """Per-channel delays of a narrowband ping from carrier phase on its leading edge.
+
+    Mixes to baseband, gates on the first arrival on any channel (Section 7.1:
+    open for the array's longest transit time plus ``margin_s`` and the
+    leading-edge window ``window_s``; echoes that arrive later are left out),
+    measures the pair carrier phases in the gate, and resolves the whole
+    cycles with the envelope edges and the far-field consistency.
+
+    Parameters
+    ----------
+    block : array_like, shape (n_samples, n_channels)
+        Real samples holding one ping (or search it within [start, stop)).
+    fs_hz : float > 0
+        Sampling rate in Hz.
+    carrier_hz : float > 0
+        Nominal pinger frequency in Hz.
+    positions_m : array_like, shape (M, 3)
+        Sensor positions in metres, channel order.
+    speed_m_s : float > 0
+        Propagation speed in m/s.
+    bandwidth_hz : float, optional
+        Baseband bandwidth in Hz (default 40 % of the carrier: short filter
+        responses keep an echo from leaking back into the gate).
+    window : (start, stop), optional
+        Use exactly these samples as the gate instead of finding it.
+    window_s : float >= 0
+        Leading-edge integration time after the transit, seconds; keep it
+        shorter than the earliest echo's excess delay.
+    margin_s : float >= 0
+        Extra gate time after the transit, seconds.
+    pre_s : float >= 0
+        Gate time before the first arrival, seconds.
+    threshold_db : float > 0
+        First-arrival level above each channel's noise floor, dB.
+    peak_db : float > 0
+        ... and at most this far below the strongest ping power in the search
+        range, dB (the gate opens on the ping's leading edge, not on the
+        low-pass filter's pre-response at high SNR).
+    start, stop : int, optional
+        Where to look for the first arrival.
+    refine_carrier : bool
+        Estimate the actual carrier from the phase advance in the gate.
+    coarse_sigma_s, consistency_sigma
+        As for :func:`resolve_cycles`.
+
+    Returns
+    -------
+    PingerDelays
+    """
+    x = check_block(block, min_channels=2, min_samples=8)
+    fs = check_fs(fs_hz)
+    f0 = check_positive(carrier_hz, "carrier_hz", "Hz")
+    p = check_positions(positions_m, x.shape[1])
+    c = check_speed(speed_m_s)
+    bw = 0.4 * f0 if bandwidth_hz is None else check_positive(bandwidth_hz, "bandwidth_hz", "Hz")
+    bb = baseband(x, fs, f0, bw)
+    dist = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
+    transit = float(dist.max()) / c
+    if window is None:
+        s0, e0 = check_window(start, stop, x.shape[0], "search range")
+        pw = np.abs(bb) ** 2
+        thr = check_positive(threshold_db, "threshold_db", "dB")
+        # |b|^2 of complex Gaussian noise is exponential: mean = p25 / ln(4/3)
+        noise = np.percentile(pw, _NOISE_PERCENTILE, axis=0) / np.log(4.0 / 3.0)
+        rel = check_positive(peak_db, "peak_db", "dB")
+        # above the noise, and not so far below the ping that a filter's
+        # pre-response (zero-phase low-pass) opens the gate early at high SNR
+        peak = pw[s0:e0].max(axis=0).max()
+        level = np.maximum(noise * 10.0 ** (thr / 10.0), peak * 10.0 ** (-rel / 10.0))
+        t = np.empty(x.shape[1])
+        K.first_crossings(np.ascontiguousarray(pw), level, s0, e0, t)
+        if not np.any(np.isfinite(t)):
+            raise ValueError(
+                f"no channel rose {thr:g} dB above its noise floor in samples [{s0}, {e0}); "
+                "lower threshold_db or check the carrier frequency and the gain"
+            )
+        first = float(np.nanmin(t))
+        gs, ge = gate_window(first, fs, transit, margin_s=margin_s, window_s=window_s, pre_s=pre_s,
+                             n_samples=x.shape[0])
+        plateau_from = int(first + (transit + margin_s) * fs)
+    else:
+        gs, ge = check_window(window[0], window[1], x.shape[0], "window")
+        plateau_from = None
+    f = estimate_carrier_hz(bb, fs, f0, start=gs, stop=ge) if refine_carrier else f0
+    period = 1.0 / f
+    wrapped, coh = phase_pair_delays(bb, f, start=gs, stop=ge)
+    fused = _consistent_channel_phases(wrapped, x.shape[1], period)
+    edges = leading_edge_times(bb, start=gs, stop=ge, plateau_from=plateau_from) / fs
+    res = resolve_cycles(fused.delays_s, edges, f, p, c, coarse_sigma_s=coarse_sigma_s,
+                         consistency_sigma=consistency_sigma)
+    pr = channel_pairs(x.shape[1])
+    coarse = edges - np.nanmean(edges)
+    return PingerDelays(
+        res.delays_s,
+        res.delays_s[pr[:, 0]] - res.delays_s[pr[:, 1]],
+        coarse,
+        res,
+        coh,
+        float(fused.residual_rms_s),
+        float(fused.max_loop_closure_s),
+        float(f),
+        int(gs),
+        int(ge),
+    )
+

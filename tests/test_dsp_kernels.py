@@ -1,0 +1,165 @@
+"""Each dsp numba kernel against a plain, obviously correct numpy reference."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from dsp import _kernels as K
+
+#: float64 round-off allowance for sums of a few thousand terms
+SUM_RTOL = 1e-12
+
+
+def test_health_stats_matches_numpy():
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-1.2, 1.2, (500, 4))
+    x[3, 1] = np.nan
+    x[7, 1] = np.inf
+    x[9, 2] = -np.inf
+    out = np.empty((4, 5))
+    K.health_stats(x, 0.999, out)
+    for k in range(4):
+        col = x[:, k]
+        fin = col[np.isfinite(col)]
+        ref = [np.sum(fin**2), fin.size, np.sum(np.abs(fin) >= 0.999), np.sum(~np.isfinite(col)),
+               np.max(np.abs(fin))]
+        np.testing.assert_allclose(out[k], ref, rtol=SUM_RTOL, err_msg=f"channel {k}")
+
+
+def _ref_detect(env, ratio, low_ratio, noise0, alpha, holdoff, period, guard, max_back):
+    """The documented detector, written as a plain loop."""
+    noise, rearm, onsets = noise0, 0, []
+    for i, e in enumerate(env):
+        if i < rearm:
+            continue
+        if e > ratio * noise:
+            j = i
+            lim = max(i - max_back, rearm, 0)
+            while j > lim and env[j - 1] > low_ratio * noise:
+                j -= 1
+            onsets.append(j)
+            rearm = j + (period - guard if period > 0 else holdoff)
+            rearm = max(rearm, i + 1)
+        else:
+            noise += alpha * (e - noise)
+    return onsets
+
+
+@pytest.mark.parametrize("period,guard,holdoff", [(0, 0, 150), (400, 40, 0)])
+def test_detect_onsets_matches_reference(period, guard, holdoff):
+    rng = np.random.default_rng(2)
+    env = rng.exponential(1.0, 3000)
+    for s in (100, 520, 900, 1300, 1320, 2100):
+        env[s : s + 60] += 40.0
+    out = np.empty(100, dtype=np.int64)
+    n = K.detect_onsets(env, 10.0, 2.0, 1.0, 0.01, holdoff, period, guard, 20, out)
+    ref = _ref_detect(env, 10.0, 2.0, 1.0, 0.01, holdoff, period, guard, 20)
+    assert out[:n].tolist() == ref
+
+
+def test_first_crossings_matches_reference():
+    rng = np.random.default_rng(3)
+    env = np.abs(rng.standard_normal((400, 3))).cumsum(axis=0) / 50.0
+    env[:5, 2] = 100.0  # starts above the level: must drop below before counting
+    level = np.array([1.0, 2.0, 3.0])
+    out = np.empty(3)
+    K.first_crossings(env, level, 0, 400, out)
+    for k in range(3):
+        e = env[:, k]
+        below = np.flatnonzero(e < level[k])
+        first_below = below[0]
+        i = first_below + np.argmax(e[first_below:] >= level[k])
+        ref = (i - 1) + (level[k] - e[i - 1]) / (e[i] - e[i - 1])
+        assert out[k] == pytest.approx(ref, abs=1e-12), k
+
+
+def test_zero_crossings_after_matches_reference():
+    t = np.arange(300)
+    x = np.stack([np.sin(2 * np.pi * t / 37.3 + p) for p in (0.1, 1.0, 2.0)], axis=1)
+    after = np.array([10.2, 55.0, np.nan])
+    out = np.empty(3)
+    K.zero_crossings_after(x, after, 300, out)
+    for k in range(2):
+        s = np.sign(x[:, k])
+        idx = np.flatnonzero(s[1:] != s[:-1])
+        cross = idx + x[idx, k] / (x[idx, k] - x[idx + 1, k])
+        assert out[k] == pytest.approx(cross[cross >= after[k]][0], abs=1e-12)
+    assert np.isnan(out[2])
+
+
+def _ref_f(psi, omega, coef, tau):
+    return np.sum(coef * np.real(psi * np.exp(1j * omega * tau)))
+
+
+def test_gcc_refine_finds_the_maximum_of_the_interpolated_correlation():
+    rng = np.random.default_rng(4)
+    nb = 257
+    omega = np.pi * np.arange(nb) / (nb - 1)
+    coef = np.full(nb, 2.0)
+    coef[0], coef[-1] = 1.0, 0.0
+    true = np.array([3.37, -1.81, 0.05])
+    amp = rng.uniform(0.5, 1.5, nb)
+    psi = amp[None, :] * np.exp(-1j * omega[None, :] * true[:, None])
+    psi += 0.05 * (rng.standard_normal(psi.shape) + 1j * rng.standard_normal(psi.shape))
+    tau0 = np.round(true)
+    lo = np.full(3, -10.0)
+    hi = np.full(3, 10.0)
+    out_t = np.empty(3)
+    out_v = np.empty(3)
+    K.gcc_refine(psi.real.copy(), psi.imag.copy(), omega, coef, tau0, lo, hi, 30, out_t, out_v)
+    for p in range(3):
+        # reference: dense grid, then a finer grid around its best point
+        g = np.linspace(tau0[p] - 1, tau0[p] + 1, 2001)
+        v = np.array([_ref_f(psi[p], omega, coef, t) for t in g])
+        g2 = np.linspace(g[np.argmax(v)] - 1e-3, g[np.argmax(v)] + 1e-3, 2001)
+        v2 = np.array([_ref_f(psi[p], omega, coef, t) for t in g2])
+        assert out_t[p] == pytest.approx(g2[np.argmax(v2)], abs=2e-6), p
+        assert out_v[p] == pytest.approx(v2.max(), rel=1e-9)
+
+
+def test_gcc_refine_respects_bounds():
+    nb = 129
+    omega = np.pi * np.arange(nb) / (nb - 1)
+    coef = np.full(nb, 2.0)
+    psi = np.exp(-1j * omega * 2.6)[None, :]
+    out_t, out_v = np.empty(1), np.empty(1)
+    K.gcc_refine(psi.real.copy(), psi.imag.copy(), omega, coef, np.array([3.0]), np.array([-2.2]),
+                 np.array([2.2]), 30, out_t, out_v)
+    assert out_t[0] == pytest.approx(2.2)
+
+
+def test_cycle_search_matches_brute_force():
+    rng = np.random.default_rng(5)
+    m = 4
+    pos = rng.uniform(-0.03, 0.03, (m, 3))
+    c = 1482.0
+    period = 1 / 37_500
+    fine = rng.uniform(-period / 2, period / 2, m)
+    coarse = rng.normal(0.0, period / 2, m)
+    pc = pos - pos.mean(axis=0)
+    pinv = np.linalg.pinv(pc)
+    bound = np.linalg.norm(pos[:, None] - pos[None], axis=-1) / c + period / 10
+    kmax = np.ceil(bound[0] / period).astype(np.int64) + 1
+    out_n = np.zeros(m, dtype=np.int64)
+    stats = np.empty(4)
+    K.cycle_search(fine, coarse, period, pinv, bound, c, 3.0, 400.0, kmax, out_n, stats)
+    costs = []
+    for n in itertools.product(*[range(-k, k + 1) for k in kmax[1:]]):
+        nv = np.array((0, *n))
+        tau = fine - fine[0] + nv * period
+        d = np.abs(tau[:, None] - tau[None, :])
+        if np.any(d > bound):
+            continue
+        tc = tau - tau.mean()
+        q = c * np.linalg.norm(pinv @ tc)
+        cost = 3.0 * np.sum((tc - (coarse - coarse.mean())) ** 2) + 400.0 * (q - 1) ** 2
+        costs.append((cost, nv, q))
+    costs.sort(key=lambda r: r[0])
+    assert stats[3] == len(costs)
+    assert out_n.tolist() == costs[0][1].tolist()
+    assert stats[0] == pytest.approx(costs[0][0], rel=1e-9)
+    assert stats[1] == pytest.approx(costs[1][0], rel=1e-9)
+    assert stats[2] == pytest.approx(costs[0][2], rel=1e-9)
