@@ -247,3 +247,27 @@ def test_exact_removes_near_field_error_on_paper_protocol(distance_m):
     if distance_m == 1.0:
         simp = solve(range_differences(p, G), G, "simplex", up_vertex=3)
         assert ref.angle_between(simp.direction, u).max() > 1e-3
+
+
+def test_exact_with_delays_from_a_timestamp_offset():
+    """SPEC 2: delays may carry any common offset, e.g. seconds since the capture began.
+
+    Plane waves from random directions, delays in water (1482 m/s) measured
+    from a reference 0.1 s earlier: every range difference carries 148.2 m. The
+    far-field and simplex methods lose only round-off (EPS * 148 m / R ~ 1e-13
+    rad); the exact method must do no worse.
+    """
+    from solver import solve_delays
+
+    u = random_directions(500, 30)
+    tau = ref.plane_wave(u, P) / 1482.0 + 0.1
+    tol = 16 * EPS * (148.2 + R) / R
+    report = {}
+    for method in ("farfield", "simplex", "exact"):
+        sol = solve_delays(tau, G, 1482.0, method)
+        err = ref.angle_between(sol.direction, u)
+        i = int(np.argmax(err))
+        report[method] = (f"{int(np.sum(err > tol))} bad, worst {err[i]:.3g} rad at "
+                          f"u={np.round(u[i], 6).tolist()}, range {sol.range_m[i]:.4g} m, "
+                          f"flags {flags.flag_names(sol.flags[i])}")
+    assert all(v.startswith("0 bad") for v in report.values()), report

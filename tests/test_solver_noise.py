@@ -91,3 +91,45 @@ def test_simplex_reported_std_matches_its_own_monte_carlo():
     # the paper's method is not efficient: no better than the bound
     rms = float(np.sqrt(np.mean(ref.angle_between(sol.direction, u) ** 2)))
     assert rms >= (1 - MC_RTOL) * math.sqrt(1.5) * SIGMA_M / R
+
+
+# -- exact solver on noisy far sources (SPEC 3.3: fall back when range is not observable)
+EXACT_TRIALS = 4000
+#: The kernel reports a range when the inverse range exceeds 3 of its standard
+#: deviations: a one-sided 3-sigma test false-alarms on 0.135 % of far sources
+#: (5.4 of 4000, standard deviation 2.3). 0.5 % is 6 standard deviations above that.
+FALSE_RANGE_RATE = 0.005
+#: A direction more than 10 per-axis standard deviations off is a gross error
+#: (probability ~1e-22 for a Gaussian estimator): it must at least be flagged.
+GROSS = 10.0
+
+
+def _noisy_far(seed):
+    rng = np.random.default_rng(seed)
+    u = ref.unit(rng.normal(size=(EXACT_TRIALS, 3)))
+    return u, ref.plane_wave(u, P) + rng.normal(scale=SIGMA_M, size=(EXACT_TRIALS, 4))
+
+
+def test_exact_noisy_far_source_has_no_silent_gross_errors():
+    u, r = _noisy_far(53)
+    sol = solve(r, G, "exact", sigma_m=SIGMA_M)
+    per_axis = math.sqrt(0.75) * SIGMA_M / R
+    err = ref.angle_between(sol.direction, u)
+    silent = (err > GROSS * per_axis) & ((sol.flags & 16) == 0)  # 16: AMBIGUOUS
+    i = int(np.argmax(np.where(silent, err, 0.0)))
+    assert not silent.any(), (
+        f"{silent.sum()} of {EXACT_TRIALS} far sources (sigma {SIGMA_M} m, sigma_m given) came "
+        f"back more than {GROSS} std off without the AMBIGUOUS flag; worst {err[i]:.3g} rad "
+        f"({err[i] / per_axis:.0f} std) for r={r[i].tolist()}, truth u={u[i].tolist()}, got "
+        f"{sol.direction[i].tolist()} at range {sol.range_m[i]:.4g} m, flags {int(sol.flags[i])}"
+    )
+
+
+def test_exact_noisy_far_source_rarely_reports_a_range():
+    u, r = _noisy_far(54)
+    sol = solve(r, G, "exact", sigma_m=SIGMA_M)
+    rate = float(np.mean(np.isfinite(sol.range_m)))
+    assert rate <= FALSE_RANGE_RATE, (
+        f"{rate:.2%} of far sources got a range (3-sigma test should give ~0.14 %); "
+        f"smallest {np.nanmin(sol.range_m):.3g} m"
+    )
