@@ -80,6 +80,11 @@ def check_block(
             raise TypeError(f"{name} must hold numbers; got dtype {a.dtype}")
         a = np.ascontiguousarray(a, dtype=np.float64)
     n, m = a.shape
+    if m > n and m > 8:
+        raise ValueError(
+            f"{name} has shape {a.shape}: more channels than samples, so it looks transposed; "
+            "blocks are (n_samples, n_channels) -- pass block.T"
+        )
     if m < min_channels:
         hint = " (is it transposed? pass block.T)" if n >= min_channels and n < m else ""
         raise ValueError(f"{name} has {m} channel(s); this needs at least {min_channels}{hint}")

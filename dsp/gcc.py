@@ -30,6 +30,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import fft as sfft
+from scipy import signal
 from scipy.ndimage import uniform_filter1d
 
 from . import _kernels as K
@@ -56,6 +57,8 @@ Refine = Literal["sinc", "parabolic", "none"]
 
 #: Newton iterations of the sinc refinement (converges in 3-5).
 _REFINE_ITERS = 20
+#: Whitening regulariser, relative to the mean spectral level (PHAT, SCOT, Roth, HT).
+_WHITEN_REG = 1e-2
 #: Largest squared coherence used by the HT weighting (avoids 1 / 0).
 _HT_MAX_COH2 = 0.999
 
@@ -156,29 +159,32 @@ def _weighted_cross_spectra(X, pairs, weighting, smooth_bins):
     G = X[:, i] * np.conj(X[:, j])  # (K, P)
     if weighting == "none":
         return G.T
+    # Regularise the whitening relative to the mean level: bins far below it (the
+    # empty bins of a band-limited block, filled only by the leakage of the
+    # block's edges, which correlates at lag 0) must not get full weight.
     tiny = np.finfo(np.float64).tiny
     if weighting == "phat":
         mag = np.abs(G)
-        eps = 1e-12 * max(float(mag.max()), tiny)
+        eps = _WHITEN_REG * np.maximum(mag.mean(axis=0), tiny)
         return (G / (mag + eps)).T
     auto = np.abs(X) ** 2
     if smooth_bins > 1:
         auto = uniform_filter1d(auto, smooth_bins, axis=0, mode="nearest")
-    eps = 1e-12 * max(float(auto.max()), tiny)
+    eps = _WHITEN_REG * np.maximum(auto.mean(axis=0), tiny)
     if weighting == "scot":
-        return (G / np.sqrt((auto[:, i] + eps) * (auto[:, j] + eps))).T
+        return (G / np.sqrt((auto[:, i] + eps[i]) * (auto[:, j] + eps[j]))).T
     if weighting == "roth":
-        return (G / (auto[:, j] + eps)).T
+        return (G / (auto[:, j] + eps[j])).T
     # ht: Hannan-Thomson / ML, W = gamma^2 / ((1 - gamma^2) |G|)
     Gs = G
     if smooth_bins > 1:
         Gs = uniform_filter1d(G.real, smooth_bins, axis=0, mode="nearest") + 1j * uniform_filter1d(
             G.imag, smooth_bins, axis=0, mode="nearest"
         )
-    coh2 = np.abs(Gs) ** 2 / ((auto[:, i] + eps) * (auto[:, j] + eps))
+    coh2 = np.abs(Gs) ** 2 / ((auto[:, i] + eps[i]) * (auto[:, j] + eps[j]))
     coh2 = np.clip(coh2, 0.0, _HT_MAX_COH2)
     mag = np.abs(G)
-    return (G * coh2 / ((1.0 - coh2) * (mag + 1e-12 * max(float(mag.max()), tiny)))).T
+    return (G * coh2 / ((1.0 - coh2) * (mag + _WHITEN_REG * np.maximum(mag.mean(axis=0), tiny)))).T
 
 
 def _lag_bounds(max_lag_s, n_pairs, fs, n):
@@ -245,6 +251,16 @@ def _delays_from_spectra(psi, nfft, lag_bounds, refine):
     return tau, val / norm, at_bound
 
 
+def _taper(taper, n):
+    try:
+        a = float(taper)
+    except (TypeError, ValueError):
+        raise TypeError(f"taper must be a fraction in [0, 1]; got {taper!r}") from None
+    if not 0.0 <= a <= 1.0:
+        raise ValueError(f"taper must be a fraction of the block in [0, 1]; got {taper!r}")
+    return signal.windows.tukey(n, a) if a > 0 else np.ones(n)
+
+
 def _smooth_bins(smooth_bins, nfft, n):
     if smooth_bins is None:
         return 2 * int(np.ceil(4.0 * nfft / n)) + 1  # about 8 independent cells of the block
@@ -262,6 +278,7 @@ def pair_delays(
     band_hz: tuple[float, float] | None = None,
     refine: Refine = "sinc",
     smooth_bins: int | None = None,
+    taper: float = 0.1,
 ) -> PairDelays:
     """GCC delays ``tau_i - tau_j`` of every channel pair of a block.
 
@@ -290,6 +307,12 @@ def pair_delays(
     smooth_bins : int, optional
         Width in rfft bins of the spectral smoothing for SCOT, Roth and HT
         (default about 8 frequency cells of the block).
+    taper : float in [0, 1]
+        Fraction of the block in the cosine tapers of a Tukey window applied
+        to every channel (0: rectangular). The taper keeps the leakage of the
+        block's edges -- which correlates at lag 0 and biases towards it --
+        out of the bins that whitening weightings would otherwise raise to
+        full weight.
 
     Returns
     -------
@@ -312,7 +335,7 @@ def pair_delays(
     pairs = channel_pairs(m)
     bounds = _lag_bounds(max_lag_s, len(pairs), fs, n)
     nfft = sfft.next_fast_len(2 * n - 1, real=True)
-    X = sfft.rfft(x, nfft, axis=0)
+    X = sfft.rfft(x * _taper(taper, n)[:, None], nfft, axis=0)
     freqs = np.arange(X.shape[0]) * fs / nfft
     mask = _band_mask(freqs, band_hz, fs)
     psi = _weighted_cross_spectra(X, pairs, w, _smooth_bins(smooth_bins, nfft, n))
@@ -332,6 +355,7 @@ def gcc_delay(
     weighting: Weighting = "phat",
     band_hz: tuple[float, float] | None = None,
     refine: Refine = "sinc",
+    taper: float = 0.1,
 ) -> tuple[float, float]:
     """Delay of ``x`` relative to ``y`` (positive when x arrives later), seconds, and its peak.
 
@@ -343,7 +367,7 @@ def gcc_delay(
         raise ValueError(f"x and y must have the same length; got {a.shape[0]} and {b.shape[0]}")
     r = pair_delays(
         np.stack([a, b], axis=1), fs_hz, max_lag_s=max_lag_s, weighting=weighting,
-        band_hz=band_hz, refine=refine,
+        band_hz=band_hz, refine=refine, taper=taper,
     )
     return float(r.delays_s[0]), float(r.peak[0])
 
@@ -357,6 +381,7 @@ def gcc(
     band_hz: tuple[float, float] | None = None,
     max_lag_s: float | None = None,
     upsample: int = 1,
+    taper: float = 0.1,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The weighted cross-correlation of ``x`` against ``y`` on a lag grid (for inspection).
 
@@ -366,7 +391,7 @@ def gcc(
         Real signals of equal length.
     fs_hz : float > 0
         Sampling rate in Hz.
-    weighting, band_hz
+    weighting, band_hz, taper
         As for :func:`pair_delays`.
     max_lag_s : float, optional
         Half-width of the lag grid in seconds (default the whole block).
@@ -389,7 +414,7 @@ def gcc(
         raise ValueError(f"upsample must be a positive integer; got {upsample!r}")
     n = a.shape[0]
     nfft = sfft.next_fast_len(2 * n - 1, real=True)
-    X = sfft.rfft(np.stack([a, b], axis=1), nfft, axis=0)
+    X = sfft.rfft(np.stack([a, b], axis=1) * _taper(taper, n)[:, None], nfft, axis=0)
     freqs = np.arange(X.shape[0]) * fs / nfft
     psi = _weighted_cross_spectra(
         X, channel_pairs(2), _check_weighting(weighting), _smooth_bins(None, nfft, n)
