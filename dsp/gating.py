@@ -19,7 +19,7 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.ndimage import uniform_filter1d
+from scipy.ndimage import median_filter, uniform_filter1d
 
 from . import _kernels as K
 from ._checks import check_block, check_fs, check_positive, check_window
@@ -43,9 +43,14 @@ def _samples(t_s: float, fs: float) -> int:
 
 
 def energy_envelope(
-    block: ArrayLike, fs_hz: float, *, smooth_s: float = 2e-4, combine: bool = True
+    block: ArrayLike,
+    fs_hz: float,
+    *,
+    smooth_s: float = 2e-4,
+    combine: bool = True,
+    method: Literal["mean", "median"] = "mean",
 ) -> NDArray[np.float64]:
-    """Smoothed power envelope: moving average of ``x^2`` over ``smooth_s`` (centred).
+    """Smoothed power envelope: moving average (or median) of ``x^2`` over ``smooth_s``, centred.
 
     Parameters
     ----------
@@ -58,6 +63,10 @@ def energy_envelope(
     combine : bool
         ``True``: sum over channels, shape (n_samples,) (best detection SNR);
         ``False``: per channel, shape (n_samples, n_channels).
+    method : {"mean", "median"}
+        ``"median"``: a moving median, which ignores bursts (impulses and their
+        filter ringing) shorter than half of ``smooth_s`` and keeps a pulse's
+        edge sharp.
 
     Returns
     -------
@@ -70,7 +79,12 @@ def energy_envelope(
     p = x * x
     if combine:
         p = p.sum(axis=1)
-    return uniform_filter1d(p, L, axis=0, mode="nearest")
+    if method == "mean":
+        return uniform_filter1d(p, L, axis=0, mode="nearest")
+    if method == "median":
+        size = (L,) if p.ndim == 1 else (L, 1)
+        return median_filter(p, size=size, mode="nearest")
+    raise ValueError(f"method must be 'mean' or 'median'; got {method!r}")
 
 
 def detect_pings(
@@ -80,14 +94,16 @@ def detect_pings(
     period_s: float | None = None,
     holdoff_s: float | None = None,
     threshold_db: float = 10.0,
-    smooth_s: float = 2e-4,
+    smooth_s: float = 5e-4,
     noise_tau_s: float = 0.05,
     rearm_guard_s: float | None = None,
     noise_power: float | None = None,
 ) -> NDArray[np.int64]:
     """Onsets of pulses (pings) by an energy detector with an adaptive threshold.
 
-    The channel-summed power envelope (:func:`energy_envelope`) is compared
+    The channel-summed power envelope (:func:`energy_envelope`, moving
+    median, so impulses and clicks shorter than half of ``smooth_s`` do not
+    fire it) is compared
     with ``threshold_db`` above a running noise floor, which follows the
     envelope (time constant ``noise_tau_s``) while no pulse is present. A
     detection is traced back to where the envelope left the noise (3 dB above
@@ -109,7 +125,8 @@ def detect_pings(
     threshold_db : float > 0
         Detection threshold in dB (power) above the noise floor.
     smooth_s : float > 0
-        Envelope smoothing in seconds (about the rise time of the pulse).
+        Envelope median length in seconds: longer than twice the longest
+        impulse to reject, shorter than the pulse.
     noise_tau_s : float > 0
         Time constant of the noise-floor tracker in seconds.
     rearm_guard_s : float >= 0, optional
@@ -126,7 +143,7 @@ def detect_pings(
         Onset sample indices, increasing.
     """
     fs = check_fs(fs_hz)
-    env = energy_envelope(block, fs, smooth_s=smooth_s)
+    env = energy_envelope(block, fs, smooth_s=smooth_s, method="median")
     thr = check_positive(threshold_db, "threshold_db", "dB")
     tau = check_positive(noise_tau_s, "noise_tau_s", "s")
     if period_s is not None:
