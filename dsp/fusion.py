@@ -135,8 +135,8 @@ def fuse_pair_delays(
     Examples
     --------
     >>> f = fuse_pair_delays([-1.0, -2.0, -3.0, -1.0, -2.0, -1.0])  # tau = 0, 1, 2, 3 + c
-    >>> f.delays_s.tolist(), float(f.residual_rms_s)
-    ([-1.5, -0.5, 0.5, 1.5], 0.0)
+    >>> np.round(f.delays_s, 12).tolist(), bool(f.residual_rms_s < 1e-12)
+    ([-1.5, -0.5, 0.5, 1.5], True)
     """
     d = np.asarray(pair_delays_s, dtype=np.float64)
     if d.ndim not in (1, 2):
