@@ -121,7 +121,187 @@ def _cmd_demo(args) -> int:
     return 0
 
 
-_COMMANDS: list[Callable] = [_add_demo, _add_sweep]
+def _add_synth(sub) -> None:
+    from .simulate import SIGNAL_KINDS, SUBTYPES, WINDOWS
+
+    def number(unit: str) -> Callable[[str], float]:
+        # only "is it a number" here; the ranges are checked by the simulator, whose errors are one line
+        def conv(text: str) -> float:
+            try:
+                v = float(text)
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"{text!r} is not a number ({unit})") from None
+            if math.isnan(v):
+                raise argparse.ArgumentTypeError(f"{text!r} is not a number ({unit})")
+            return v
+
+        return conv
+
+    p = sub.add_parser(
+        "synth",
+        help="simulate a capture of a source seen by the array and write it as WAV/FLAC (+ truth JSON)",
+        description=(
+            "Simulate a multichannel capture: exact spherical wavefronts (or a plane wave), exact "
+            "fractional delays (frequency-domain phase shift; no rounding to samples), 1/r spreading "
+            "(gain 1 at the array centroid), optional reflecting planes (image sources), sensor position "
+            "errors, channel gain and delay errors, and white Gaussian noise at a stated SNR. Writes OUT "
+            "(.wav or .flac) and OUT.json with the truth and the full command line that re-makes it. "
+            "Time 0 of the capture is when the source's time 0 reaches the array centroid."
+        ),
+        epilog=(
+            "SNR: 10 log10(P_s / sigma^2), sigma^2 the per-channel noise variance (full band 0..fs/2), P_s the "
+            "source's mean square at the centroid (direct path, gain 1) over its on-time in the capture "
+            "(pulses for ping/chirp, whole capture for noise). Example: tetraloc synth ping.flac --array "
+            "tetra:0.05 --speed-m-s 1482 --azimuth-deg 60 --elevation-deg -5 --range-m 30 --signal ping "
+            "--f0-hz 37500 --fs 192000 --period-s 0.25 --snr-db 20 --surface-m 2"
+        ),
+    )
+    acts = [
+        p.add_argument("out", metavar="OUT", help="output sound file, .wav or .flac; the truth goes to OUT.json"),
+        p.add_argument("--array", required=True,
+                       help="array: preset 'tetra:EDGE_M' (regular tetrahedron, edge in metres) or a JSON file"),
+        p.add_argument("--speed-m-s", type=number("m/s"), required=True,
+                       help="speed of propagation in m/s (343 air, about 1482 water)"),
+        p.add_argument("--azimuth-deg", type=number("degrees"), required=True,
+                       help="source azimuth (bearing) in degrees, from +x towards +y"),
+        p.add_argument("--elevation-deg", type=number("degrees"), required=True,
+                       help="source elevation in degrees above the xy-plane, -90..90"),
+        p.add_argument("--range-m", type=number("metres"), default=math.inf,
+                       help="source distance from the array centroid in metres (default inf: a plane wave)"),
+        p.add_argument("--signal", required=True, metavar="{" + ",".join(SIGNAL_KINDS) + "}",
+                       help="source waveform: ping (tone burst), chirp (linear sweep pulses), noise "
+                            "(band-limited Gaussian, continuous), wav (a mono file given by --source-wav)"),
+        p.add_argument("--f0-hz", type=number("Hz"),
+                       help="ping: carrier frequency in Hz (required); chirp: start frequency in Hz (required)"),
+        p.add_argument("--f1-hz", type=number("Hz"),
+                       help="chirp: end frequency in Hz (required for chirp)"),
+        p.add_argument("--band-hz", type=number("Hz"), nargs=2, metavar=("LO", "HI"),
+                       help="noise: band edges in Hz (default 100 Hz to 0.45 fs)"),
+        p.add_argument("--pulse-s", type=number("seconds"),
+                       help="ping/chirp: pulse length in seconds, window included (default 0.004 ping, 0.01 chirp)"),
+        p.add_argument("--period-s", type=number("seconds"), default=1.0,
+                       help="ping/chirp: pulse repetition period in seconds (default 1)"),
+        p.add_argument("--first-s", type=number("seconds"),
+                       help="ping/chirp: start of the first pulse at the centroid, seconds into the capture "
+                            "(default 0.1 x period); wav: start of the waveform (default 0)"),
+        p.add_argument("--window", metavar="{" + ",".join(WINDOWS) + "}", default="tukey",
+                       help="ping/chirp: pulse envelope (default tukey: flat top, raised-cosine edges)"),
+        p.add_argument("--taper", type=number("fraction"), default=0.1,
+                       help="tukey window: fraction of the pulse in the two tapers, 0..1 (default 0.1)"),
+        p.add_argument("--source-wav", metavar="PATH",
+                       help="wav: mono sound file used as the source waveform (resampled to --fs, peak 1)"),
+        p.add_argument("--snr-db", type=number("dB"),
+                       help="signal-to-noise ratio in dB (definition below; default: no noise)"),
+        p.add_argument("--fs", type=number("Hz"), default=48000.0,
+                       help="sampling rate in Hz (default 48000)"),
+        p.add_argument("--duration-s", type=number("seconds"), default=1.0,
+                       help="capture length in seconds (default 1)"),
+        p.add_argument("--seed", type=int, default=0,
+                       help="seed of the source noise, the additive noise and (unless --error-seed) the errors "
+                            "(default 0)"),
+        p.add_argument("--surface-m", type=number("metres"),
+                       help="reflecting surface (plane z = H) H metres above the array centroid, e.g. a water "
+                            "surface"),
+        p.add_argument("--surface-coef", type=number("ratio"), default=-1.0,
+                       help="reflection coefficient of --surface-m (default -1, pressure release)"),
+        p.add_argument("--floor-m", type=number("metres"),
+                       help="reflecting floor (plane z = -D) D metres below the array centroid"),
+        p.add_argument("--floor-coef", type=number("ratio"), default=1.0,
+                       help="reflection coefficient of --floor-m (default +1, rigid)"),
+        p.add_argument("--plane", action="append", metavar="NX,NY,NZ,OFFSET_M,COEF",
+                       help="extra reflecting plane {x: n.x = OFFSET_M} (normal n, offset in metres, "
+                            "reflection coefficient); repeatable"),
+        p.add_argument("--position-error-m", type=number("metres"), default=0.0,
+                       help="sensor position error: standard deviation in metres per coordinate (default 0)"),
+        p.add_argument("--gain-error-db", default="0",
+                       help="channel gain error in dB: one number = standard deviation of a seeded draw, or "
+                            "comma-separated per-sensor values (default 0)"),
+        p.add_argument("--delay-error-s", default="0",
+                       help="channel delay error in seconds: one number = standard deviation, or "
+                            "comma-separated per-sensor values (default 0)"),
+        p.add_argument("--error-seed", type=int,
+                       help="seed of the position, gain and delay errors (default: derived from --seed)"),
+        p.add_argument("--subtype", metavar="{" + ",".join(SUBTYPES) + "}", default="PCM_24",
+                       help="sample format (default PCM_24; FLAC: PCM_16 or PCM_24). Integer formats are "
+                            "peak-normalised to -1 dBFS; the scale is in OUT.json"),
+    ]
+    p.set_defaults(func=_cmd_synth, synth_actions=acts)
+
+
+def _cmd_synth(args) -> int:
+    import shlex
+
+    from . import simulate as S
+
+    fs = args.fs
+    first = args.first_s
+    if not (math.isfinite(fs) and fs > 0):
+        raise CliError(f"--fs must be a positive sampling rate in Hz; got {fs:g}")
+    S.check_output(args.out, args.subtype)
+    if args.signal not in S.SIGNAL_KINDS:
+        raise CliError(f"unknown --signal {args.signal!r}; choose one of {', '.join(S.SIGNAL_KINDS)}")
+    for opt, v in (("--surface-m", args.surface_m), ("--floor-m", args.floor_m)):
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise CliError(f"{opt} must be a positive distance in metres from the array centroid; got {v:g}")
+    pulse = {} if args.pulse_s is None else {"pulse_s": args.pulse_s}
+    gate = dict(period_s=args.period_s, first_s=first, window=args.window, taper=args.taper, **pulse)
+    if args.signal in ("ping", "chirp") and args.f0_hz is None:
+        raise CliError(f"--signal {args.signal} needs --f0-hz (the {'carrier' if args.signal == 'ping' else 'start'} "
+                       "frequency in Hz)")
+    if args.signal == "ping":
+        sig = S.Ping(f0_hz=args.f0_hz, **gate)
+    elif args.signal == "chirp":
+        if args.f1_hz is None:
+            raise CliError("--signal chirp needs --f1-hz (the end frequency in Hz)")
+        sig = S.Chirp(f0_hz=args.f0_hz, f1_hz=args.f1_hz, **gate)
+    elif args.signal == "noise":
+        lo, hi = args.band_hz if args.band_hz else (100.0, 0.45 * fs)
+        sig = S.BandNoise(lo, hi)
+    else:
+        if not args.source_wav:
+            raise CliError("--signal wav needs --source-wav PATH (a mono sound file)")
+        sig = S.load_waveform(args.source_wav, fs, start_s=first or 0.0)
+    planes = []
+    if args.surface_m is not None:
+        planes.append(S.Plane.surface(args.surface_m, args.surface_coef))
+    if args.floor_m is not None:
+        planes.append(S.Plane.floor(args.floor_m, args.floor_coef))
+    for text in args.plane or ():
+        try:
+            nx, ny, nz, off, coef = (float(v) for v in text.split(","))
+        except ValueError:
+            raise CliError(f"--plane {text!r}: give five comma-separated numbers NX,NY,NZ,OFFSET_M,COEF") from None
+        planes.append(S.Plane((nx, ny, nz), off, coef, f"plane {text}"))
+    cap = S.simulate_capture(
+        args.array, args.speed_m_s, sig,
+        azimuth=math.radians(args.azimuth_deg), elevation=math.radians(args.elevation_deg), range_m=args.range_m,
+        fs_hz=fs, duration_s=args.duration_s, snr_db=args.snr_db, seed=args.seed, reflectors=planes,
+        position_error_m=args.position_error_m,
+        gain_error_db=S.parse_channel_values(args.gain_error_db, "--gain-error-db", "dB"),
+        delay_error_s=S.parse_channel_values(args.delay_error_s, "--delay-error-s", "s"),
+        error_seed=args.error_seed,
+    )
+    # the canonical command: every option spelled out, so that the file can be re-made exactly
+    words = ["tetraloc", "synth", args.out]
+    for act in args.synth_actions:
+        if not act.option_strings:
+            continue
+        v = getattr(args, act.dest)
+        if v is None:
+            continue
+        fmt = [repr(x) if isinstance(x, float) else str(x) for x in (v if isinstance(v, list) else [v])]
+        if isinstance(v, list) and act.nargs is None:  # a repeatable option (--plane)
+            for item in fmt:
+                words += [act.option_strings[0], item]
+        else:
+            words += [act.option_strings[0], *fmt]
+    truth = S.write_capture(cap, args.out, subtype=args.subtype, command=shlex.join(words))
+    print(f"wrote {args.out} ({cap.samples.shape[1]} channels, {cap.n_samples} samples at {fs:g} Hz, "
+          f"{truth['file']['subtype']}) and {S.truth_path(args.out)}", file=sys.stderr)
+    return 0
+
+
+_COMMANDS: list[Callable] = [_add_demo, _add_sweep, _add_synth]
 
 
 def build_parser() -> argparse.ArgumentParser:
