@@ -30,6 +30,10 @@ from ._flags import (
 
 TWO_PI = 2.0 * math.pi
 EPS = 2.220446049250313e-16  # float64 machine epsilon
+#: A range is reported when the inverse range exceeds this many of its standard
+#: deviations; below, the source is taken as far (a false range 1 time in 3.5 million
+#: for Gaussian noise: a false range also tilts the direction by many standard errors).
+KAPPA_SIGNIFICANCE = 5.0
 _TAN_PI_8 = 0.41421356237309503
 _PI_4 = math.pi / 4.0
 _PI_2 = math.pi / 2.0
@@ -238,7 +242,7 @@ def _simplex_rows(
         hz -= along * az
         hn = math.sqrt(hx * hx + hy * hy + hz * hz)
         # Eq. 14 (corrected): magnitude of the angle to the face plane, arccos(1/S).
-        out_face[n] = math.acos(hn) if hn < 1.0 else 0.0
+        out_face[n] = _atan2(math.sqrt(1.0 - hn * hn), hn) if hn < 1.0 else 0.0
         out_up[n] = up
         if hn > 0.0:
             ux = s * ax + c * hx / hn
@@ -265,9 +269,9 @@ def _exact_model_step(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, out):
     The model of d_k = |p - s_k| - |p - s_0| for p = u / kappa is written without
     cancellation,  d_k = (kappa (|s_k|^2 - |s_0|^2) - 2 u . (s_k - s_0))
     / (|u - kappa s_k| + |u - kappa s_0|),  which stays well conditioned down to
-    kappa = 0 (a source at infinity). Writes the new (ux, uy, uz, kappa), the
-    residual sum of squares before the step and the variance factor of kappa
-    (``[(J^T J)^-1]_kk``) into ``out``.
+    kappa = 0 (a source at infinity). Writes into ``out[4:10]`` the residual
+    sum of squares at (u, kappa), the variance factor of kappa
+    (``[(J^T J)^-1]_kk``) and the Gauss-Newton step (du_x, du_y, du_z, dkappa).
     """
     # tangent basis t1, t2 at u
     if abs(uz) < 0.9:
@@ -295,6 +299,10 @@ def _exact_model_step(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, out):
     b1 = 0.0
     b2 = 0.0
     rss = 0.0
+    sj0 = 0.0
+    sj1 = 0.0
+    sj2 = 0.0
+    sf = 0.0
     v0x = ux - kappa * pos[0, 0]
     v0y = uy - kappa * pos[0, 1]
     v0z = uz - kappa * pos[0, 2]
@@ -330,6 +338,23 @@ def _exact_model_step(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, out):
         b0 += j0 * f
         b1 += j1 * f
         b2 += j2 * f
+        sj0 += j0
+        sj1 += j1
+        sj2 += j2
+        sf += f
+    # whiten: d_k = r_k - r_0 share r_0's noise, cov(d) = sigma^2 (I + 1 1^T), whose
+    # inverse is I - 1 1^T / m; so rss is chi-squared in units of sigma^2 and
+    # var_k the variance of kappa per sigma^2
+    a00 -= sj0 * sj0 / m
+    a01 -= sj0 * sj1 / m
+    a02 -= sj0 * sj2 / m
+    a11 -= sj1 * sj1 / m
+    a12 -= sj1 * sj2 / m
+    a22 -= sj2 * sj2 / m
+    b0 -= sj0 * sf / m
+    b1 -= sj1 * sf / m
+    b2 -= sj2 * sf / m
+    rss -= sf * sf / m
     s2 = 0.0
     var_k = np.inf
     if fix_kappa:
@@ -349,30 +374,82 @@ def _exact_model_step(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, out):
         s1 = -(c01 * b0 + c11 * b1 + c12 * b2) / det
         s2 = -(c02 * b0 + c12 * b1 + c22 * b2) / det
         var_k = c22 / det
-    nx = ux + s0 * t1x + s1 * t2x
-    ny = uy + s0 * t1y + s1 * t2y
-    nz = uz + s0 * t1z + s1 * t2z
-    nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-    out[0] = nx / nn
-    out[1] = ny / nn
-    out[2] = nz / nn
-    out[3] = kappa + s2
     out[4] = rss
     out[5] = var_k
+    out[6] = s0 * t1x + s1 * t2x
+    out[7] = s0 * t1y + s1 * t2y
+    out[8] = s0 * t1z + s1 * t2z
+    out[9] = s2
+
+
+def _exact_rss(rc, pos, sq, m, ux, uy, uz, kappa):
+    """Whitened residual sum of squares of the exact model at (u, kappa); see _exact_model_step."""
+    v0x = ux - kappa * pos[0, 0]
+    v0y = uy - kappa * pos[0, 1]
+    v0z = uz - kappa * pos[0, 2]
+    n0 = math.sqrt(v0x * v0x + v0y * v0y + v0z * v0z)
+    rss = 0.0
+    sf = 0.0
+    for k in range(1, m):
+        vx = ux - kappa * pos[k, 0]
+        vy = uy - kappa * pos[k, 1]
+        vz = uz - kappa * pos[k, 2]
+        nk = math.sqrt(vx * vx + vy * vy + vz * vz)
+        num = kappa * (sq[k] - sq[0]) - 2.0 * (
+            ux * (pos[k, 0] - pos[0, 0]) + uy * (pos[k, 1] - pos[0, 1]) + uz * (pos[k, 2] - pos[0, 2])
+        )
+        f = num / (nk + n0) - (rc[k] - rc[0])
+        rss += f * f
+        sf += f
+    return rss - sf * sf / m  # whitened, as in _exact_model_step
 
 
 def _exact_refine(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, iters, out):
-    """Gauss-Newton iterations from a start; leaves the result in ``out`` as above."""
-    out[0] = ux
-    out[1] = uy
-    out[2] = uz
-    out[3] = kappa
+    """Damped Gauss-Newton from a start, kappa kept >= 0.
+
+    A step is taken only if it lowers the residual (halving it up to 8 times),
+    so the iteration cannot run away where the range is poorly determined; an
+    inverse range that would go negative stops at 0 (a source at infinity).
+    Leaves (ux, uy, uz, kappa) in ``out[0:4]`` and, at that point, the residual
+    sum of squares and the variance factor of kappa in ``out[4:6]``.
+    """
+    cx = ux
+    cy = uy
+    cz = uz
+    ck = kappa
     for _ in range(iters):
-        _exact_model_step(rc, pos, sq, m, out[0], out[1], out[2], out[3], fix_kappa, out)
-        if not (out[0] == out[0]) or (out[3] < 0.0 and not fix_kappa and out[3] < -1.0):
+        _exact_model_step(rc, pos, sq, m, cx, cy, cz, ck, fix_kappa, out)
+        rss0 = out[4]
+        if not (rss0 == rss0) or not (out[6] == out[6]) or not (out[9] == out[9]):
             break
-    # residual and kappa variance at the final point (a zero-length step)
-    _exact_model_step(rc, pos, sq, m, out[0], out[1], out[2], out[3], fix_kappa, out)
+        lam = 1.0
+        moved = False
+        for _h in range(8):
+            tx = cx + lam * out[6]
+            ty = cy + lam * out[7]
+            tz = cz + lam * out[8]
+            tn = math.sqrt(tx * tx + ty * ty + tz * tz)
+            tx /= tn
+            ty /= tn
+            tz /= tn
+            tk = ck + lam * out[9]
+            if tk < 0.0:
+                tk = 0.0
+            if _exact_rss(rc, pos, sq, m, tx, ty, tz, tk) <= rss0:
+                moved = tx != cx or ty != cy or tz != cz or tk != ck
+                cx = tx
+                cy = ty
+                cz = tz
+                ck = tk
+                break
+            lam *= 0.5
+        if not moved:
+            break
+    _exact_model_step(rc, pos, sq, m, cx, cy, cz, ck, fix_kappa, out)
+    out[0] = cx
+    out[1] = cy
+    out[2] = cz
+    out[3] = ck
 
 
 def _exact_rows(
@@ -385,7 +462,7 @@ def _exact_rows(
     pos : (M, 3) positions about the centroid.  ainv : (3, M-1) pseudo-inverse of
     the rows 2 (s_k - s_0).  sq : (M,) |s_k|^2.  sigma : (N,) range-difference
     noise in metres (0: round-off only), which decides whether the inverse range
-    differs from zero by more than three standard deviations.  kmax : largest
+    differs from zero by more than KAPPA_SIGNIFICANCE standard deviations.  kmax : largest
     admissible inverse range (1 / the caller's minimum range).  out_alt,
     out_alt_range : the other solution where two fit (flag AMBIGUOUS), else NaN.
     """
@@ -395,9 +472,10 @@ def _exact_rows(
         scale = max(scale, math.sqrt(sq[k]))
     for n in prange(nrows):
         rc = np.empty(m)
-        work = np.empty(6)
-        best = np.empty(6)
-        alt = np.empty(6)
+        work = np.empty(10)
+        best = np.empty(10)
+        alt = np.empty(10)
+        cand = np.empty((3, 10))
         for i in range(3):
             out_alt[n, i] = np.nan
         out_alt_range[n] = np.nan
@@ -412,7 +490,7 @@ def _exact_rows(
         amax = 0.0
         for k in range(m):
             rc[k] = r[n, k] - mean
-            amax = max(amax, abs(rc[k]))
+            amax = max(amax, abs(r[n, k]))  # the input as given: its round-off survives centring
         # far-field start (least squares), used when the closed form has no root
         fx = 0.0
         fy = 0.0
@@ -463,13 +541,12 @@ def _exact_rows(
             if t != 0.0:
                 x2 = qc / t
         # noise floor of the range differences: the given sigma, or round-off
-        sig = max(sigma[n], 4.0 * EPS * (amax + scale))
-        # refine from each admissible start; keep the distinct converged solutions
-        nsol = 0
+        sig = max(sigma[n], EPS * (amax + scale))
+        # Refine from each start: the closed form's admissible roots and the far
+        # field. Keep the converged candidates whose fit is as good as the best one
+        # within the noise; several distinct ones mean the delays do not decide.
+        nc = 0
         flag = 0
-        sx = 0.0
-        sy = 0.0
-        sz = 0.0
         for start in range(3):
             if start < 2:
                 x = x1 if start == 0 else x2
@@ -481,51 +558,75 @@ def _exact_rows(
                 pn = math.sqrt(px * px + py * py + pz * pz)
                 if not pn > 0.0:
                     continue
-                _exact_refine(rc, pos, sq, m, px / pn, py / pn, pz / pn, 1.0 / pn, False, 8, work)
+                _exact_refine(rc, pos, sq, m, px / pn, py / pn, pz / pn, 1.0 / pn, False, 12, work)
             else:
                 # from the far field: finds the far solution when round-off in the
                 # quadratic's leading coefficient has lost it (very distant sources)
-                _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, False, 8, work)
-                if work[3] < 0.0 or not (work[3] == work[3]):
-                    # beyond infinity is infinity: the far-field fit with kappa = 0,
-                    # a candidate only if it fits the differences to their noise
+                _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, False, 12, work)
+                if work[3] <= 0.0 or not (work[3] == work[3]):
+                    # beyond infinity is infinity: the far-field fit with kappa = 0
                     vk = work[5]
-                    _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 4, work)
+                    _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 6, work)
                     work[3] = 0.0
                     work[5] = vk
-                    if work[4] > 4.0 * m * sig * sig:
-                        continue
             if not (work[0] == work[0]) or not (work[3] == work[3]) or work[3] < 0.0:
                 continue
             if work[3] > kmax:
                 continue  # nearer than the caller's minimum range
             if work[4] > 1e4 * m * sig * sig:
                 continue  # did not converge to a solution of the equations
-            if nsol == 0:
-                for i in range(6):
-                    best[i] = work[i]
-                nsol = 1
-                continue
-            kstd = sig * math.sqrt(max(best[5], work[5]))
-            same = (
-                abs(work[0] - best[0]) + abs(work[1] - best[1]) + abs(work[2] - best[2]) < 1e-7
-                and abs(work[3] - best[3]) <= 1e-9 * best[3] + 10.0 * kstd
-            )
-            if same:
-                continue
-            # Two sources give the same three independent differences: a property of
-            # four sensors, not of the solver. Keep the one nearer the far-field
-            # least-squares direction (the other lies close to the array, or is a
-            # twin near a direction where the range is barely observable); report both.
-            flag |= AMBIGUOUS
-            nsol = 2
-            if work[0] * fx + work[1] * fy + work[2] * fz > best[0] * fx + best[1] * fy + best[2] * fz:
-                for i in range(6):
-                    alt[i] = best[i]
-                    best[i] = work[i]
-            else:
-                for i in range(6):
-                    alt[i] = work[i]
+            dup = False
+            for c in range(nc):
+                if (
+                    abs(work[0] - cand[c, 0]) + abs(work[1] - cand[c, 1]) + abs(work[2] - cand[c, 2])
+                    < 1e-7
+                    and abs(work[3] - cand[c, 3])
+                    <= 1e-6 * max(work[3], cand[c, 3]) + 10.0 * sig * math.sqrt(max(work[5], cand[c, 5]))
+                ):
+                    dup = True
+                    if work[4] < cand[c, 4]:
+                        for i in range(10):
+                            cand[c, i] = work[i]
+            if not dup:
+                for i in range(10):
+                    cand[nc, i] = work[i]
+                nc += 1
+        nsol = 0
+        if nc > 0:
+            rmin = cand[0, 4]
+            for c in range(1, nc):
+                rmin = min(rmin, cand[c, 4])
+            # statistically indistinguishable fits: within 25 sigma^2 (whitened) of the best
+            thr = rmin + 25.0 * sig * sig
+            # Two sources can give the same three independent differences: a property
+            # of four sensors, not of the solver. Keep the one nearer the far-field
+            # least-squares direction (the other mostly lies within a few array sizes
+            # of the centroid, or is a twin near a direction where the range is barely
+            # observable); report the runner-up as the alternative.
+            ib = -1
+            ia = -1
+            db = -2.0
+            da = -2.0
+            for c in range(nc):
+                if cand[c, 4] > thr:
+                    continue
+                dot = cand[c, 0] * fx + cand[c, 1] * fy + cand[c, 2] * fz
+                if dot > db:
+                    ia = ib
+                    da = db
+                    ib = c
+                    db = dot
+                elif dot > da:
+                    ia = c
+                    da = dot
+            for i in range(10):
+                best[i] = cand[ib, i]
+            nsol = 1
+            if ia >= 0:
+                nsol = 2
+                flag |= AMBIGUOUS
+                for i in range(10):
+                    alt[i] = cand[ia, i]
         if nsol == 2:
             for i in range(3):
                 out_alt[n, i] = alt[i]
@@ -538,23 +639,18 @@ def _exact_rows(
             _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, False, 8, best)
         kappa = best[3]
         kstd = sig * math.sqrt(best[5]) if best[5] > 0.0 else np.inf
-        if kappa == kappa and kappa > kstd:
-            # keep the near-field direction also where the range is too uncertain to
-            # report: while kappa exceeds its own noise, setting it to 0 would add a
-            # far-field bias larger than that noise
+        if kappa == kappa and kappa > KAPPA_SIGNIFICANCE * kstd:
+            # the inverse range differs from 0 by more than KAPPA_SIGNIFICANCE standard
+            # deviations (of the given noise, or of round-off): near field, with range
             sx = best[0]
             sy = best[1]
             sz = best[2]
-            if kappa > 3.0 * kstd:
-                out_range[n] = 1.0 / kappa
-            else:
-                out_range[n] = np.nan
-                flag |= NO_RANGE
+            out_range[n] = 1.0 / kappa
         else:
-            # no source at a range distinguishable from infinity fits: far field
-            # (kappa = 0), no range
+            # not distinguishable from a source at infinity: estimating the range
+            # would only add its noise to the direction; far field (kappa = 0)
             flag |= FARFIELD_FALLBACK | NO_RANGE
-            _exact_refine(rc, pos, sq, m, best[0], best[1], best[2], 0.0, True, 4, work)
+            _exact_refine(rc, pos, sq, m, best[0], best[1], best[2], 0.0, True, 6, work)
             sx = work[0]
             sy = work[1]
             sz = work[2]
@@ -640,6 +736,7 @@ _quad = _inline(_quad)
 _consistency = _inline(_consistency)
 _admissible = _inline(_admissible)
 _exact_model_step = _inline(_exact_model_step)
+_exact_rss = _inline(_exact_rss)
 _exact_refine = _inline(_exact_refine)
 
 #: (serial, parallel) builds of each row kernel
