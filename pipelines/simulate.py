@@ -368,7 +368,12 @@ def _path_delays(p, u, dist_c, planes, true_pos, centroid, speed):
             xs = true_pos - centroid
             delay = (np.sum(xs * xs, axis=1) - 2.0 * (xs @ (p - centroid))) / (L + dist_c) / speed
         else:
-            delay = (L - dist_c) / speed
+            # L^2 - D^2 = 4 h h_c - 2 (q - c).(s - c) + |s - c|^2, h and h_c the plane's signed distances
+            # of the source and of the centroid: no term of order range^2, so no cancellation far away
+            xs = true_pos - centroid
+            h, h_c = float(pl.signed_distance(p)), float(pl.signed_distance(centroid))
+            num = 4.0 * h * h_c - 2.0 * (xs @ (q - centroid)) + np.sum(xs * xs, axis=1)
+            delay = num / (L + dist_c) / speed
         paths.append((name, coef, delay, dist_c / L, None if pl is None else q, pl))
     return paths
 
