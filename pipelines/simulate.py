@@ -24,8 +24,11 @@ interpolant of the waveform (period N samples, N odd so there is no Nyquist
 bin) on a zero-padded grid long enough for the capture plus every delay plus a
 guard; each path's delay is applied as the phase factor exp(-2 pi i f tau) on
 that grid, its whole-sample part in exact integer arithmetic. No delay is
-rounded; the only error is floating-point round-off (about 1e-12 of the peak;
-tests/test_simulate.py measures the delay to better than 1e-6 sample).
+rounded; the only error is floating-point round-off (about 1e-12 of the peak).
+tests/test_simulate.py measures it back: inter-channel delays of a broadband
+capture agree with the geometry to 1e-8 sample (phase slope), and pings agree
+with the closed-form delayed burst to 5e-8 of the peak (the aliasing of the
+closed form itself at 192 kHz).
 
 Noise and SNR
 -------------
@@ -79,6 +82,7 @@ __all__ = [
     "write_capture",
     "check_output",
     "truth_path",
+    "bundled_captures",
     "fractional_delay",
     "odd_fast_length",
     "parse_channel_values",
@@ -592,6 +596,7 @@ def simulate_capture(
         "travel_time_s": None if p is None else dist_c / speed,
         "time_origin": "capture time t = source time: the source waveform's instant t reaches the nominal "
                        "array centroid along the direct path at t",
+        "per_sensor": "lists indexed by sensor k are captured on column array.channels[k]",
         "delay_s": (direct[2] + delay_err).tolist(),
         "geometric_delay_s": direct[2].tolist(),
         "nominal_range_differences_m": np.asarray(nominal_rd).tolist(),
@@ -629,6 +634,21 @@ def truth_path(audio_path: str | os.PathLike) -> str:
     """``OUT.wav`` -> ``OUT.json``: where the truth of a capture file is written."""
     root, _ = os.path.splitext(os.fspath(audio_path))
     return root + ".json"
+
+
+def bundled_captures() -> dict[str, str]:
+    """Paths of the sample captures shipped in ``data/`` (package ``pipelines._data``): name -> sound file.
+
+    Each has its truth next to it (:func:`truth_path`); see ``data/README.md``.
+    """
+    from importlib.resources import files
+
+    root = files("pipelines._data")
+    return {
+        os.path.splitext(p.name)[0]: os.fspath(p)  # type: ignore[call-overload]
+        for p in sorted(root.iterdir(), key=lambda q: q.name)
+        if p.name.endswith((".wav", ".flac"))
+    }
 
 
 def _json_clean(obj):

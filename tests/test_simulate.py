@@ -134,7 +134,7 @@ def test_truth_delays_are_the_forward_model(az, el, log_r):
                              range_m=r, fs_hz=96_000.0, duration_s=0.006)
     rd = solver.range_differences(r * solver.direction_vector(az, el), g)
     np.testing.assert_allclose(np.array(cap.truth["delay_s"]) * c, rd, rtol=0, atol=1e-12 * g.aperture_m)
-    assert cap.truth["azimuth_deg"] == pytest.approx(math.degrees(az) % 360, abs=1e-9) or abs(el) > 1.5707
+    assert cap.truth["azimuth_deg"] == pytest.approx(math.degrees(az) % 360, abs=1e-9)
     assert cap.truth["elevation_deg"] == pytest.approx(math.degrees(el), abs=1e-9)
 
 
@@ -469,6 +469,7 @@ def test_bundled_captures_are_small_and_listed():
     sizes = {f: os.path.getsize(os.path.join(DATA, f)) for f in files}
     assert all(s < 1_000_000 for s in sizes.values()), sizes
     assert sum(sizes.values()) < 3_000_000, sizes
+    assert sorted(os.path.basename(p) for p in S.bundled_captures().values()) == files
     readme = open(os.path.join(DATA, "README.md"), encoding="utf-8").read()
     for f in files:
         assert f in readme
