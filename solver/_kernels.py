@@ -13,6 +13,7 @@ array centroid towards the source; flags are the bits of :mod:`solver._flags`.
 from __future__ import annotations
 
 import math
+import types
 
 import numpy as np
 from numba import njit, prange
@@ -724,6 +725,13 @@ def _face_rows(r, face_pinv, normal, out_up, out_down, out_flags):
 
 
 def _compile(fn, parallel):
+    if parallel:
+        # numba's on-disk cache is keyed by the function's qualified name, not by the
+        # parallel flag: without a name of its own the parallel build would load the
+        # serial one from the cache and run on one thread
+        fn = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_parallel",
+                                fn.__defaults__, fn.__closure__)
+        fn.__qualname__ = fn.__name__
     return njit(fastmath=FASTMATH, cache=CACHE, parallel=parallel, nogil=True)(fn)
 
 
