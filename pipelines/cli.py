@@ -301,7 +301,13 @@ def _cmd_synth(args) -> int:
     return 0
 
 
-_COMMANDS: list[Callable] = [_add_demo, _add_sweep, _add_synth]
+def _add_locate(sub) -> None:
+    from ._cli_locate import add_locate
+
+    add_locate(sub)
+
+
+_COMMANDS: list[Callable] = [_add_demo, _add_locate, _add_sweep, _add_synth]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,676 @@
+"""The file pipeline: from a multichannel capture to directions.
+
+One block-processing core, :class:`BlockCore`, turns samples into estimates.
+It is fed by :func:`locate_file` (soundfile blocks, bounded memory) and by the
+live stream, and it cuts its analysis frames by absolute sample index, so the
+same samples give the same estimates however they arrive.
+
+Two modes:
+
+- ``continuous``: one estimate per analysis block (``block_s`` long) of a
+  continuous source: GCC on all pairs, least-squares fusion, solver.
+- ``ping``: pulses are detected (energy detector with hold-off), each is
+  gated on its first arrival (paper Section 7.1: later multipath falls
+  outside the gate) and gives one estimate. Narrowband pulses (a pinger's
+  tone burst) use the carrier phase on the leading edge with the whole-cycle
+  ambiguity resolved; broadband pulses use GCC on the gate.
+
+``auto`` decides from the first seconds of the capture.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+import dsp
+import solver
+
+__all__ = [
+    "LocateOptions",
+    "Estimate",
+    "BlockCore",
+    "CaptureInfo",
+    "open_capture",
+    "locate_file",
+    "decide_mode",
+    "LocateError",
+]
+
+
+class LocateError(ValueError):
+    """A capture or an option that cannot be used; the message says why and how to fix it."""
+
+
+@dataclass(frozen=True)
+class LocateOptions:
+    """How to turn a capture into directions.
+
+    Parameters
+    ----------
+    geometry : ArrayGeometry
+        The array; ``geometry.channels[k]`` is the capture channel of sensor k.
+    speed_m_s : float > 0
+        Speed of propagation, m/s.
+    mode : {"auto", "ping", "continuous"}
+    band_hz : (low_hz, high_hz), optional
+        Analysis band in Hz; default: found from the signal's spectrum.
+    method : {"farfield", "simplex", "exact"}
+        Solver (``exact`` also gives range where observable).
+    block_s : float > 0
+        Continuous mode: analysis block length, seconds.
+    weighting : str
+        GCC weighting ("phat", "scot", "roth", "ht", "none").
+    limiter : {None, "hard", "soft"}
+        Limit each channel before the delay estimation (impulsive noise,
+        strong amplitude-modulated interference: FM capture).
+    period_s : float, optional
+        Ping mode: pulse repetition period (re-arms the detector just before
+        the next pulse); default found from the first pulses.
+    carrier_hz : float, optional
+        Ping mode: pinger frequency; default found per pulse. ``0`` forces
+        broadband processing of pulses.
+    edge_window_s : float > 0
+        Ping mode: how much of the leading edge after the transit across the
+        array is used, seconds; keep it shorter than the earliest echo's
+        extra delay.
+    min_range_m : float >= 0
+        ``exact``: sources nearer than this are not considered.
+    height_sign : {None, +1, -1}
+        Degraded (three-sensor) mode: the source is above (+1) or below (-1)
+        the array; picks one of the two mirror solutions.
+    """
+
+    geometry: solver.ArrayGeometry
+    speed_m_s: float
+    mode: str = "auto"
+    band_hz: tuple[float, float] | None = None
+    method: str = "farfield"
+    block_s: float = 0.1
+    weighting: str = "phat"
+    limiter: str | None = None
+    period_s: float | None = None
+    carrier_hz: float | None = None
+    edge_window_s: float = 3e-4
+    min_range_m: float = 0.0
+    height_sign: int | None = None
+
+    def __post_init__(self):
+        solver.check_speed(self.speed_m_s)
+        if self.mode not in ("auto", "ping", "continuous"):
+            raise LocateError(f"mode must be auto, ping or continuous; got {self.mode!r}")
+        if self.method not in solver.METHODS:
+            raise LocateError(f"method must be one of {', '.join(solver.METHODS)}; got {self.method!r}")
+        if self.band_hz is not None:
+            lo, hi = self.band_hz
+            if not (0 <= lo < hi):
+                raise LocateError(f"band must be LO:HI in Hz with 0 <= LO < HI; got {lo:g}:{hi:g}")
+        if not self.block_s > 0:
+            raise LocateError(f"block length must be > 0 s; got {self.block_s}")
+        if self.limiter not in (None, "hard", "soft"):
+            raise LocateError(f"limiter must be hard or soft; got {self.limiter!r}")
+        if self.weighting not in dsp.WEIGHTINGS:
+            raise LocateError(f"weighting must be one of {', '.join(dsp.WEIGHTINGS)}; got {self.weighting!r}")
+
+
+@dataclass
+class Estimate:
+    """One direction estimate (or the reason there is none).
+
+    Angles in degrees; ``None`` where not available (never NaN).
+    """
+
+    time_s: float
+    status: str  # "ok", "no_source", "bad_block"
+    mode: str | None = None  # "full" or "degraded"
+    kind: str = "continuous"  # "continuous" or "ping"
+    method: str = "farfield"
+    azimuth_deg: float | None = None
+    elevation_deg: float | None = None
+    range_m: float | None = None
+    azimuth_std_deg: float | None = None
+    elevation_std_deg: float | None = None
+    quality: float | None = None
+    consistency: float | None = None
+    flags: list[str] = field(default_factory=list)
+    reason: str | None = None
+    mirror_azimuth_deg: float | None = None
+    mirror_elevation_deg: float | None = None
+    channels: list[dict] = field(default_factory=list)
+    samples: tuple[int, int] = (0, 0)
+
+    def to_dict(self) -> dict:
+        d = {
+            "time_s": _num(self.time_s),
+            "azimuth_deg": _num(self.azimuth_deg),
+            "elevation_deg": _num(self.elevation_deg),
+            "range_m": _num(self.range_m),
+            "azimuth_std_deg": _num(self.azimuth_std_deg),
+            "elevation_std_deg": _num(self.elevation_std_deg),
+            "quality": _num(self.quality),
+            "method": self.method,
+            "mode": self.mode,
+            "status": self.status,
+            "kind": self.kind,
+            "consistency": _num(self.consistency),
+            "flags": list(self.flags),
+            "channels": self.channels,
+        }
+        if self.reason:
+            d["reason"] = self.reason
+        if self.mode == "degraded":
+            d["mirror_azimuth_deg"] = _num(self.mirror_azimuth_deg)
+            d["mirror_elevation_deg"] = _num(self.mirror_elevation_deg)
+        return d
+
+
+def _num(x) -> float | None:
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+# -- the block core ----------------------------------------------------------------------
+#: Continuous mode: least mean GCC peak (PHAT: phase coherence) for a located source,
+#: as a multiple of the peak that noise alone reaches over the band's bins.
+PEAK_OVER_NOISE = 4.0
+#: Ping mode: detection threshold of the energy detector, dB over the noise floor.
+PING_THRESHOLD_DB = 12.0
+
+
+class BlockCore:
+    """Samples in, estimates out: the one core behind files and live input.
+
+    Parameters
+    ----------
+    options : LocateOptions
+    fs_hz : float
+        Sampling rate of the samples fed in.
+    n_channels : int
+        Channels of the capture (the geometry's channel map selects sensors).
+    mode : {"ping", "continuous"}
+        The resolved mode (see :func:`decide_mode` for ``auto``).
+    """
+
+    def __init__(self, options: LocateOptions, fs_hz: float, n_channels: int, mode: str):
+        self.o = options
+        self.fs = float(fs_hz)
+        self.mode = mode
+        g = options.geometry
+        self.sensor_channel = [c if c < n_channels else -1 for c in g.channels]
+        self.available = np.array([c >= 0 for c in self.sensor_channel])
+        n_avail = int(self.available.sum())
+        if n_avail < 3:
+            raise LocateError(
+                f"capture has {n_channels} channel(s) but the array needs its sensors on channels "
+                f"{list(g.channels)}; a tetrahedral array needs 4 channels (or 3 for the degraded "
+                "mode)"
+            )
+        nyq = self.fs / 2
+        if options.band_hz is not None and options.band_hz[1] > nyq:
+            raise LocateError(
+                f"band {options.band_hz[0]:g}:{options.band_hz[1]:g} Hz reaches above the Nyquist "
+                f"frequency {nyq:g} Hz of this {self.fs:g} Hz capture; choose HI below {nyq:g}"
+            )
+        self.pos = g.centred_m
+        self.transit_s = g.max_transit_s(options.speed_m_s)
+        self.buf = np.zeros((0, len(self.sensor_channel)))
+        self.buf_start = 0  # absolute sample index of buf[0]
+        self.n_fed = 0
+        self.skipped_nonfinite = 0
+        # continuous
+        self.block_n = max(16, int(round(options.block_s * self.fs)))
+        self.next_block = 0
+        # ping
+        self.frame_n = max(int(round(0.5 * self.fs)), 8 * int(math.ceil(self.transit_s * self.fs)))
+        self.head_n = int(round(0.06 * self.fs))  # detector warm-up before each frame
+        self.tail_n = int(round(0.03 * self.fs)) + int(math.ceil(self.transit_s * self.fs))
+        self.next_frame = 0
+        self.last_onset = -(10**18)
+        self.period_s = options.period_s
+        self.onsets: list[int] = []
+        self.noise_power: float | None = None
+
+    # feeding ---------------------------------------------------------------------------
+    def _sensor_block(self, block: NDArray) -> NDArray:
+        out = np.zeros((block.shape[0], len(self.sensor_channel)))
+        for k, c in enumerate(self.sensor_channel):
+            if c >= 0:
+                out[:, k] = block[:, c]
+        return out
+
+    def feed(self, block: NDArray) -> list[Estimate]:
+        """Add samples (shape (n, n_channels), capture order); return the estimates now complete."""
+        x = self._sensor_block(np.asarray(block, dtype=np.float64).reshape(len(block), -1))
+        self.buf = np.concatenate([self.buf, x]) if self.buf.size else x
+        self.n_fed += x.shape[0]
+        return self._drain(final=False)
+
+    def flush(self) -> list[Estimate]:
+        """Process what is left at the end of the input."""
+        return self._drain(final=True)
+
+    def _take(self, start: int, stop: int) -> NDArray:
+        a = max(start, self.buf_start) - self.buf_start
+        b = min(stop, self.n_fed) - self.buf_start
+        return self.buf[a:b]
+
+    def _trim(self, keep_from: int) -> None:
+        cut = keep_from - self.buf_start
+        if cut > 0:
+            self.buf = self.buf[cut:]
+            self.buf_start = keep_from
+
+    def _drain(self, final: bool) -> list[Estimate]:
+        out: list[Estimate] = []
+        if self.mode == "continuous":
+            while self.next_block + self.block_n <= self.n_fed or (
+                final and self.next_block < self.n_fed
+            ):
+                a = self.next_block
+                b = min(a + self.block_n, self.n_fed)
+                if b - a >= max(16, self.block_n // 4):
+                    out.append(self._continuous(self._take(a, b), a))
+                self.next_block = a + self.block_n
+            self._trim(self.next_block)
+        else:
+            while self.next_frame + self.frame_n + self.tail_n <= self.n_fed or (
+                final and self.next_frame < self.n_fed
+            ):
+                out.extend(self._ping_frame(self.next_frame))
+                self.next_frame += self.frame_n
+            self._trim(max(0, self.next_frame - self.head_n))
+        return out
+
+    # shared pieces ---------------------------------------------------------------------
+    def _health(self, x: NDArray):
+        h = dsp.channel_health(x)
+        chans = []
+        for k, c in enumerate(self.sensor_channel):
+            chans.append(
+                {
+                    "sensor": solver.VERTEX_NAMES[k] if k < 4 and self.o.geometry.n_sensors == 4 else k,
+                    "channel": c if c >= 0 else None,
+                    "rms_dbfs": _num(20 * np.log10(h.rms[k])) if c >= 0 and h.rms[k] > 0 else None,
+                    "clip_fraction": _num(h.clip_fraction[k]) if c >= 0 else None,
+                    "nonfinite": int(h.n_nonfinite[k]) if c >= 0 else 0,
+                    "ok": bool(h.ok[k] and c >= 0),
+                    "state": "missing" if c < 0 else (
+                        "nonfinite" if h.n_nonfinite[k] else "dead" if h.dead[k] else
+                        "clipped" if h.clipped[k] else "ok"),
+                }
+            )
+        return h, chans
+
+    def _auto_band(self, x: NDArray) -> tuple[float, float]:
+        if self.o.band_hz is not None:
+            return self.o.band_hz
+        # the band where the summed power spectrum is within 30 dB of its peak
+        n = x.shape[0]
+        spec = np.sum(np.abs(np.fft.rfft(x * np.hanning(n)[:, None], axis=0)) ** 2, axis=1)
+        f = np.fft.rfftfreq(n, 1 / self.fs)
+        w = max(1, n // 256)
+        sm = np.convolve(spec, np.ones(w) / w, mode="same")
+        sm[f < 20.0] = 0.0
+        top = sm.max()
+        if not top > 0:
+            return (0.0, self.fs / 2)
+        idx = np.nonzero(sm >= top * 1e-3)[0]
+        lo = float(f[idx[0]])
+        hi = float(min(f[idx[-1]], 0.98 * self.fs / 2))
+        return (lo, hi) if hi > lo else (0.0, self.fs / 2)
+
+    def _condition(self, x: NDArray, band: tuple[float, float]) -> NDArray:
+        y = dsp.remove_dc(x)
+        lo, hi = band
+        if lo > 0 or hi < 0.98 * self.fs / 2:
+            y = dsp.bandpass(y, self.fs, lo if lo > 0 else None, hi if hi < 0.98 * self.fs / 2 else None)
+        if self.o.limiter:
+            y = dsp.limit(y, self.o.limiter)
+        return y
+
+    def _solve(self, delays_s: NDArray, use: NDArray, sigma_s: float, est: Estimate) -> Estimate:
+        """Per-channel delays of the sensors ``use`` -> a direction, filled into ``est``."""
+        o = self.o
+        c = o.speed_m_s
+        idx = np.nonzero(use)[0]
+        if len(idx) >= 4:
+            g = o.geometry if len(idx) == o.geometry.n_sensors else o.geometry.subset(idx)
+            method = o.method if (o.method != "simplex" or g.is_regular_tetrahedron) else "farfield"
+            s = solver.solve_delays(delays_s, g, c, method, sigma_s=sigma_s, min_range_m=o.min_range_m)
+            est.mode = "full"
+            est.method = method
+            if not s.ok:
+                est.status = "no_source"
+                est.reason = "the delays give no direction (" + ", ".join(solver.flag_names(s.flags)) + ")"
+                est.flags = solver.flag_names(s.flags)
+                return est
+            est.azimuth_deg = math.degrees(float(s.azimuth))
+            est.elevation_deg = math.degrees(float(s.elevation))
+            est.range_m = float(s.range_m)
+            est.azimuth_std_deg = math.degrees(float(s.azimuth_std))
+            est.elevation_std_deg = math.degrees(float(s.elevation_std))
+            est.consistency = float(s.consistency)
+            est.flags = solver.flag_names(s.flags)
+        else:
+            d = solver.solve_degraded(delays_s * c, o.geometry, tuple(int(i) for i in idx),
+                                      height_sign=o.height_sign)
+            est.mode = "degraded"
+            est.method = "face"
+            est.azimuth_deg = math.degrees(float(d.azimuth))
+            est.elevation_deg = math.degrees(float(d.elevation))
+            m = d.mirror
+            est.mirror_azimuth_deg = math.degrees(float(np.mod(np.arctan2(m[1], m[0]), 2 * np.pi)))
+            est.mirror_elevation_deg = math.degrees(float(np.arctan2(m[2], np.hypot(m[0], m[1]))))
+            est.flags = solver.flag_names(d.flags)
+            if not np.all(np.isfinite(d.direction)):
+                est.status = "no_source"
+                est.reason = "the three working channels give no direction"
+        return est
+
+    def _choose_sensors(self, h) -> tuple[NDArray, str | None]:
+        ok = h.ok & self.available
+        if ok.sum() >= 3:
+            return ok, None
+        # clipping alone does not stop delay estimation: use clipped channels if needed
+        usable = ~h.dead & (h.n_nonfinite == 0) & self.available
+        if usable.sum() >= 3:
+            return usable, None
+        return ok, f"only {int(usable.sum())} working channel(s); at least 3 are needed"
+
+    # continuous mode -------------------------------------------------------------------
+    def _continuous(self, x: NDArray, start: int) -> Estimate:
+        n = x.shape[0]
+        est = Estimate(time_s=(start + n / 2) / self.fs, status="ok", kind="continuous",
+                       method=self.o.method, samples=(start, start + n))
+        h, est.channels = self._health(x)
+        if np.any(h.n_nonfinite[self.available] > 0):
+            self.skipped_nonfinite += 1
+            est.status, est.reason = "bad_block", "non-finite samples (NaN or inf): block skipped"
+            return est
+        if np.all(h.dead | ~self.available):
+            est.status, est.reason = "no_source", "silence: no signal on any channel"
+            return est
+        use, why = self._choose_sensors(h)
+        if why:
+            est.status, est.reason = "no_source", why
+            return est
+        band = self._auto_band(x[:, use])
+        y = self._condition(x[:, use], band)
+        pos = self.pos[use]
+        margin = 2.0 / self.fs
+        pd = dsp.pair_delays(y, self.fs, max_lag_s=dsp.pair_max_lags_s(pos, self.o.speed_m_s, margin_s=margin),
+                             weighting=self.o.weighting, band_hz=band)
+        bins = max(1.0, n * (band[1] - band[0]) / self.fs)
+        lags = max(2.0, 2 * (self.transit_s + margin) * self.fs)
+        noise_peak = math.sqrt(2.0 * math.log(lags) / bins)
+        peak = float(np.mean(pd.peak))
+        if not peak > PEAK_OVER_NOISE * noise_peak:
+            est.status = "no_source"
+            est.reason = f"no coherent source (mean GCC peak {peak:.3f}, noise level {noise_peak:.3f})"
+            return est
+        fused = dsp.fuse_pair_delays(pd.delays_s)
+        # residual of 6 pairs over 3 free delays estimates the per-channel delay noise
+        sigma = max(float(fused.residual_rms_s), 1e-4 / self.fs)
+        est = self._solve(fused.delays_s, use, sigma, est)
+        if est.status == "ok":
+            q = min(1.0, peak)
+            if est.consistency is not None:
+                q *= math.exp(-abs(est.consistency - 1.0) / 0.2)
+            est.quality = q
+            if np.any(pd.at_bound):
+                est.flags = [*est.flags, "delay_at_bound"]
+        return est
+
+    # ping mode -------------------------------------------------------------------------
+    def _ping_frame(self, frame_start: int) -> list[Estimate]:
+        a = max(0, frame_start - self.head_n)
+        b = min(frame_start + self.frame_n + self.tail_n, self.n_fed)
+        x = self._take(a, b)
+        if x.shape[0] < 16:
+            return []
+        finite = np.all(np.isfinite(x), axis=1)
+        xd = np.where(finite[:, None], x, 0.0)
+        det_band = self.o.band_hz or self._auto_band(xd[:, self.available] if xd.shape[0] > 64 else xd)
+        y = dsp.remove_dc(xd[:, self.available])
+        if det_band[0] > 0 or det_band[1] < 0.98 * self.fs / 2:
+            y = dsp.bandpass(y, self.fs, det_band[0] if det_band[0] > 0 else None,
+                             det_band[1] if det_band[1] < 0.98 * self.fs / 2 else None)
+        holdoff = 0.8 * self.period_s if self.period_s else 0.05
+        onsets = dsp.detect_pings(y, self.fs, period_s=self.period_s, holdoff_s=None if self.period_s else holdoff,
+                                  threshold_db=PING_THRESHOLD_DB)
+        out = []
+        for o_rel in onsets:
+            o_abs = int(o_rel) + a
+            if not (frame_start <= o_abs < frame_start + self.frame_n):
+                continue
+            if o_abs - self.last_onset < holdoff * self.fs:
+                continue
+            self.last_onset = o_abs
+            self.onsets.append(o_abs)
+            if self.period_s is None and len(self.onsets) >= 3:
+                d = np.diff(self.onsets[-5:]) / self.fs
+                if np.ptp(d) < 0.1 * np.median(d):
+                    self.period_s = float(np.median(d))
+            out.append(self._ping(o_abs, det_band))
+        return out
+
+    def _ping(self, onset: int, band: tuple[float, float]) -> Estimate:
+        fs = self.fs
+        pre = int(round(2e-3 * fs))
+        post = int(round(6e-3 * fs)) + int(math.ceil(self.transit_s * fs))
+        a = max(self.buf_start, onset - pre)
+        seg = self._take(a, onset + post)
+        est = Estimate(time_s=onset / fs, status="ok", kind="ping", method=self.o.method,
+                       samples=(a, a + seg.shape[0]))
+        h, est.channels = self._health(seg)
+        if np.any(h.n_nonfinite[self.available] > 0):
+            self.skipped_nonfinite += 1
+            est.status, est.reason = "bad_block", "non-finite samples (NaN or inf) in the ping: skipped"
+            return est
+        use, why = self._choose_sensors(h)
+        if why:
+            est.status, est.reason = "no_source", why
+            return est
+        x = dsp.remove_dc(seg[:, use])
+        pos = self.pos[use]
+        c = self.o.speed_m_s
+        carrier = self.o.carrier_hz
+        if carrier is None:
+            carrier = _narrowband_carrier(x[pre:], fs)
+        if carrier:
+            try:
+                pdl = dsp.pinger_delays(x, fs, carrier, pos, c, window_s=self.o.edge_window_s,
+                                        threshold_db=PING_THRESHOLD_DB)
+            except ValueError as exc:
+                est.status, est.reason = "no_source", f"ping not usable: {exc}"
+                return est
+            delays = pdl.delays_s
+            sigma = max(float(pdl.residual_rms_s), 1e-4 / fs)
+            est.time_s = (a + pdl.start) / fs
+            est = self._solve(delays, use, sigma, est)
+            if est.status == "ok":
+                r = pdl.resolution
+                margin = r.runner_up_cost - r.cost
+                q = float(np.mean(pdl.coherence))
+                if math.isfinite(margin) and margin < 4.0:
+                    est.flags = [*est.flags, "cycle_ambiguous"]
+                    q *= max(0.0, margin / 4.0)
+                est.quality = max(0.0, min(1.0, q))
+            return est
+        # broadband pulse: GCC on the gate opened by the first arrival
+        y = self._condition(x, band)
+        gt = dsp.gate(y, fs, self.transit_s, margin_s=2.0 / fs, window_s=max(self.o.edge_window_s, 2e-3),
+                      pre_s=5e-4, threshold_db=PING_THRESHOLD_DB)
+        if gt is None:
+            est.status, est.reason = "no_source", "no first arrival found in the ping"
+            return est
+        z = gt.apply(y)
+        est.time_s = (a + gt.first_sample) / fs
+        pd = dsp.pair_delays(z, fs, max_lag_s=dsp.pair_max_lags_s(pos, c, margin_s=2.0 / fs),
+                             weighting=self.o.weighting, band_hz=band)
+        fused = dsp.fuse_pair_delays(pd.delays_s)
+        sigma = max(float(fused.residual_rms_s), 1e-4 / fs)
+        est = self._solve(fused.delays_s, use, sigma, est)
+        if est.status == "ok":
+            q = min(1.0, float(np.mean(pd.peak)))
+            if est.consistency is not None:
+                q *= math.exp(-abs(est.consistency - 1.0) / 0.2)
+            est.quality = q
+        return est
+
+
+def _narrowband_carrier(x: NDArray, fs: float) -> float:
+    """The carrier of a tone burst, or 0.0 when the pulse is broadband.
+
+    Narrowband: at least 80 % of the pulse's energy within +-10 % of the
+    frequency of the spectral peak.
+    """
+    n = min(x.shape[0], int(round(5e-3 * fs)))
+    if n < 32:
+        return 0.0
+    seg = x[:n] * np.hanning(n)[:, None]
+    nf = 1 << int(math.ceil(math.log2(4 * n)))
+    p = np.sum(np.abs(np.fft.rfft(seg, nf, axis=0)) ** 2, axis=1)
+    f = np.fft.rfftfreq(nf, 1 / fs)
+    p[f < 20] = 0
+    k = int(np.argmax(p))
+    f0 = float(f[k])
+    if f0 <= 0:
+        return 0.0
+    near = np.abs(f - f0) <= 0.1 * f0
+    return f0 if p[near].sum() >= 0.8 * p.sum() else 0.0
+
+
+# -- files -------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CaptureInfo:
+    path: str
+    fs_hz: float
+    n_channels: int
+    frames: int
+    format: str
+    subtype: str
+
+    @property
+    def duration_s(self) -> float:
+        return self.frames / self.fs_hz
+
+
+def open_capture(path: str | os.PathLike):
+    """Open a capture with soundfile; clear errors for missing, empty or unreadable files."""
+    import soundfile as sf
+
+    p = os.fspath(path)
+    if not os.path.exists(p):
+        raise LocateError(f"capture {p!r} does not exist")
+    if os.path.isdir(p):
+        raise LocateError(f"capture {p!r} is a folder; give a sound file (WAV, FLAC, ...)")
+    if os.path.getsize(p) == 0:
+        raise LocateError(f"capture {p!r} is empty (0 bytes)")
+    try:
+        f = sf.SoundFile(p)
+    except (sf.LibsndfileError, RuntimeError, TypeError) as exc:
+        raise LocateError(f"capture {p!r} is not a sound file soundfile can read: {exc}") from None
+    if f.frames <= 0:
+        f.close()
+        raise LocateError(f"capture {p!r} has a header but no samples")
+    return f
+
+
+def decide_mode(x: NDArray, fs_hz: float) -> str:
+    """``ping`` when the capture is pulsed (short loud events over a quiet floor), else ``continuous``."""
+    y = dsp.remove_dc(np.where(np.isfinite(x), x, 0.0))
+    env = dsp.energy_envelope(y, fs_hz, smooth_s=1e-3)
+    if not np.any(env > 0):
+        return "continuous"
+    floor = np.percentile(env, 20)
+    loud = env > max(floor, 1e-30) * 10 ** (PING_THRESHOLD_DB / 10)
+    duty = float(np.mean(loud))
+    if 0 < duty < 0.3:
+        onsets = dsp.detect_pings(y, fs_hz, threshold_db=PING_THRESHOLD_DB)
+        if len(onsets) >= 1:
+            return "ping"
+    return "continuous"
+
+
+def locate_file(
+    path: str | os.PathLike,
+    options: LocateOptions,
+    *,
+    read_block_s: float = 1.0,
+    progress: Callable[[int, int], None] | None = None,
+    summary: dict | None = None,
+) -> Iterator[Estimate]:
+    """Estimates from a capture file, read in blocks (bounded memory).
+
+    Parameters
+    ----------
+    path : str or path
+        WAV, FLAC or anything soundfile reads; any rate; int or float samples.
+    options : LocateOptions
+    read_block_s : float
+        Seconds read at a time.
+    progress : callable(frames_done, frames_total), optional
+    summary : dict, optional
+        Filled with ``mode``, ``fs_hz``, ``n_channels``, ``duration_s``,
+        ``skipped_nonfinite`` (blocks or pings skipped), ``estimates``.
+    """
+    f = open_capture(path)
+    with f:
+        fs = float(f.samplerate)
+        if options.band_hz is not None and options.band_hz[1] > fs / 2:
+            raise LocateError(
+                f"band {options.band_hz[0]:g}:{options.band_hz[1]:g} Hz reaches above the Nyquist "
+                f"frequency {fs / 2:g} Hz of this {fs:g} Hz capture; choose HI below {fs / 2:g}"
+            )
+        if f.channels < 3:
+            raise LocateError(
+                f"capture has {f.channels} channel(s); a tetrahedral array needs 4 (or 3 for the "
+                "degraded mode)"
+            )
+        mode = options.mode
+        n_read = max(1, int(round(read_block_s * fs)))
+        first = None
+        if mode == "auto":
+            first = f.read(min(f.frames, int(round(2.0 * fs))), dtype="float64", always_2d=True)
+            mode = decide_mode(first, fs)
+        core = BlockCore(options, fs, f.channels, mode)
+        done = 0
+        total = f.frames
+        n_est = 0
+        try:
+            if first is not None:
+                done += first.shape[0]
+                for e in core.feed(first):
+                    n_est += 1
+                    yield e
+                if progress:
+                    progress(done, total)
+            while True:
+                try:
+                    blk = f.read(n_read, dtype="float64", always_2d=True)
+                except RuntimeError as exc:  # truncated or corrupt data
+                    raise LocateError(f"capture {f.name!r}: reading stopped at frame {done}: {exc}") from None
+                if blk.shape[0] == 0:
+                    break
+                done += blk.shape[0]
+                for e in core.feed(blk):
+                    n_est += 1
+                    yield e
+                if progress:
+                    progress(done, total)
+            for e in core.flush():
+                n_est += 1
+                yield e
+        finally:
+            if summary is not None:
+                summary.update(mode=mode, fs_hz=fs, n_channels=f.channels, duration_s=done / fs,
+                               frames_read=done, frames_expected=total,
+                               skipped_nonfinite=core.skipped_nonfinite, estimates=n_est)
