@@ -8,7 +8,8 @@ import sys
 
 import solver
 
-from .locate import Estimate, LocateError, LocateOptions, locate_file
+from .files import locate_file
+from .locate import Estimate, LocateError, LocateOptions
 
 __all__ = ["add_locate", "parse_band", "print_table_header", "format_row", "plot_estimates"]
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -333,15 +334,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     try:
         return int(args.func(args) or 0)
-    except (CliError, solver.GeometryError, ValueError, OSError, RuntimeError) as exc:
-        print(f"tetraloc: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    except BrokenPipeError:  # e.g. `tetraloc locate ... | head`: the reader left, not an error
+        try:
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - keeps the interpreter's flush quiet
+        except OSError:  # pragma: no cover
+            pass
+        return 0
     except KeyboardInterrupt:
         print("tetraloc: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # e.g. `tetraloc sweep | head`
-        return 0
-
+    except (CliError, solver.GeometryError, ValueError, OSError, RuntimeError) as exc:
+        print(f"tetraloc: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

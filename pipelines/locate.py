@@ -21,8 +21,6 @@ Two modes:
 from __future__ import annotations
 
 import math
-import os
-from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,11 +33,10 @@ __all__ = [
     "LocateOptions",
     "Estimate",
     "BlockCore",
-    "CaptureInfo",
-    "open_capture",
-    "locate_file",
     "decide_mode",
     "LocateError",
+    "PEAK_OVER_NOISE",
+    "PING_THRESHOLD_DB",
 ]
 
 
@@ -548,42 +545,6 @@ def _narrowband_carrier(x: NDArray, fs: float) -> float:
     return f0 if p[near].sum() >= 0.8 * p.sum() else 0.0
 
 
-# -- files -------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class CaptureInfo:
-    path: str
-    fs_hz: float
-    n_channels: int
-    frames: int
-    format: str
-    subtype: str
-
-    @property
-    def duration_s(self) -> float:
-        return self.frames / self.fs_hz
-
-
-def open_capture(path: str | os.PathLike):
-    """Open a capture with soundfile; clear errors for missing, empty or unreadable files."""
-    import soundfile as sf
-
-    p = os.fspath(path)
-    if not os.path.exists(p):
-        raise LocateError(f"capture {p!r} does not exist")
-    if os.path.isdir(p):
-        raise LocateError(f"capture {p!r} is a folder; give a sound file (WAV, FLAC, ...)")
-    if os.path.getsize(p) == 0:
-        raise LocateError(f"capture {p!r} is empty (0 bytes)")
-    try:
-        f = sf.SoundFile(p)
-    except (sf.LibsndfileError, RuntimeError, TypeError) as exc:
-        raise LocateError(f"capture {p!r} is not a sound file soundfile can read: {exc}") from None
-    if f.frames <= 0:
-        f.close()
-        raise LocateError(f"capture {p!r} has a header but no samples")
-    return f
-
-
 def decide_mode(x: NDArray, fs_hz: float) -> str:
     """``ping`` when the capture is pulsed (short loud events over a quiet floor), else ``continuous``."""
     y = dsp.remove_dc(np.where(np.isfinite(x), x, 0.0))
@@ -598,79 +559,3 @@ def decide_mode(x: NDArray, fs_hz: float) -> str:
         if len(onsets) >= 1:
             return "ping"
     return "continuous"
-
-
-def locate_file(
-    path: str | os.PathLike,
-    options: LocateOptions,
-    *,
-    read_block_s: float = 1.0,
-    progress: Callable[[int, int], None] | None = None,
-    summary: dict | None = None,
-) -> Iterator[Estimate]:
-    """Estimates from a capture file, read in blocks (bounded memory).
-
-    Parameters
-    ----------
-    path : str or path
-        WAV, FLAC or anything soundfile reads; any rate; int or float samples.
-    options : LocateOptions
-    read_block_s : float
-        Seconds read at a time.
-    progress : callable(frames_done, frames_total), optional
-    summary : dict, optional
-        Filled with ``mode``, ``fs_hz``, ``n_channels``, ``duration_s``,
-        ``skipped_nonfinite`` (blocks or pings skipped), ``estimates``.
-    """
-    f = open_capture(path)
-    with f:
-        fs = float(f.samplerate)
-        if options.band_hz is not None and options.band_hz[1] > fs / 2:
-            raise LocateError(
-                f"band {options.band_hz[0]:g}:{options.band_hz[1]:g} Hz reaches above the Nyquist "
-                f"frequency {fs / 2:g} Hz of this {fs:g} Hz capture; choose HI below {fs / 2:g}"
-            )
-        if f.channels < 3:
-            raise LocateError(
-                f"capture has {f.channels} channel(s); a tetrahedral array needs 4 (or 3 for the "
-                "degraded mode)"
-            )
-        mode = options.mode
-        n_read = max(1, int(round(read_block_s * fs)))
-        first = None
-        if mode == "auto":
-            first = f.read(min(f.frames, int(round(2.0 * fs))), dtype="float64", always_2d=True)
-            mode = decide_mode(first, fs)
-        core = BlockCore(options, fs, f.channels, mode)
-        done = 0
-        total = f.frames
-        n_est = 0
-        try:
-            if first is not None:
-                done += first.shape[0]
-                for e in core.feed(first):
-                    n_est += 1
-                    yield e
-                if progress:
-                    progress(done, total)
-            while True:
-                try:
-                    blk = f.read(n_read, dtype="float64", always_2d=True)
-                except RuntimeError as exc:  # truncated or corrupt data
-                    raise LocateError(f"capture {f.name!r}: reading stopped at frame {done}: {exc}") from None
-                if blk.shape[0] == 0:
-                    break
-                done += blk.shape[0]
-                for e in core.feed(blk):
-                    n_est += 1
-                    yield e
-                if progress:
-                    progress(done, total)
-            for e in core.flush():
-                n_est += 1
-                yield e
-        finally:
-            if summary is not None:
-                summary.update(mode=mode, fs_hz=fs, n_channels=f.channels, duration_s=done / fs,
-                               frames_read=done, frames_expected=total,
-                               skipped_nonfinite=core.skipped_nonfinite, estimates=n_est)
