@@ -108,7 +108,8 @@ def add_locate(sub) -> None:
     p.set_defaults(func=_cmd_locate)
 
 
-def print_table_header(out=sys.stdout, extra: str = "") -> None:
+def print_table_header(out=None, extra: str = "") -> None:
+    out = sys.stdout if out is None else out
     print(f"{'time_s':>10} {'az_deg':>8} {'el_deg':>7} {'range_m':>9} {'az_std':>7} {'el_std':>7} "
           f"{'quality':>7} {'mode':>8}{extra}  notes", file=out)
 
