@@ -398,7 +398,7 @@ class BlockCore:
         if why:
             est.status, est.reason = "no_source", why
             return est
-        band = self._auto_band(x[:, use])
+        band = self._auto_band(dsp.remove_dc(x[:, use]))
         y = self._condition(x[:, use], band)
         pos = self.pos[use]
         margin = 2.0 / self.fs
