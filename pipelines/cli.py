@@ -103,22 +103,73 @@ def _cmd_sweep(args) -> int:
 def _add_demo(sub) -> None:
     p = sub.add_parser(
         "demo",
-        help="show what tetraloc does, on bundled or simulated data",
-        description="Runs the paper's simulation sweep with the simplex and the exact solver "
-                    "and prints both tables (a bundled capture is located once the file "
-                    "pipeline exists).",
+        help="locate the bundled sample captures and show the paper's sweep in brief",
+        description="Locates the sample captures shipped with tetraloc (a broadband source in air, "
+                    "a 37.5 kHz pinger in water with a surface echo, a near source with range) "
+                    "against their simulated truth, then prints the paper's simulation sweep for "
+                    "the simplex and the exact solver.",
     )
+    p.add_argument("--no-sweep", action="store_true", help="only the captures")
     p.set_defaults(func=_cmd_demo)
 
 
+#: bundled capture -> (array, speed m/s, method) it is located with
+_DEMO_CAPTURES = {
+    "noise_air": ("tetra:0.1", 343.0, "farfield"),
+    "pinger_water": ("tetra:0.05", 1482.0, "farfield"),
+    "near_source": ("tetra:0.5", 343.0, "exact"),
+}
+
+
 def _cmd_demo(args) -> int:
+    import numpy as np
+
+    from .files import locate_file
+    from .locate import LocateOptions
+    from .simulate import bundled_captures, truth_path
     from .sweep import format_table, run_sweep
 
-    print("tetraloc demo: the paper's simulation protocol (Section 8), exact range differences,")
-    print("positional error (Eq. 16) in cm per source distance.\n")
-    for method in ("simplex", "exact"):
-        print(format_table(run_sweep(method)))
+    caps = bundled_captures()
+    print("tetraloc demo: locating the bundled captures (data/README.md says how each was made)\n")
+    for name, (array, c, method) in _DEMO_CAPTURES.items():
+        path = caps.get(name)
+        if path is None:
+            print(f"{name}: not installed, skipped")
+            continue
+        with open(truth_path(path), encoding="utf-8") as fh:
+            truth = json.load(fh)
+        u = solver.direction_vector(math.radians(truth["azimuth_deg"]), math.radians(truth["elevation_deg"]))
+        opts = LocateOptions(geometry=solver.load_array(array), speed_m_s=c, method=method)
+        summary: dict = {}
+        ests = list(locate_file(path, opts, summary=summary))
+        ok = [e for e in ests if e.status == "ok"]
+        errs = []
+        for e in ok:
+            v = solver.direction_vector(math.radians(e.azimuth_deg), math.radians(e.elevation_deg))
+            errs.append(math.degrees(math.acos(min(1.0, float(np.dot(u, v))))))
+        rng = truth.get("range_m")
+        print(f"{name}: {os.path.basename(path)}, {summary['duration_s']:.2f} s at {summary['fs_hz']:g} Hz, "
+              f"--array {array} --speed-m-s {c:g} --method {method}")
+        print(f"  truth   azimuth {truth['azimuth_deg']:.2f} deg, elevation {truth['elevation_deg']:.2f} deg"
+              + (f", range {rng:g} m" if rng is not None and math.isfinite(rng) else ""))
+        if ok:
+            az = np.array([e.azimuth_deg for e in ok])
+            el = np.array([e.elevation_deg for e in ok])
+            line = (f"  located azimuth {np.median(az):.2f} deg, elevation {np.median(el):.2f} deg (median of "
+                    f"{len(ok)} {summary['mode']} estimates); error median {np.median(errs):.3f} deg, "
+                    f"worst {max(errs):.3f} deg")
+            ranges = [e.range_m for e in ok if e.range_m is not None and math.isfinite(e.range_m)]
+            if ranges:
+                line += f"; range {np.median(ranges):.3f} m"
+            print(line)
+        else:
+            print("  nothing located")
         print()
+    if not args.no_sweep:
+        print("The paper's simulation protocol (Section 8): positional error (Eq. 16) in cm per distance.\n")
+        for method in ("simplex", "exact"):
+            print(format_table(run_sweep(method)))
+            print()
     return 0
 
 

@@ -643,7 +643,12 @@ def bundled_captures() -> dict[str, str]:
     """
     from importlib.resources import files
 
-    root = files("pipelines._data")
+    try:
+        root = files("pipelines._data")  # installed: data/ ships as this package
+    except ModuleNotFoundError:  # running from a source checkout
+        from pathlib import Path
+
+        root = Path(__file__).resolve().parent.parent / "data"
     return {
         os.path.splitext(p.name)[0]: os.fspath(p)  # type: ignore[call-overload]
         for p in sorted(root.iterdir(), key=lambda q: q.name)
