@@ -614,7 +614,8 @@ def range_from_height(
     """
     h = np.asarray(height_m, dtype=np.float64)
     el = np.asarray(elevation, dtype=np.float64)
-    s = np.sin(el)
+    with np.errstate(invalid="ignore"):  # sin(inf) is NaN: reported as not observable
+        s = np.sin(el)
     obs = np.isfinite(h) & np.isfinite(s) & (np.abs(el) >= min_elevation)
     obs &= (np.sign(h) == np.sign(s)) | (h == 0)
     with np.errstate(divide="ignore", invalid="ignore"):
