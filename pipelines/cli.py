@@ -15,6 +15,8 @@ from collections.abc import Callable, Sequence
 
 import solver
 
+from ._json import dump_json  # noqa: F401  (re-exported: the subcommands print with it)
+
 __all__ = ["main", "build_parser"]
 
 EXIT_USAGE = 2
@@ -22,22 +24,6 @@ EXIT_USAGE = 2
 
 class CliError(Exception):
     """An error the user can fix; printed as one line."""
-
-
-def _json_safe(obj):
-    """Replace NaN and inf by None so that the JSON is valid everywhere."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    return obj
-
-
-def dump_json(obj) -> str:
-    """One line of strict JSON (no NaN)."""
-    return json.dumps(_json_safe(obj), allow_nan=False)
 
 
 # -- subcommands ------------------------------------------------------------------

@@ -63,6 +63,7 @@ from numpy.typing import ArrayLike, NDArray
 import solver
 from solver import ArrayGeometry
 
+from ._json import json_safe
 from ._signals import (
     SIGNAL_KINDS,
     WINDOWS,
@@ -656,18 +657,6 @@ def bundled_captures() -> dict[str, str]:
     }
 
 
-def _json_clean(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_clean(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _json_clean(obj.item())
-    return obj
-
-
 def check_output(path: str | os.PathLike, subtype: str | None = None) -> tuple[str, str]:
     """Check that ``path`` can take a capture in ``subtype``; return (format, subtype), e.g. ("FLAC", "PCM_16")."""
     path = os.fspath(path)
@@ -743,6 +732,6 @@ def write_capture(
     except (sf.LibsndfileError, RuntimeError) as exc:
         raise OSError(f"cannot write {path!r}: {exc}") from None
     with open(truth_path(path), "w", encoding="utf-8") as fh:
-        json.dump(_json_clean(truth), fh, indent=1, allow_nan=False)
+        json.dump(json_safe(truth), fh, indent=1, allow_nan=False)
         fh.write("\n")
     return truth
