@@ -8,12 +8,14 @@ is used (onsets, gates) and is the default where the block is long enough.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import signal
 
+from . import _kernels as K
 from ._checks import check_block, check_fs, check_positive
 
 __all__ = ["remove_dc", "design_bandpass", "bandpass", "StreamingBandpass"]
@@ -64,6 +66,10 @@ def design_bandpass(
     ndarray, shape (n_sections, 6)
         ``sos`` for :func:`scipy.signal.sosfilt` / ``sosfiltfilt``.
     """
+    return _checked_design(fs_hz, low_hz, high_hz, order)[0].copy()
+
+
+def _checked_design(fs_hz, low_hz, high_hz, order):
     fs = check_fs(fs_hz)
     nyq = fs / 2.0
     if int(order) != order or order < 1:
@@ -77,22 +83,47 @@ def design_bandpass(
             )
     if lo is None and hi is None:
         raise ValueError("give low_hz, high_hz or both (in Hz); both are None")
+    if lo is not None and hi is not None and not lo < hi:
+        raise ValueError(f"low_hz must be below high_hz; got low_hz={lo:g}, high_hz={hi:g}")
+    return _design(fs, lo, hi, int(order))
+
+
+@lru_cache(maxsize=64)
+def _design(fs: float, lo: float | None, hi: float | None, order: int):
+    """(sos, sosfilt_zi, default odd-pad length) of a checked design, computed once per design.
+
+    A pipeline filters every block with the same few designs; the Butterworth
+    design and its steady-state states cost more than filtering a short block.
+    The arrays are read-only (shared between calls).
+    """
     if lo is not None and hi is not None:
-        if not lo < hi:
-            raise ValueError(f"low_hz must be below high_hz; got low_hz={lo:g}, high_hz={hi:g}")
-        return signal.butter(int(order), [lo, hi], btype="bandpass", fs=fs, output="sos")
-    if lo is None:
-        return signal.butter(int(order), hi, btype="lowpass", fs=fs, output="sos")
-    return signal.butter(int(order), lo, btype="highpass", fs=fs, output="sos")
+        sos = signal.butter(order, [lo, hi], btype="bandpass", fs=fs, output="sos")
+    elif lo is None:
+        sos = signal.butter(order, hi, btype="lowpass", fs=fs, output="sos")
+    else:
+        sos = signal.butter(order, lo, btype="highpass", fs=fs, output="sos")
+    zi = signal.sosfilt_zi(sos)
+    # scipy.signal.sosfiltfilt's default padlen
+    pad = 3 * (2 * len(sos) + 1 - min(int((sos[:, 2] == 0).sum()), int((sos[:, 5] == 0).sum())))
+    sos = np.ascontiguousarray(sos, dtype=np.float64)
+    zi = np.ascontiguousarray(zi, dtype=np.float64)
+    sos.flags.writeable = False
+    zi.flags.writeable = False
+    return sos, zi, pad
 
 
-def _filter_columns(sos, x, zero_phase: bool):
+def _filter_columns(design, x, zero_phase: bool):
+    sos, zi, default_pad = design
     if not zero_phase:
-        return signal.sosfilt(sos, x, axis=0)
-    # forward-backward; shorten the edge padding for short blocks
-    default_pad = 3 * (2 * len(sos) + 1 - min((sos[:, 2] == 0).sum(), (sos[:, 5] == 0).sum()))
-    padlen = min(default_pad, x.shape[0] - 1)
-    return signal.sosfiltfilt(sos, x, axis=0, padlen=padlen)
+        return signal.sosfilt(sos.copy(), x, axis=0)  # scipy wants a writeable sos
+    # forward-backward (scipy.signal.sosfiltfilt, odd padding); shorter padding for short blocks
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    n, m = x.shape
+    padlen = min(default_pad, n - 1)
+    ext = np.empty((n + 2 * padlen, m))
+    out = np.empty((n, m))
+    K.sosfiltfilt(sos, zi, x, padlen, ext, out)
+    return out
 
 
 def bandpass(
@@ -127,10 +158,10 @@ def bandpass(
     ndarray, same shape and kind as ``block``
     """
     x = check_block(block, allow_complex=True, min_samples=2)
-    sos = design_bandpass(fs_hz, low_hz, high_hz, order=order)
+    d = _checked_design(fs_hz, low_hz, high_hz, order)
     if np.iscomplexobj(x):
-        return _filter_columns(sos, x.real, zero_phase) + 1j * _filter_columns(sos, x.imag, zero_phase)
-    return _filter_columns(sos, x, zero_phase)
+        return _filter_columns(d, x.real, zero_phase) + 1j * _filter_columns(d, x.imag, zero_phase)
+    return _filter_columns(d, x, zero_phase)
 
 
 class StreamingBandpass:
