@@ -150,15 +150,43 @@ def _zero_crossings_after(x, after, stop, out):
                     break
 
 
-def _interp_corr(psi_re, psi_im, omega, coef, tau):
+#: Bins between exact cos/sin evaluations when the bins are evenly spaced; the
+#: rotation recurrence in between adds at most a few ulps per bin.
+_RESEED = 32
+
+
+def _interp_corr(psi_re, psi_im, omega, coef, tau, step):
     """Band-limited interpolated correlation and its two derivatives at lag ``tau`` (samples).
 
-    f(tau) = sum_k coef_k Re(psi_k exp(j omega_k tau)).
+    f(tau) = sum_k coef_k Re(psi_k exp(j omega_k tau)). With ``step > 0`` the
+    bins are evenly spaced by ``step`` (radians per sample): exp(j omega_k tau)
+    is then advanced by a rotation from bin to bin and recomputed exactly
+    every ``_RESEED`` bins (a cos and a sin per bin cost most of the time
+    otherwise); with ``step = 0`` every bin's cos and sin are evaluated.
     """
     f0 = 0.0
     f1 = 0.0
     f2 = 0.0
-    for k in range(omega.shape[0]):
+    nk = omega.shape[0]
+    if step > 0.0:
+        rc = math.cos(step * tau)
+        rs = math.sin(step * tau)
+        for k0 in range(0, nk, _RESEED):
+            ph = omega[k0] * tau
+            cs = math.cos(ph)
+            sn = math.sin(ph)
+            k1 = min(k0 + _RESEED, nk)
+            for k in range(k0, k1):
+                w = omega[k]
+                re = psi_re[k] * cs - psi_im[k] * sn
+                im = psi_re[k] * sn + psi_im[k] * cs
+                c = coef[k]
+                f0 += c * re
+                f1 -= c * w * im
+                f2 -= c * w * w * re
+                cs, sn = cs * rc - sn * rs, sn * rc + cs * rs
+        return f0, f1, f2
+    for k in range(nk):
         w = omega[k]
         ph = w * tau
         cs = math.cos(ph)
@@ -172,6 +200,20 @@ def _interp_corr(psi_re, psi_im, omega, coef, tau):
     return f0, f1, f2
 
 
+def _even_step(omega):
+    """The spacing of ``omega`` if its entries are evenly spaced (to 1e-9 of a step), else 0."""
+    nk = omega.shape[0]
+    if nk < 2:
+        return 0.0
+    d = (omega[nk - 1] - omega[0]) / (nk - 1)
+    if not d > 0.0:
+        return 0.0
+    for k in range(1, nk):
+        if abs(omega[k] - omega[k - 1] - d) > 1e-9 * d:
+            return 0.0
+    return d
+
+
 def _gcc_refine(psi_re, psi_im, omega, coef, tau0, lo, hi, iters, out_tau, out_val):
     """Maximise the band-limited interpolated GCC of each pair near its integer peak.
 
@@ -183,6 +225,7 @@ def _gcc_refine(psi_re, psi_im, omega, coef, tau0, lo, hi, iters, out_tau, out_v
     within [lo, hi]. Writes the lag and f at the lag.
     """
     npair = psi_re.shape[0]
+    dw = _even_step(omega)
     for p in range(npair):
         a = tau0[p] - 1.0
         b = tau0[p] + 1.0
@@ -196,7 +239,7 @@ def _gcc_refine(psi_re, psi_im, omega, coef, tau0, lo, hi, iters, out_tau, out_v
         if tau > b:
             tau = b
         for _ in range(iters):
-            f0, f1, f2 = _interp_corr(psi_re[p], psi_im[p], omega, coef, tau)
+            f0, f1, f2 = _interp_corr(psi_re[p], psi_im[p], omega, coef, tau, dw)
             if f2 < 0.0:
                 step = -f1 / f2
             else:
@@ -214,7 +257,7 @@ def _gcc_refine(psi_re, psi_im, omega, coef, tau0, lo, hi, iters, out_tau, out_v
             tau = new
             if done:
                 break
-        f0, f1, f2 = _interp_corr(psi_re[p], psi_im[p], omega, coef, tau)
+        f0, f1, f2 = _interp_corr(psi_re[p], psi_im[p], omega, coef, tau, dw)
         out_tau[p] = tau
         out_val[p] = f0
 
@@ -299,11 +342,86 @@ def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax,
     out_stats[3] = count
 
 
+def _sosfiltfilt(sos, zi0, x, padlen, ext, out):
+    """Forward-backward second-order-section filter of every channel, as ``scipy.signal.sosfiltfilt``.
+
+    sos : (S, 6) sections with a0 = 1.  zi0 : (S, 2) steady-state state for a
+    unit step (``scipy.signal.sosfilt_zi``).  x : (N, M) samples, N > padlen.
+    padlen : odd-extension length at each end (``padtype="odd"``).  ext :
+    (N + 2 padlen, M) work space.  out : (N, M) the filtered samples.
+
+    The same arithmetic, in the same order, as scipy's ``sosfilt`` on the
+    odd-extended signal with initial states ``zi0 * ext[0]`` forward and
+    ``zi0 * y[-1]`` backward; the channels of one sample are filtered together
+    (they are independent), so the inner loop runs over contiguous memory.
+    """
+    n, m = x.shape
+    ns = sos.shape[0]
+    ne = n + 2 * padlen
+    for j in range(padlen):
+        for k in range(m):
+            ext[j, k] = 2.0 * x[0, k] - x[padlen - j, k]
+    for i in range(n):
+        for k in range(m):
+            ext[padlen + i, k] = x[i, k]
+    for j in range(padlen):
+        for k in range(m):
+            ext[padlen + n + j, k] = 2.0 * x[n - 1, k] - x[n - 2 - j, k]
+    z = np.empty((ns, 2, m))
+    cur = np.empty(m)
+    # forward, in place on ext
+    for s in range(ns):
+        for k in range(m):
+            z[s, 0, k] = zi0[s, 0] * ext[0, k]
+            z[s, 1, k] = zi0[s, 1] * ext[0, k]
+    for i in range(ne):
+        for k in range(m):
+            cur[k] = ext[i, k]
+        for s in range(ns):
+            b0 = sos[s, 0]
+            b1 = sos[s, 1]
+            b2 = sos[s, 2]
+            a1 = sos[s, 4]
+            a2 = sos[s, 5]
+            for k in range(m):
+                xc = cur[k]
+                xn = b0 * xc + z[s, 0, k]
+                z[s, 0, k] = b1 * xc - a1 * xn + z[s, 1, k]
+                z[s, 1, k] = b2 * xc - a2 * xn
+                cur[k] = xn
+        for k in range(m):
+            ext[i, k] = cur[k]
+    # backward from the end; keep the middle N samples
+    for s in range(ns):
+        for k in range(m):
+            z[s, 0, k] = zi0[s, 0] * ext[ne - 1, k]
+            z[s, 1, k] = zi0[s, 1] * ext[ne - 1, k]
+    for i in range(ne - 1, padlen - 1, -1):
+        for k in range(m):
+            cur[k] = ext[i, k]
+        for s in range(ns):
+            b0 = sos[s, 0]
+            b1 = sos[s, 1]
+            b2 = sos[s, 2]
+            a1 = sos[s, 4]
+            a2 = sos[s, 5]
+            for k in range(m):
+                xc = cur[k]
+                xn = b0 * xc + z[s, 0, k]
+                z[s, 0, k] = b1 * xc - a1 * xn + z[s, 1, k]
+                z[s, 1, k] = b2 * xc - a2 * xn
+                cur[k] = xn
+        if i < padlen + n:
+            for k in range(m):
+                out[i - padlen, k] = cur[k]
+
+
 def _compile(fn):
     return njit(fastmath=FASTMATH, cache=CACHE, nogil=True)(fn)
 
 
 _interp_corr = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_corr)
+_even_step = njit(fastmath=FASTMATH, cache=CACHE)(_even_step)
 
 health_stats = _compile(_health_stats)
 detect_onsets = _compile(_detect_onsets)
@@ -311,5 +429,7 @@ first_crossings = _compile(_first_crossings)
 zero_crossings_after = _compile(_zero_crossings_after)
 gcc_refine = _compile(_gcc_refine)
 cycle_search = _compile(_cycle_search)
+# no fast-math: the same rounding as scipy's sosfilt, so results do not move
+sosfiltfilt = njit(cache=CACHE, nogil=True)(_sosfiltfilt)
 
 __all__: list[str] = []
