@@ -141,3 +141,31 @@ def warmup() -> None:
     pair_delays(x, 1000.0, max_lag_s=0.005)
     pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float64) * 0.05
     resolve_cycles(np.zeros(4), np.zeros(4), 10_000.0, pos, 343.0)
+
+
+# -- sonar: pulse compression and echo detection (dsp/sonar.py) ------------------------------
+from .sonar import (  # noqa: E402
+    CFAR_MODES,
+    CfarMode,
+    MatchedFilter,
+    autocorrelation_envelope,
+    center_frequency_hz,
+    cfar_alpha,
+    cfar_threshold,
+    compressed_width_s,
+    matched_filter,
+    refine_peaks,
+)
+
+__all__ += [
+    "MatchedFilter",
+    "matched_filter",
+    "autocorrelation_envelope",
+    "compressed_width_s",
+    "center_frequency_hz",
+    "CfarMode",
+    "CFAR_MODES",
+    "cfar_alpha",
+    "cfar_threshold",
+    "refine_peaks",
+]
