@@ -204,8 +204,9 @@ def _cfar_pass(pw2, w, nt, ng, mode, cpi, pfa):
             cnt = c_lag + c_lead
             noise = (s_lag + s_lead) / cnt
         else:
-            m_lag = np.where(c_lag > 0, s_lag / c_lag, np.nan)
-            m_lead = np.where(c_lead > 0, s_lead / c_lead, np.nan)
+            # a side with fewer than half its cells (an edge, a blanked stretch) does not take part
+            m_lag = np.where(c_lag >= 0.5 * nt, s_lag / c_lag, np.nan)
+            m_lead = np.where(c_lead >= 0.5 * nt, s_lead / c_lead, np.nan)
             pick = np.fmax if mode == "go" else np.fmin
             noise = pick(m_lag, m_lead)
             # one side's worth of cells (the other side is only compared with it)
@@ -240,7 +241,9 @@ def cfar_threshold(
     mode : {"ca", "go", "so"}
         Noise estimate: the mean of both sides (``ca``), the larger (``go``,
         robust at clutter edges) or the smaller (``so``, resolves close
-        targets) of the two side means.
+        targets) of the two side means; for ``go`` and ``so`` a side with
+        fewer than half its training cells (an edge, a blanked stretch) is
+        left out.
     valid : array_like of bool, same shape as ``power``, optional
         Cells that may serve as training cells (False: blanked, e.g. the
         direct blast).
