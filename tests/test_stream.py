@@ -1,0 +1,383 @@
+"""Live input against a real JACK server (dummy driver, no sound card): tests/jack_rig.py.
+
+A feeder client plays a simulated four-channel capture into four JACK ports;
+``tetraloc listen`` and :class:`pipelines.stream.LiveStream` open the feeder
+as a four-input PortAudio device. Checked: the same directions as
+``tetraloc locate`` on the same capture, bit-exact samples and identical
+estimates from the block core, counted overflows with a slow consumer, clear
+device errors, Ctrl-C, and a bounded-time error when the server is killed
+(in subprocesses with a timeout, because PortAudio can hang on a dead server).
+
+Without jackd these tests fail (not skip) with the install command: CI must run them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+import jack_rig  # noqa: E402
+
+FS = 48_000
+PERIOD = 1024  # JACK frames per cycle = PortAudio block
+ARRAY = "tetra:0.1"
+C = 343.0
+AZ_DEG, EL_DEG = 60.0, 10.0
+CAPTURE_S = 2.0
+#: the issue's figure: mean angle between live and file directions
+MEAN_TOL_DEG = 0.1
+#: seconds a subprocess may take to end after the server is killed (watchdog 1 s + exit)
+KILL_TIMEOUT_S = 10.0
+LISTEN_TIMEOUT_S = 90.0
+FEEDER = "tetraloc_feeder"
+TWO_CH = "two_ch_feeder"
+
+
+# -- fixtures ----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    """A broadband source at (60, 10) deg, 40 dB SNR, 2 s at 48 kHz: float32 samples and a FLOAT WAV."""
+    import soundfile as sf
+
+    from pipelines import simulate as S
+
+    cap = S.simulate_capture(ARRAY, C, S.BandNoise(300.0, 12_000.0), azimuth=math.radians(AZ_DEG),
+                             elevation=math.radians(EL_DEG), fs_hz=FS, duration_s=CAPTURE_S, snr_db=40.0, seed=7)
+    x = cap.samples.astype(np.float32)
+    d = tmp_path_factory.mktemp("stream")
+    wav = d / "capture.wav"
+    sf.write(wav, x, FS, subtype="FLOAT")
+    npy = d / "capture.npy"
+    np.save(npy, x)
+    return {"x": x, "wav": str(wav), "npy": str(npy), "dir": d}
+
+
+@pytest.fixture(scope="module")
+def locate_ref(capture):
+    """``tetraloc locate --json`` on the capture: the reference directions."""
+    r = subprocess.run(["tetraloc", "locate", capture["wav"], "--array", ARRAY, "--speed-m-s", str(C),
+                        "--mode", "continuous", "--json", "--no-progress"],
+                       capture_output=True, text=True, timeout=LISTEN_TIMEOUT_S)
+    assert r.returncode == 0, r.stderr
+    return [json.loads(line) for line in r.stdout.splitlines()]
+
+
+@pytest.fixture(scope="module")
+def jack():
+    """A JACK server, a four-port feeder and a two-port feeder in this process; PortAudio sees them."""
+    why = jack_rig.jack_missing()
+    if why:
+        pytest.fail(why)
+    srv = jack_rig.JackServer(rate_hz=FS, period=PERIOD, name="tetraloc-test").start()
+    saved = {k: os.environ.get(k) for k in ("JACK_DEFAULT_SERVER", "JACK_NO_AUDIO_RESERVATION",
+                                            "JACK_NO_START_SERVER")}
+    os.environ.update(srv.env({}))
+    feeders = []
+    try:
+        feeders = [jack_rig.Feeder(FEEDER, 4), jack_rig.Feeder(TWO_CH, 2)]
+        from pipelines.stream import rescan_devices
+
+        rescan_devices()  # PortAudio lists JACK clients (and the JACK host API) only when it starts
+        yield {"server": srv, "feeder": feeders[0], "two": feeders[1], "env": srv.env()}
+    finally:
+        for f in feeders:
+            f.close()
+        if "sounddevice" in sys.modules:  # PortAudio must let go before its server stops
+            sd = sys.modules["sounddevice"]
+            while sd._initialized:
+                sd._terminate()
+        srv.stop()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _opts(**kw):
+    import solver
+    from pipelines.locate import LocateOptions
+
+    return LocateOptions(solver.load_array(ARRAY), C, mode="continuous", **kw)
+
+
+# -- helpers -----------------------------------------------------------------------------
+def _unit(az_deg, el_deg):
+    a, e = math.radians(az_deg), math.radians(el_deg)
+    return np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
+
+
+def _angle_deg(a: dict, b: dict) -> float:
+    u, v = _unit(a["azimuth_deg"], a["elevation_deg"]), _unit(b["azimuth_deg"], b["elevation_deg"])
+    return math.degrees(math.acos(max(-1.0, min(1.0, float(u @ v)))))
+
+
+def _align(live: list[dict], ref: list[dict], block_s: float = 0.1, max_lead_s: float = 1.0):
+    """Pair live estimates with the file's by time, for the leading offset (whole JACK periods) that fits best.
+
+    The live stream may start with silence before the feeder plays; its
+    time_s then runs ahead of the file's by that offset. Returns (offset_s,
+    pairs, mean angle in degrees).
+    """
+    ref_ok = [r for r in ref if r["status"] == "ok"]
+    live_ok = [e for e in live if e["status"] == "ok"]
+    best = None
+    for k in range(int(max_lead_s * FS / PERIOD) + 1):
+        off = k * PERIOD / FS
+        pairs = []
+        for e in live_ok:
+            t = e["time_s"] - off
+            r = min(ref_ok, key=lambda r: abs(r["time_s"] - t))
+            if abs(r["time_s"] - t) <= block_s / 2 + 1e-9:
+                pairs.append((e, r))
+        if len(pairs) < 0.9 * len(ref_ok):
+            continue
+        err = float(np.mean([_angle_deg(e, r) for e, r in pairs]))
+        if best is None or err < best[2]:
+            best = (off, pairs, err)
+    assert best is not None, f"no offset pairs the live estimates with the file's: {len(live_ok)} live, " \
+                             f"{len(ref_ok)} file estimates located"
+    return best
+
+
+def _listen_cmd(*extra: str) -> list[str]:
+    return ["tetraloc", "listen", "--array", ARRAY, "--speed-m-s", str(C), "--mode", "continuous", *extra]
+
+
+# -- tests -------------------------------------------------------------------------------
+def test_live_estimate_dict_has_overflows_and_latency():
+    from pipelines.stream import LiveEstimate
+
+    d = LiveEstimate(time_s=0.05, status="ok", overflows=3, latency_s=0.004).to_dict()
+    assert d["overflows"] == 3 and d["latency_s"] == 0.004
+    assert {"time_s", "azimuth_deg", "elevation_deg", "quality", "status"} <= set(d)
+
+
+def test_devices_lists_inputs_with_channels_and_rates(jack):
+    r = subprocess.run(["tetraloc", "devices", "--json"], env=jack["env"], capture_output=True, text=True,
+                       timeout=LISTEN_TIMEOUT_S)
+    assert r.returncode == 0, r.stderr
+    devs = {d["name"]: d for d in map(json.loads, r.stdout.splitlines())}
+    assert devs[FEEDER]["max_input_channels"] == 4, devs
+    assert devs[TWO_CH]["max_input_channels"] == 2, devs
+    assert devs[FEEDER]["rates_hz"] == [FS] and devs[FEEDER]["default_samplerate_hz"] == FS
+    table = subprocess.run(["tetraloc", "devices"], env=jack["env"], capture_output=True, text=True,
+                           timeout=LISTEN_TIMEOUT_S)
+    assert table.returncode == 0 and FEEDER in table.stdout and "fewer than 4 inputs" in table.stdout
+
+
+def test_listen_cli_matches_locate(jack, capture, locate_ref):
+    """``tetraloc listen --json`` on the capture played through JACK = ``tetraloc locate`` on the file."""
+    jack["feeder"].play(capture["x"])
+    r = subprocess.run(_listen_cmd("--device", FEEDER, "--duration", str(CAPTURE_S + 0.5), "--json"),
+                       env=jack["env"], capture_output=True, text=True, timeout=LISTEN_TIMEOUT_S)
+    assert r.returncode == 0, r.stderr
+    assert jack["feeder"].done.is_set(), "the feeder did not play the whole capture"
+    live = [json.loads(line) for line in r.stdout.splitlines()]
+    off, pairs, err = _align(live, locate_ref)
+    print(f"listen vs locate: {len(pairs)} pairs, leading offset {off:.4f} s, mean angle {err:.2e} deg, "
+          f"latency median {np.median([e['latency_s'] for e in live]):.4f} s")
+    assert err <= MEAN_TOL_DEG, f"mean angle between listen and locate {err:.4f} deg > {MEAN_TOL_DEG}"
+    assert all(e["overflows"] == 0 for e in live), [e["overflows"] for e in live]
+    assert all(e["latency_s"] is not None and e["latency_s"] >= 0 for e in live)
+    assert "0 overflow(s)" in r.stderr
+
+
+def test_api_iterator_identical_samples_identical_estimates(jack, capture, locate_ref):
+    """The API receives the capture bit-exactly, and its estimates equal the core's on those samples."""
+    from pipelines.locate import BlockCore
+    from pipelines.stream import LiveStream
+
+    x = capture["x"]
+    blocks: list[tuple[int, np.ndarray]] = []
+    jack["feeder"].play(x)
+    with LiveStream(_opts(), FEEDER, duration_s=CAPTURE_S + 0.5,
+                    on_block=lambda b, i: blocks.append((i, b.copy()))) as s:
+        live = list(s)
+        stats = s.stats
+    rec = np.concatenate([b for _, b in blocks])
+    assert [i for i, _ in blocks] == list(np.cumsum([0] + [len(b) for _, b in blocks[:-1]]))
+    assert rec.shape[0] == int(round((CAPTURE_S + 0.5) * FS))
+    lead = int(np.argmax(np.any(rec != 0, axis=1)))
+    assert np.array_equal(rec[lead:lead + len(x)], x), "samples through JACK differ from the capture"
+    assert not np.any(rec[:lead]) and not np.any(rec[lead + len(x):])
+    # identical samples -> identical estimates, whatever the chunking (here 4800-frame pieces)
+    core = BlockCore(_opts(), FS, 4, "continuous")
+    ref = [e for k in range(0, len(rec), 4800) for e in core.feed(rec[k:k + 4800])] + core.flush()
+    got = [{k: v for k, v in e.to_dict().items() if k not in ("overflows", "latency_s")} for e in live]
+    assert got == [e.to_dict() for e in ref]
+    assert stats["overflows"] == 0 and all(e.overflows == 0 for e in live), stats
+    # and the same directions as `tetraloc locate` on the file
+    off, pairs, err = _align([e.to_dict() for e in live], locate_ref)
+    assert abs(off - lead / FS) < 1e-9, (off, lead)
+    print(f"API vs locate: leading silence {lead} frames, mean angle {err:.2e} deg over {len(pairs)}")
+    assert err <= MEAN_TOL_DEG
+
+
+def test_api_callback_option(jack, capture, locate_ref):
+    from pipelines.stream import LiveStream
+
+    got = []
+    jack["feeder"].play(capture["x"])
+    s = LiveStream(_opts(), FEEDER, duration_s=CAPTURE_S + 0.3, on_estimate=got.append)
+    with s:
+        assert s.wait(timeout_s=LISTEN_TIMEOUT_S)
+        with pytest.raises(Exception, match="on_estimate"):
+            next(iter(s))
+    off, pairs, err = _align([e.to_dict() for e in got], locate_ref)
+    assert err <= MEAN_TOL_DEG and s.stats["overflows"] == 0
+    assert s.stats["estimates"] == len(got) == 23  # 2.3 s in 0.1 s blocks
+
+
+def test_slow_consumer_counts_dropped_blocks_and_goes_on(jack, capture):
+    """A reader that stalls: the worker waits, the callback drops blocks (counted), the stream survives."""
+    from pipelines.stream import LiveStream
+
+    jack["feeder"].play(capture["x"], loop=True)
+    live = []
+    try:
+        with LiveStream(_opts(), FEEDER, duration_s=3.0, queue_blocks=4, estimate_queue=1) as s:
+            for e in s:
+                live.append(e)
+                if len(live) == 3:
+                    time.sleep(0.6)  # about 28 blocks of audio arrive meanwhile; the queue holds 4
+    finally:
+        jack["feeder"].stop_playing()
+    st = s.stats
+    print(f"slow consumer: {st}")
+    assert st["dropped_blocks"] > 0 and st["overflows"] >= st["dropped_blocks"], st
+    assert live[-1].overflows == st["overflows"] and live[0].overflows == 0
+    lost = [e for e in live if "dropped_samples" in e.flags]
+    assert lost and all(e.status == "bad_block" and "lost" in e.reason for e in lost)
+    # the time base kept running through the gap: 3 s of 0.1 s blocks, every one accounted for
+    assert [round(e.time_s, 4) for e in live] == [round(0.05 + 0.1 * k, 4) for k in range(30)]
+    after = [e for e in live if e.time_s > lost[-1].time_s]
+    assert after and all(e.status == "ok" for e in after[1:]), [(e.time_s, e.status) for e in after]
+
+
+def test_slow_audio_callback_counts_input_overflow(jack, capture):
+    """PortAudio's ``input_overflow`` (a late callback: 80 ms once) is counted and the stream goes on."""
+    from pipelines.stream import LiveStream
+
+    class LateOnce(LiveStream):
+        slept = False
+
+        def _audio_callback(self, indata, frames, time_info, status):
+            if self._callbacks == 20 and not self.slept:
+                self.slept = True
+                time.sleep(0.08)
+            super()._audio_callback(indata, frames, time_info, status)
+
+    jack["feeder"].play(capture["x"], loop=True)
+    try:
+        with LateOnce(_opts(), FEEDER, duration_s=2.0) as s:
+            live = list(s)
+    finally:
+        jack["feeder"].stop_playing()
+    st = s.stats
+    print(f"late callback: {st}")
+    assert st["input_overflows"] >= 1 and live[-1].overflows >= 1, st
+    assert len(live) == 20 and sum(e.status == "ok" for e in live) >= 18
+
+
+def test_device_errors_name_what_the_device_has(jack):
+    from pipelines.stream import StreamError, find_input_device
+
+    with pytest.raises(StreamError, match=r"has 2 input channel\(s\); the array needs 4"):
+        find_input_device(TWO_CH, 4)
+    with pytest.raises(StreamError, match=r"cannot record 4 channels at 44100 Hz.*default rate is 48000 Hz, "
+                                          r"rates it can do: 48000"):
+        find_input_device(FEEDER, 4, 44100)
+    with pytest.raises(StreamError, match=rf"no input device 'no such card'; input devices: .*{FEEDER}"):
+        find_input_device("no such card", 4)
+    d, fs = find_input_device(FEEDER, 4)
+    assert d.name == FEEDER and fs == FS
+    assert find_input_device(d.index, 4)[0] == d and find_input_device(str(d.index), 4)[0] == d
+    r = subprocess.run(_listen_cmd("--device", TWO_CH, "--duration", "1"), env=jack["env"],
+                       capture_output=True, text=True, timeout=LISTEN_TIMEOUT_S)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines()[-1].startswith("tetraloc: error: input device") and \
+        "has 2 input channel(s)" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_ctrl_c_stops_cleanly(jack):
+    p = subprocess.Popen(_listen_cmd("--device", FEEDER, "--json"), env=jack["env"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(3):
+            assert json.loads(p.stdout.readline())["status"] in ("ok", "no_source")
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=KILL_TIMEOUT_S)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 130, err
+    assert "stopped by Ctrl-C" in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_server_killed_mid_stream_ends_with_error(capture, sig):
+    """Own server, a feeder process and ``tetraloc listen``; the server dies: a clear error in bounded time."""
+    why = jack_rig.jack_missing()
+    if why:
+        pytest.fail(why)
+    srv = jack_rig.JackServer(rate_hz=FS, period=PERIOD, name="tetraloc-test-kill").start()
+    env = srv.env()
+    feeder = listen = None
+    try:
+        feeder = subprocess.Popen([sys.executable, jack_rig.__file__, "feed", capture["npy"], "--name", FEEDER,
+                                   "--loop"], env=env, stdout=subprocess.PIPE, text=True)
+        assert feeder.stdout.readline().startswith("ready"), "the feeder did not start"
+        listen = subprocess.Popen(_listen_cmd("--device", FEEDER, "--json"), env=env, stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True)
+        for _ in range(3):
+            line = listen.stdout.readline()
+            assert line, listen.stderr.read()
+            assert json.loads(line)["status"] == "ok"
+        t0 = time.monotonic()
+        srv.kill(sig)
+        out, err = listen.communicate(timeout=KILL_TIMEOUT_S)
+        took = time.monotonic() - t0
+    finally:
+        for p in (listen, feeder):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+        srv.stop()
+    print(f"server killed ({signal.Signals(sig).name}): listen ended after {took:.2f} s: {err.splitlines()[-1]}")
+    assert listen.returncode == 2, err
+    last = err.strip().splitlines()[-1]
+    assert re.match(rf"tetraloc: error: input device \d+ '{FEEDER}' stopped delivering samples", last), err
+    assert "Traceback" not in err
+
+
+def test_stop_from_another_thread_flushes(jack, capture):
+    """``stop()`` while iterating ends the iteration after the last complete block (and the flush)."""
+    from pipelines.stream import LiveStream
+
+    jack["feeder"].play(capture["x"])
+    s = LiveStream(_opts(), FEEDER)
+    with s:
+        threading.Timer(1.0, s.stop).start()
+        live = list(s)
+    assert s.error is None and 5 <= len(live) <= 20
+    assert [round(e.time_s, 4) for e in live[:-1]] == [round(0.05 + 0.1 * k, 4) for k in range(len(live) - 1)]
+
+
+def test_missing_jack_fails_with_the_install_command(monkeypatch):
+    """Without jackd the stream tests fail with the fix (pytest.fail in the fixtures), never skip."""
+    monkeypatch.setenv("PATH", "/nonexistent")
+    why = jack_rig.jack_missing()
+    assert why and "jackd" in why and "apt-get install" in why and "jackd2" in why, why
