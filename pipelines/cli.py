@@ -345,7 +345,19 @@ def _add_locate(sub) -> None:
     add_locate(sub)
 
 
-_COMMANDS: list[Callable] = [_add_demo, _add_locate, _add_sweep, _add_synth]
+def _add_listen(sub) -> None:
+    from ._cli_listen import add_listen
+
+    add_listen(sub)
+
+
+def _add_devices(sub) -> None:
+    from ._cli_listen import add_devices
+
+    add_devices(sub)
+
+
+_COMMANDS: list[Callable] = [_add_demo, _add_devices, _add_listen, _add_locate, _add_sweep, _add_synth]
 
 
 def build_parser() -> argparse.ArgumentParser:
