@@ -20,6 +20,7 @@ Two modes:
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -37,6 +38,7 @@ __all__ = [
     "LocateError",
     "PEAK_OVER_NOISE",
     "PING_THRESHOLD_DB",
+    "ECHO_CHI2",
 ]
 
 
@@ -75,7 +77,15 @@ class LocateOptions:
     edge_window_s : float > 0
         Ping mode: how much of the leading edge after the transit across the
         array is used, seconds; keep it shorter than the earliest echo's
-        extra delay.
+        extra delay. Pingers use it only with ``edge_adaptive=False``.
+    edge_adaptive : bool
+        Pingers: use the whole echo-free part of each pulse -- from the first
+        arrival until the channels' carrier phases change (an echo arrives,
+        or the pulse ends) -- instead of ``edge_window_s``; the change is
+        found by a chi-square test (:data:`ECHO_CHI2`).
+    broadband_window_s : float > 0, optional
+        Broadband pulses: GCC window after the transit, seconds (default
+        ``edge_window_s``); end it before the first reflection.
     min_range_m : float >= 0
         ``exact``: sources nearer than this are not considered.
     height_sign : {None, +1, -1}
@@ -94,6 +104,8 @@ class LocateOptions:
     period_s: float | None = None
     carrier_hz: float | None = None
     edge_window_s: float = 3e-4
+    edge_adaptive: bool = True
+    broadband_window_s: float | None = None
     min_range_m: float = 0.0
     height_sign: int | None = None
 
@@ -360,6 +372,10 @@ class BlockCore:
                                       height_sign=o.height_sign)
             est.mode = "degraded"
             est.method = "face"
+            names = [solver.VERTEX_NAMES[int(i)] if o.geometry.n_sensors == 4 else str(int(i)) for i in idx]
+            est.reason = (f"degraded 3-sensor mode on sensors {', '.join(names)} (the others are dead, "
+                          "clipped or missing): the source is this direction or its mirror in their face "
+                          "plane (mirror_*); height_sign picks one")
             est.azimuth_deg = math.degrees(float(d.azimuth))
             est.elevation_deg = math.degrees(float(d.elevation))
             m = d.mirror
@@ -413,8 +429,7 @@ class BlockCore:
             est.reason = f"no coherent source (mean GCC peak {peak:.3f}, noise level {noise_peak:.3f})"
             return est
         fused = dsp.fuse_pair_delays(pd.delays_s)
-        # residual of 6 pairs over 3 free delays estimates the per-channel delay noise
-        sigma = max(float(fused.residual_rms_s), 1e-4 / self.fs)
+        sigma = _gcc_channel_sigma_s(pd.peak, n, band, self.fs, float(fused.residual_rms_s))
         est = self._solve(fused.delays_s, use, sigma, est)
         if est.status == "ok":
             q = min(1.0, peak)
@@ -482,28 +497,11 @@ class BlockCore:
         if carrier is None:
             carrier = _narrowband_carrier(x[pre:], fs)
         if carrier:
-            try:
-                pdl = dsp.pinger_delays(x, fs, carrier, pos, c, window_s=self.o.edge_window_s,
-                                        threshold_db=PING_THRESHOLD_DB)
-            except ValueError as exc:
-                est.status, est.reason = "no_source", f"ping not usable: {exc}"
-                return est
-            delays = pdl.delays_s
-            sigma = max(float(pdl.residual_rms_s), 1e-4 / fs)
-            est.time_s = (a + pdl.start) / fs
-            est = self._solve(delays, use, sigma, est)
-            if est.status == "ok":
-                r = pdl.resolution
-                margin = r.runner_up_cost - r.cost
-                q = float(np.mean(pdl.coherence))
-                if math.isfinite(margin) and margin < 4.0:
-                    est.flags = [*est.flags, "cycle_ambiguous"]
-                    q *= max(0.0, margin / 4.0)
-                est.quality = max(0.0, min(1.0, q))
-            return est
+            return self._ping_carrier(x, a, carrier, use, est)
         # broadband pulse: GCC on the gate opened by the first arrival
         y = self._condition(x, band)
-        gt = dsp.gate(y, fs, self.transit_s, margin_s=2.0 / fs, window_s=max(self.o.edge_window_s, 2e-3),
+        bb_window = self.o.edge_window_s if self.o.broadband_window_s is None else self.o.broadband_window_s
+        gt = dsp.gate(y, fs, self.transit_s, margin_s=2.0 / fs, window_s=bb_window,
                       pre_s=5e-4, threshold_db=PING_THRESHOLD_DB)
         if gt is None:
             est.status, est.reason = "no_source", "no first arrival found in the ping"
@@ -513,7 +511,7 @@ class BlockCore:
         pd = dsp.pair_delays(z, fs, max_lag_s=dsp.pair_max_lags_s(pos, c, margin_s=2.0 / fs),
                              weighting=self.o.weighting, band_hz=band)
         fused = dsp.fuse_pair_delays(pd.delays_s)
-        sigma = max(float(fused.residual_rms_s), 1e-4 / fs)
+        sigma = _gcc_channel_sigma_s(pd.peak, z.shape[0], band, fs, float(fused.residual_rms_s))
         est = self._solve(fused.delays_s, use, sigma, est)
         if est.status == "ok":
             q = min(1.0, float(np.mean(pd.peak)))
@@ -521,6 +519,165 @@ class BlockCore:
                 q *= math.exp(-abs(est.consistency - 1.0) / 0.2)
             est.quality = q
         return est
+
+    def _ping_carrier(self, x: NDArray, a: int, carrier: float, use: NDArray, est: Estimate) -> Estimate:
+        """A tone burst: carrier phase on the echo-free part of the pulse, with whole cycles resolved."""
+        fs = self.fs
+        pos = self.pos[use]
+        c = self.o.speed_m_s
+        bw = _PINGER_BW_FRACTION * carrier
+        try:
+            pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window_s=self.o.edge_window_s,
+                                    margin_s=_PINGER_MARGIN_S, pre_s=_PINGER_PRE_S,
+                                    threshold_db=PING_THRESHOLD_DB)
+            bb = dsp.baseband(x, fs, carrier, bw)
+            p_noise, s0 = _baseband_noise(bb, pdl.start, fs, bw)
+            start, stop = pdl.start, pdl.stop
+            if self.o.edge_adaptive:
+                first = start + _PINGER_PRE_S * fs
+                open_end = int(math.ceil(first + (self.transit_s + _PINGER_MARGIN_S) * fs)) + 1
+                stop = _echo_free_stop(bb, start, min(open_end, bb.shape[0]), s0,
+                                       max(4, int(round(fs / bw))))
+                pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window=(start, stop))
+        except ValueError as exc:
+            est.status, est.reason = "no_source", f"ping not usable: {exc}"
+            return est
+        # first-order carrier-phase noise of each channel over the window (module notes)
+        seg = bb[start:stop]
+        n_w = seg.shape[0]
+        energy = np.maximum(np.sum(np.abs(seg) ** 2, axis=0) - n_w * p_noise, 1e-300)
+        var_phase = s0 / (2.0 * energy) * (1.0 + n_w * p_noise / energy)
+        sigma_model = math.sqrt(float(np.mean(var_phase))) / (2.0 * math.pi * pdl.carrier_hz)
+        sigma = max(sigma_model, float(pdl.residual_rms_s), 1e-6 / fs)
+        est.time_s = (a + pdl.start) / fs
+        est = self._solve(pdl.delays_s, use, sigma, est)
+        if est.status == "ok":
+            r = pdl.resolution
+            margin = r.runner_up_cost - r.cost
+            q = float(np.mean(pdl.coherence))
+            if math.isfinite(margin) and margin < 4.0:
+                est.flags = [*est.flags, "cycle_ambiguous"]
+                q *= max(0.0, margin / 4.0)
+            est.quality = max(0.0, min(1.0, q))
+        return est
+
+
+#: Scale of the coherence-based GCC delay noise, measured: over 50 blocks each of
+#: broadband captures (tetra:0.1 and 0.05, 48 kHz, SNR 0 and 20 dB) the errors over
+#: the unscaled figure had an RMS of 0.56-0.71 (tests/test_locate_accuracy.py checks it).
+_GCC_SIGMA_CAL = 0.65
+
+
+def _gcc_channel_sigma_s(peak: NDArray, n: int, band: tuple[float, float], fs: float,
+                         residual_s: float) -> float:
+    """Per-channel delay noise of GCC-PHAT delays, seconds, from the pairs' phase coherence.
+
+    The PHAT peak is the mean over the band of ``cos(theta_k)``, theta_k the
+    residual cross-spectral phase of bin k at the delay found: ``1 - peak``
+    is about ``var(theta) / 2``. Linearising the refinement, a pair's delay
+    error is ``sum w_k theta_k / (peak sum w_k^2)`` over the block's
+    independent frequencies (``n * B / fs`` of them, ``w_k`` in rad/sample),
+    so ``var = var(theta) / (peak^2 sum w_k^2)``. Each pair's error is the
+    difference of two channels' errors: a channel has half the pair variance.
+    The fusion residual is a floor (it sees what is not a per-channel error).
+    Bins without signal (the auto band reaches as far as the noise) lower the
+    peak more than they disturb the delay: :data:`_GCC_SIGMA_CAL` scales the
+    result to the errors measured over simulated captures.
+    """
+    rho = float(np.clip(np.mean(peak), 1e-3, 1.0 - 1e-6))
+    lo, hi = band[0] / fs, band[1] / fs
+    sum_w2 = max(n * (2.0 * math.pi) ** 2 * (hi**3 - lo**3) / 3.0, 1e-12)
+    var_pair = 2.0 * (1.0 - rho) / (rho * rho * sum_w2)  # samples^2
+    return max(_GCC_SIGMA_CAL * math.sqrt(var_pair / 2.0) / fs, residual_s, 1e-6 / fs)
+
+
+#: Pinger baseband bandwidth (two-sided) as a fraction of the carrier.
+_PINGER_BW_FRACTION = 0.4
+#: Pinger gate: time before the first arrival and extra open time after the transit, seconds.
+_PINGER_PRE_S = 1e-4
+_PINGER_MARGIN_S = 5e-5
+#: Echo test: a change of the channels' carrier phases is declared when the chi-square
+#: statistic (M - 1 = 3 degrees of freedom) of the best split exceeds this. Under no
+#: echo the statistic's maximum over the ~100 splits of a ping stays below it in about
+#: 99 % of pulses; an echo that shifts the phases by a few noise standard deviations
+#: (the size at which it starts to bias the direction) exceeds it.
+ECHO_CHI2 = 30.0
+#: Chunks dropped before a detected echo (its leading edge rises gradually).
+_ECHO_BACKOFF_CHUNKS = 2
+
+
+@functools.lru_cache(maxsize=32)
+def _lowpass_power_gain(fs: float, bw: float, order: int = 4) -> float:
+    """Sum of the squared impulse response of ``dsp.baseband``'s zero-phase low-pass.
+
+    The baseband noise power is ``S0`` times this, ``S0`` the noise level at the
+    carrier (what a sum over many samples sees), for white noise near the carrier.
+    """
+    from scipy import signal as ss
+
+    sos = ss.butter(order, bw / 2, btype="lowpass", fs=fs, output="sos")
+    f, h = ss.sosfreqz(sos, worN=1 << 15, fs=fs)
+    return float(2.0 / fs * np.trapezoid(np.abs(h) ** 4, f))
+
+
+def _baseband_noise(bb: NDArray, start: int, fs: float, bw: float) -> tuple[NDArray, NDArray]:
+    """Per-channel baseband noise power and its level ``S0`` near the carrier.
+
+    From the samples before the gate (the detector gives 2 ms of them), else the
+    quietest quarter of the segment. ``|b|^2`` of complex Gaussian noise is
+    exponential: mean = median / ln 2.
+    """
+    guard = int(round(2.0 * fs / bw))  # the low-pass's response to the pulse's edge
+    pre = bb[: max(0, start - guard)]
+    pw = np.abs(pre if pre.shape[0] >= 32 else bb) ** 2
+    if pre.shape[0] >= 32:
+        p = np.median(pw, axis=0) / math.log(2.0)
+    else:
+        p = np.percentile(pw, 25.0, axis=0) / math.log(4.0 / 3.0)
+    p = np.maximum(p, 1e-300)
+    return p, p / _lowpass_power_gain(float(fs), float(bw))
+
+
+def _echo_free_stop(bb: NDArray, start: int, open_end: int, s0: NDArray, chunk: int) -> int:
+    """End of the part of a ping where every channel's carrier phase stays constant.
+
+    The gate [start, open_end) holds the direct arrival on every channel. After
+    it, the baseband is cut into chunks; the window is extended over every chunk
+    before the first change of the channels' relative phases (an echo, or the
+    end of the direct pulse with an echo still on). Changes are found by binary
+    segmentation: for each split of the chunks, the phase of the sum after it
+    against the sum before it, each channel weighted by the inverse variance of
+    that difference, common phase removed, gives a chi-square statistic; the
+    best split above :data:`ECHO_CHI2` cuts the window, and the part before it
+    is searched again.
+    """
+    n = bb.shape[0]
+    n_chunks = (n - open_end) // chunk
+    if n_chunks <= 0:
+        return open_end
+    u0 = bb[start:open_end].sum(axis=0)
+    m = bb[open_end:open_end + n_chunks * chunk].reshape(n_chunks, chunk, -1).sum(axis=1)
+    n0 = open_end - start
+    end = n_chunks
+    while end > 0:
+        cum = np.cumsum(m[:end], axis=0)
+        u = u0 + np.vstack([np.zeros((1, m.shape[1])), cum[:-1]])  # before split t = 0..end-1
+        v = cum[-1] - (u - u0)  # chunks t..end-1
+        nu = (n0 + chunk * np.arange(end))[:, None]
+        nv = (chunk * (end - np.arange(end)))[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            var = s0 * nv / (2.0 * np.abs(v) ** 2) + s0 * nu / (2.0 * np.abs(u) ** 2)
+            w = np.where(np.isfinite(var) & (var > 0), 1.0 / var, 0.0)
+        z = v * np.conj(u)
+        d = np.angle(z)
+        common = np.angle(np.sum(w * np.exp(1j * d), axis=1))
+        r = np.angle(np.exp(1j * (d - common[:, None])))
+        stat = np.sum(w * r * r, axis=1)
+        t = int(np.argmax(stat))
+        if not stat[t] > ECHO_CHI2:
+            break
+        end = max(0, t - _ECHO_BACKOFF_CHUNKS)
+    return open_end + end * chunk
 
 
 def _narrowband_carrier(x: NDArray, fs: float) -> float:
