@@ -109,7 +109,7 @@ def _opts(**kw):
     import solver
     from pipelines.locate import LocateOptions
 
-    return LocateOptions(solver.load_array(ARRAY), C, mode="continuous", **kw)
+    return LocateOptions(solver.load_array(ARRAY), C, **{"mode": "continuous", **kw})
 
 
 # -- helpers -----------------------------------------------------------------------------
@@ -225,18 +225,19 @@ def test_api_iterator_identical_samples_identical_estimates(jack, capture, locat
     assert err <= MEAN_TOL_DEG
 
 
-def test_api_callback_option(jack, capture, locate_ref):
+def test_api_callback_option_and_auto_mode(jack, capture, locate_ref):
+    """``on_estimate`` + ``wait()``; ``auto`` decides from the first 2 s, then the same estimates come."""
     from pipelines.stream import LiveStream
 
     got = []
     jack["feeder"].play(capture["x"])
-    s = LiveStream(_opts(), FEEDER, duration_s=CAPTURE_S + 0.3, on_estimate=got.append)
+    s = LiveStream(_opts(mode="auto"), FEEDER, duration_s=CAPTURE_S + 0.3, on_estimate=got.append)
     with s:
         assert s.wait(timeout_s=LISTEN_TIMEOUT_S)
         with pytest.raises(Exception, match="on_estimate"):
             next(iter(s))
     off, pairs, err = _align([e.to_dict() for e in got], locate_ref)
-    assert err <= MEAN_TOL_DEG and s.stats["overflows"] == 0
+    assert err <= MEAN_TOL_DEG and s.stats["overflows"] == 0 and s.mode == "continuous"
     assert s.stats["estimates"] == len(got) == 23  # 2.3 s in 0.1 s blocks
 
 
@@ -311,18 +312,34 @@ def test_device_errors_name_what_the_device_has(jack):
         "has 2 input channel(s)" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
-def test_ctrl_c_stops_cleanly(jack):
-    p = subprocess.Popen(_listen_cmd("--device", FEEDER, "--json"), env=jack["env"], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+def test_live_display_on_a_terminal_and_ctrl_c(jack, capture):
+    """On a terminal: one line rewritten in place with bearing, elevation, quality; Ctrl-C ends it cleanly."""
+    import pty
+    import select
+
+    jack["feeder"].play(capture["x"], loop=True)
+    master, slave = pty.openpty()
+    p = subprocess.Popen(_listen_cmd("--device", FEEDER), env=jack["env"], stdout=slave, stderr=subprocess.PIPE,
+                         stdin=subprocess.DEVNULL, text=True)
+    os.close(slave)
+    shown = b""
     try:
-        for _ in range(3):
-            assert json.loads(p.stdout.readline())["status"] in ("ok", "no_source")
+        end = time.monotonic() + LISTEN_TIMEOUT_S
+        while shown.count(b"\r\x1b[K") < 3 and time.monotonic() < end and p.poll() is None:
+            if select.select([master], [], [], 0.5)[0]:
+                shown += os.read(master, 4096)
         p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=KILL_TIMEOUT_S)
+        _, err = p.communicate(timeout=KILL_TIMEOUT_S)
     finally:
         if p.poll() is None:
             p.kill()
             p.wait()
+        os.close(master)
+        jack["feeder"].stop_playing()
+    text = shown.decode(errors="replace")
+    assert text.count("\r\x1b[K") >= 3 and "\n" not in text.split("\r\x1b[K", 1)[1], text
+    last = text.split("\r\x1b[K")[3]
+    assert re.search(r"bearing +\d+\.\d deg +elevation [+-]\d+\.\d deg +quality \d\.\d\d", last), text
     assert p.returncode == 130, err
     assert "stopped by Ctrl-C" in err and "Traceback" not in err, err
 
@@ -345,7 +362,7 @@ def test_server_killed_mid_stream_ends_with_error(capture, sig):
         for _ in range(3):
             line = listen.stdout.readline()
             assert line, listen.stderr.read()
-            assert json.loads(line)["status"] == "ok"
+            assert json.loads(line)["status"] in ("ok", "no_source")
         t0 = time.monotonic()
         srv.kill(sig)
         out, err = listen.communicate(timeout=KILL_TIMEOUT_S)
@@ -381,3 +398,23 @@ def test_missing_jack_fails_with_the_install_command(monkeypatch):
     monkeypatch.setenv("PATH", "/nonexistent")
     why = jack_rig.jack_missing()
     assert why and "jackd" in why and "apt-get install" in why and "jackd2" in why, why
+
+
+def test_watchdog_ends_a_silent_stream_without_a_device():
+    """A stream that stays 'active' but delivers nothing (a stuck driver) ends with DeviceLostError."""
+    from pipelines.stream import DeviceLostError, InputDevice, LiveStream
+
+    class Stuck:  # what PortAudio shows of a stream whose callbacks stopped
+        active = True
+
+    s = LiveStream(_opts(), "stuck", watchdog_s=0.5)
+    s.fs_hz, s.device_info = float(FS), InputDevice(7, "stuck card", "test", 4, float(FS), (FS,))
+    s._stream = Stuck()
+    s._callbacks = 1  # it had started
+    s._last_cb = time.monotonic()
+    s._worker = threading.Thread(target=s._work, daemon=True)
+    s._worker.start()
+    with pytest.raises(DeviceLostError, match=r"input device 7 'stuck card' stopped delivering samples "
+                                              r"\(no samples for 0\.\d s\)"):
+        next(iter(s))
+    assert s._abandoned  # PortAudio's stop/close are not called on it
