@@ -357,7 +357,20 @@ def _add_devices(sub) -> None:
     add_devices(sub)
 
 
-_COMMANDS: list[Callable] = [_add_demo, _add_devices, _add_listen, _add_locate, _add_sweep, _add_synth]
+def _add_pulse(sub) -> None:
+    from ._cli_sonar import add_pulse
+
+    add_pulse(sub)
+
+
+def _add_sonar(sub) -> None:
+    from ._cli_sonar import add_sonar
+
+    add_sonar(sub)
+
+
+_COMMANDS: list[Callable] = [_add_demo, _add_devices, _add_listen, _add_locate, _add_pulse, _add_sonar,
+                             _add_sweep, _add_synth]
 
 
 def build_parser() -> argparse.ArgumentParser:
