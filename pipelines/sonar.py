@@ -55,10 +55,19 @@ as received, mean over the receivers, dB re the pulse template's amplitude:
 echo: the transmit instant plus the mean round-trip time). Written as CSV or
 PLY (:func:`write_points`), plotted by :func:`plot_points`.
 
-Measured (tests/test_sonar.py): simulated point reflectors 2-30 m away in
-water (0.5 m tetrahedron, 192 kHz, 20-60 kHz chirp) come back within 2 mm of
-range and 0.1 degree; the six first-order wall echoes of a pyroomacoustics room
-within 1 % of their range. Speed (benchmarks/sonar_speed.py): see the module.
+Measured (tests/test_sonar.py): eight simulated point reflectors 2.6-30 m away
+in water (0.5 m tetrahedron, 192 kHz, 2 ms 20-60 kHz chirp, noise 1e-3 of the
+pulse) come back within 0.002 % of range and 0.32 degree; the six first-order
+wall echoes of a pyroomacoustics room (48 kHz, 2-12 kHz chirp, walls 1.2-3.6 m
+from the centroid) within 0.06-0.55 % of range and 1.8 degrees -- a wall is an
+image source, not a point, and the point model absorbs the difference (about
+|s_perp|^2 / 4d in the range differences) as a small tilt. Reflectors whose
+echoes arrive within one transit time of each other at different directions
+(ranges closer than about half the aperture) are not separated.
+
+Speed (benchmarks/sonar_speed.py, one shared core): about 100-130 pings per
+second for 4 channels at 192 kHz with 50 ms listening windows and 8 echoes per
+ping (5-6 x real time), from memory or from a WAV file.
 """
 
 from __future__ import annotations
@@ -482,7 +491,7 @@ def solve_round_trip(
     *,
     transmitter_m=None,
     method: str = "farfield",
-    iterations: int = 30,
+    iterations: int = 12,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Echo points from per-receiver round-trip times (exact geometry, no far-field shortcut).
 
@@ -557,7 +566,8 @@ def solve_round_trip(
         dk = np.where(better[:, None], dk_new, dk)
         rss = np.where(better, rss_new, rss)
         lam = np.where(better, np.maximum(lam / 10.0, 1e-12), lam * 10.0)
-        if np.all(np.linalg.norm(step, axis=1) < 1e-12 * scale + 1e-12 * d0):
+        # converged: steps below 1e-9 of the range (timing noise moves points by far more)
+        if np.all(np.linalg.norm(step, axis=1) < 1e-9 * (scale + d0)):
             break
     return p + q, np.sqrt(rss / m)
 
@@ -697,21 +707,22 @@ class SonarProcessor:
         return times, amps
 
     def _drop_sidelobes(self, pos, h):
+        """Drop peaks that a stronger kept peak's range sidelobes explain (greedy, strongest first)."""
         if pos.size < 2:
             return pos, h
         order = np.argsort(-h)
         pos, h = pos[order], h[order]
-        keep = np.ones(pos.size, dtype=bool)
         L = self.acf.size
-        lags = np.arange(L)
-        for j in range(1, pos.size):
-            kept = np.flatnonzero(keep[:j])
-            dl = np.abs(pos[kept] - pos[j])
-            near = dl < L - 1
-            if not np.any(near):
-                continue
-            level = h[kept][near] * np.interp(dl[near], lags, self.acf)
-            if np.any(h[j] <= self.sidelobe_factor * level):
+        dl = np.abs(pos[:, None] - pos[None, :])
+        level = h[None, :] * np.interp(np.minimum(dl, L - 1), np.arange(L), self.acf)
+        # explained[j, i]: peak j is within the sidelobes of the stronger peak i
+        explained = (h[:, None] <= self.sidelobe_factor * level) & (dl < L - 1)
+        explained &= np.tri(pos.size, k=-1, dtype=bool)
+        if not explained.any():
+            return pos, h
+        keep = np.ones(pos.size, dtype=bool)
+        for j in np.flatnonzero(explained.any(axis=1)):
+            if explained[j, :j][keep[:j]].any():
                 keep[j] = False
         return pos[keep], h[keep]
 
