@@ -186,12 +186,10 @@ def _cfar_pass(pw2, w, nt, ng, mode, cpi, pfa):
     off = nt + ng + 1
     # cumulative sums with their end values repeated ``off`` times either side, so that every
     # window sum below is a difference of two contiguous slices (no clipping, no fancy indexing)
-    S = np.zeros((n + 1 + 2 * off, nc))
-    np.cumsum(pw2 * w, axis=0, out=S[off + 1:off + n + 1])
-    S[off + n + 1:] = S[off + n]
-    Cn = np.zeros_like(S)
-    np.cumsum(w, axis=0, out=Cn[off + 1:off + n + 1])
-    Cn[off + n + 1:] = Cn[off + n]
+    both = np.zeros((n + 1 + 2 * off, 2 * nc))  # power sums and cell counts in one cumsum
+    np.cumsum(np.hstack([pw2 * w, w]), axis=0, out=both[off + 1:off + n + 1])
+    both[off + n + 1:] = both[off + n]
+    S, Cn = both[:, :nc], both[:, nc:]
 
     def span(lo, hi):  # sums and counts over [i + lo, i + hi) for i = 0..n-1, clipped to [0, n)
         a, b = off + lo, off + hi
