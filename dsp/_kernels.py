@@ -416,6 +416,85 @@ def _sosfiltfilt(sos, zi0, x, padlen, ext, out):
                 out[i - padlen, k] = cur[k]
 
 
+def _block_energy(x, length, out):
+    """Energy of each block of ``length`` samples about the block's own mean, summed over channels.
+
+    x : (N, M) float64 with N >= out.shape[0] * length.  out : (B,) the energies:
+    block b holds rows [b * length, (b + 1) * length). Non-finite samples are left
+    out (a NaN or inf neither fires nor blinds a detector on the envelope).
+    """
+    nb = out.shape[0]
+    m = x.shape[1]
+    s1 = np.empty(m)
+    s2 = np.empty(m)
+    cnt = np.empty(m)
+    for b in range(nb):
+        for k in range(m):
+            s1[k] = 0.0
+            s2[k] = 0.0
+            cnt[k] = 0.0
+        for i in range(b * length, (b + 1) * length):
+            for k in range(m):
+                v = x[i, k]
+                if v - v == 0.0:
+                    s1[k] += v
+                    s2[k] += v * v
+                    cnt[k] += 1.0
+        tot = 0.0
+        for k in range(m):
+            if cnt[k] > 0.0:
+                e = s2[k] - s1[k] * s1[k] / cnt[k]
+                if e > 0.0:
+                    tot += e
+        out[b] = tot
+
+
+def _detect_blocks(env, med, start, ratio, low_ratio, alpha, hold, period, guard, max_back, state, out):
+    """Onset detector on a block envelope, its state carried from one call to the next.
+
+    env : (B,) block energies; med : (B,) their three-block running median (what
+    fires the detector: an impulse shorter than a block cannot).  Blocks from
+    ``start`` on are scanned.  state : [noise floor, re-arm block index into env]
+    (updated).  A detection at block i (``med[i] > ratio * noise`` while armed)
+    is traced back over the blocks above ``low_ratio * noise`` (at most
+    ``max_back``, not before the re-arm block); the detector is then closed for
+    ``period - guard`` blocks when ``period > 0``, else ``hold`` blocks. The
+    noise floor follows ``med`` with weight ``alpha`` while armed and below the
+    threshold. Writes onset block indices into ``out``; returns how many.
+    """
+    noise = state[0]
+    rearm = int(state[1])
+    count = 0
+    for i in range(start, med.shape[0]):
+        if i < rearm:
+            continue
+        e = med[i]
+        if e > ratio * noise:
+            low = low_ratio * noise
+            j = i
+            lim = i - max_back
+            if lim < rearm:
+                lim = rearm
+            if lim < 0:
+                lim = 0
+            while j > lim and env[j - 1] > low:
+                j -= 1
+            if count < out.shape[0]:
+                out[count] = j
+                count += 1
+            if period > 0:
+                rearm = j + period - guard
+            else:
+                rearm = j + hold
+            if rearm <= i:
+                rearm = i + 1
+        else:
+            noise += alpha * (e - noise)
+    state[0] = noise
+    state[1] = rearm
+    return count
+
+
 def _compile(fn):
     return njit(fastmath=FASTMATH, cache=CACHE, nogil=True)(fn)
 
@@ -429,6 +508,8 @@ first_crossings = _compile(_first_crossings)
 zero_crossings_after = _compile(_zero_crossings_after)
 gcc_refine = _compile(_gcc_refine)
 cycle_search = _compile(_cycle_search)
+block_energy = _compile(_block_energy)
+detect_blocks = _compile(_detect_blocks)
 # no fast-math: the same rounding as scipy's sosfilt, so results do not move
 sosfiltfilt = njit(cache=CACHE, nogil=True)(_sosfiltfilt)
 

@@ -26,6 +26,7 @@ from ._checks import check_block, check_fs, check_positive, check_window
 
 __all__ = [
     "energy_envelope",
+    "block_energy",
     "detect_pings",
     "first_arrivals",
     "Gate",
@@ -85,6 +86,34 @@ def energy_envelope(
         size = (L,) if p.ndim == 1 else (L, 1)
         return median_filter(p, size=size, mode="nearest")
     raise ValueError(f"method must be 'mean' or 'median'; got {method!r}")
+
+
+def block_energy(block: ArrayLike, block_len: int) -> NDArray[np.float64]:
+    """Decimated energy envelope: each block's energy about its mean, summed over channels.
+
+    One number per ``block_len`` samples, cheap enough to run over every sample of
+    a high-rate capture; a detector on it needs full-rate processing only around
+    the pulses it finds. Non-finite samples are left out.
+
+    Parameters
+    ----------
+    block : array_like, shape (n_samples, n_channels)
+        Real samples (NaN and inf allowed).
+    block_len : int >= 1
+        Samples per envelope value; a trailing partial block is dropped.
+
+    Returns
+    -------
+    ndarray, shape (n_samples // block_len,)
+        Energy in squared sample units (per-block DC removed).
+    """
+    x = check_block(block, require_finite=False)
+    if int(block_len) != block_len or block_len < 1:
+        raise ValueError(f"block_len must be a positive integer number of samples; got {block_len!r}")
+    L = int(block_len)
+    out = np.empty(x.shape[0] // L)
+    K.block_energy(x, L, out)
+    return out
 
 
 def detect_pings(
@@ -341,12 +370,13 @@ def gate(
     smooth_s: float = 2e-4,
     start: int | None = None,
     stop: int | None = None,
+    level: float | ArrayLike | None = None,
 ) -> Gate | None:
     """Find the first event on any channel and the gate it opens (Section 7.1).
 
     Parameters
     ----------
-    block, fs_hz, mode, threshold_db, peak_db, smooth_s, start, stop
+    block, fs_hz, mode, threshold_db, level, peak_db, smooth_s, start, stop
         As for :func:`first_arrivals` (``start`` is typically an onset from
         :func:`detect_pings` minus a little).
     max_transit_s, margin_s, window_s, pre_s
@@ -359,8 +389,8 @@ def gate(
     """
     x = check_block(block)
     t = first_arrivals(
-        x, fs_hz, mode=mode, threshold_db=threshold_db, peak_db=peak_db, smooth_s=smooth_s,
-        start=start, stop=stop,
+        x, fs_hz, mode=mode, threshold_db=threshold_db, level=level, peak_db=peak_db,
+        smooth_s=smooth_s, start=start, stop=stop,
     )
     if not np.any(np.isfinite(t)):
         return None

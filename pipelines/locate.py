@@ -191,6 +191,13 @@ def _num(x) -> float | None:
 PEAK_OVER_NOISE = 4.0
 #: Ping mode: detection threshold of the energy detector, dB over the noise floor.
 PING_THRESHOLD_DB = 12.0
+#: Ping detector: envelope block length (s), longest trace-back from the detection to
+#: the onset (blocks of the envelope), noise-floor time constant (s), and the percentile
+#: of the first frame's envelope taken as the starting noise floor.
+_ENV_BLOCK_S = 2.5e-4
+_MAX_BACK_BLOCKS = 8
+_DET_NOISE_TAU_S = 0.05
+_DET_NOISE_PERCENTILE = 25.0
 
 
 class BlockCore:
@@ -229,36 +236,62 @@ class BlockCore:
             )
         self.pos = g.centred_m
         self.transit_s = g.max_transit_s(options.speed_m_s)
-        self.buf = np.zeros((0, len(self.sensor_channel)))
+        m = len(self.sensor_channel)
+        self._store = np.zeros((0, m))  # buf is a view of it: appending rarely reallocates
+        self._used = 0  # rows of _store in use
+        self.buf = self._store[:0]
         self.buf_start = 0  # absolute sample index of buf[0]
+        self._identity = self.sensor_channel == list(range(n_channels))
         self.n_fed = 0
         self.skipped_nonfinite = 0
         # continuous
         self.block_n = max(16, int(round(options.block_s * self.fs)))
         self.next_block = 0
-        # ping
-        self.frame_n = max(int(round(0.5 * self.fs)), 8 * int(math.ceil(self.transit_s * self.fs)))
+        # ping: a decimated energy envelope (blocks of env_n samples, cut at absolute multiples
+        # of env_n) feeds a detector whose state carries over from frame to frame
+        self.env_n = max(1, int(round(_ENV_BLOCK_S * self.fs)))
+        frame_n = max(int(round(0.5 * self.fs)), 8 * int(math.ceil(self.transit_s * self.fs)))
+        self.frame_n = self.env_n * int(math.ceil(frame_n / self.env_n))
         self.head_n = int(round(0.06 * self.fs))  # detector warm-up before each frame
         self.tail_n = int(round(0.03 * self.fs)) + int(math.ceil(self.transit_s * self.fs))
         self.next_frame = 0
         self.last_onset = -(10**18)
         self.period_s = options.period_s
         self.onsets: list[int] = []
-        self.noise_power: float | None = None
+        self.noise_power: float | None = None  # detector's noise floor (block energy)
+        self._rearm_block = 0  # absolute envelope block from which the detector is armed
+        self._det_band: tuple[float, float] | None = options.band_hz
 
     # feeding ---------------------------------------------------------------------------
-    def _sensor_block(self, block: NDArray) -> NDArray:
-        out = np.zeros((block.shape[0], len(self.sensor_channel)))
-        for k, c in enumerate(self.sensor_channel):
-            if c >= 0:
-                out[:, k] = block[:, c]
-        return out
+    def _append(self, block: NDArray) -> None:
+        """Copy a capture block's sensor channels to the end of the buffer (one copy)."""
+        n = block.shape[0]
+        m = self._store.shape[1]
+        live = self.buf.shape[0]
+        start = self._used - live
+        if self._used + n > self._store.shape[0]:
+            cap = max(2 * (live + n), 1024)
+            new = np.zeros((cap, m)) if cap > self._store.shape[0] else self._store
+            new[:live] = self._store[start:self._used]  # overlapping move is safe (copy first)
+            self._store = new
+            start, self._used = 0, live
+        dst = self._store[self._used:self._used + n]
+        if self._identity:
+            dst[...] = block
+        else:
+            for k, c in enumerate(self.sensor_channel):
+                if c >= 0:
+                    dst[:, k] = block[:, c]
+                else:
+                    dst[:, k] = 0.0
+        self._used += n
+        self.buf = self._store[start:self._used]
 
     def feed(self, block: NDArray) -> list[Estimate]:
         """Add samples (shape (n, n_channels), capture order); return the estimates now complete."""
-        x = self._sensor_block(np.asarray(block, dtype=np.float64).reshape(len(block), -1))
-        self.buf = np.concatenate([self.buf, x]) if self.buf.size else x
-        self.n_fed += x.shape[0]
+        b = np.asarray(block)
+        self._append(b.reshape(b.shape[0], -1))
+        self.n_fed += b.shape[0]
         return self._drain(final=False)
 
     def flush(self) -> list[Estimate]:
@@ -271,10 +304,10 @@ class BlockCore:
         return self.buf[a:b]
 
     def _trim(self, keep_from: int) -> None:
-        cut = keep_from - self.buf_start
+        cut = min(keep_from - self.buf_start, self.buf.shape[0])
         if cut > 0:
             self.buf = self.buf[cut:]
-            self.buf_start = keep_from
+            self.buf_start += cut
 
     def _drain(self, final: bool) -> list[Estimate]:
         out: list[Estimate] = []
@@ -335,8 +368,8 @@ class BlockCore:
         hi = float(min(f[idx[-1]], 0.98 * self.fs / 2))
         return (lo, hi) if hi > lo else (0.0, self.fs / 2)
 
-    def _condition(self, x: NDArray, band: tuple[float, float]) -> NDArray:
-        y = dsp.remove_dc(x)
+    def _condition(self, x: NDArray, band: tuple[float, float], *, dc: bool = True) -> NDArray:
+        y = dsp.remove_dc(x) if dc else x
         lo, hi = band
         if lo > 0 or hi < 0.98 * self.fs / 2:
             y = dsp.bandpass(y, self.fs, lo if lo > 0 else None, hi if hi < 0.98 * self.fs / 2 else None)
@@ -442,26 +475,45 @@ class BlockCore:
 
     # ping mode -------------------------------------------------------------------------
     def _ping_frame(self, frame_start: int) -> list[Estimate]:
-        a = max(0, frame_start - self.head_n)
-        b = min(frame_start + self.frame_n + self.tail_n, self.n_fed)
-        x = self._take(a, b)
-        if x.shape[0] < 16:
+        """Scan the envelope blocks of one frame with the detector; locate the pulses found.
+
+        The detector runs on a decimated energy envelope (:func:`dsp.block_energy`,
+        blocks of ``env_n`` samples at absolute multiples of ``env_n``); its noise
+        floor and re-arm time carry over from frame to frame, so a frame's start is
+        not a new start (the reverberation of the previous pulse does not fire it,
+        and its hold-off is not forgotten). Full-rate processing runs only around
+        the onsets found.
+        """
+        L = self.env_n
+        fb0 = frame_start // L  # first block of the frame (frame_start is a multiple of L)
+        n_blocks = self.frame_n // L
+        back = _MAX_BACK_BLOCKS + 1
+        e0 = max(fb0 - back, self.buf_start // L + (1 if self.buf_start % L else 0))
+        e1 = min(fb0 + n_blocks + 1, self.n_fed // L)  # one block of look-ahead for the median
+        if e1 <= fb0:
             return []
-        finite = np.all(np.isfinite(x), axis=1)
-        xd = np.where(finite[:, None], x, 0.0)
-        det_band = self.o.band_hz or self._auto_band(xd[:, self.available] if xd.shape[0] > 64 else xd)
-        y = dsp.remove_dc(xd[:, self.available])
-        if det_band[0] > 0 or det_band[1] < 0.98 * self.fs / 2:
-            y = dsp.bandpass(y, self.fs, det_band[0] if det_band[0] > 0 else None,
-                             det_band[1] if det_band[1] < 0.98 * self.fs / 2 else None)
+        x = self._take(e0 * L, e1 * L)
+        env = np.empty(e1 - e0)
+        dsp._kernels.block_energy(x, L, env)
+        med = env.copy()
+        if env.shape[0] >= 3:
+            med[1:-1] = np.median(np.stack([env[:-2], env[1:-1], env[2:]]), axis=0)
+        if self.noise_power is None:
+            self.noise_power = max(float(np.percentile(med[fb0 - e0:], _DET_NOISE_PERCENTILE)), 1e-300)
+        period_b = int(round(self.period_s * self.fs / L)) if self.period_s else 0
         holdoff = 0.8 * self.period_s if self.period_s else 0.05
-        onsets = dsp.detect_pings(y, self.fs, period_s=self.period_s, holdoff_s=None if self.period_s else holdoff,
-                                  threshold_db=PING_THRESHOLD_DB)
+        state = np.array([self.noise_power, float(self._rearm_block - e0)])
+        found = np.empty(n_blocks // 2 + 2, dtype=np.int64)
+        stop = min(fb0 + n_blocks, e1) - e0
+        count = dsp._kernels.detect_blocks(
+            env, med[:stop], fb0 - e0, 10.0 ** (PING_THRESHOLD_DB / 10.0), 10.0 ** 0.3,
+            1.0 - math.exp(-L / (_DET_NOISE_TAU_S * self.fs)), max(1, int(round(0.05 * self.fs / L))),
+            period_b, int(round(0.1 * period_b)), _MAX_BACK_BLOCKS, state, found)
+        self.noise_power = float(state[0])
+        self._rearm_block = int(state[1]) + e0
         out = []
-        for o_rel in onsets:
-            o_abs = int(o_rel) + a
-            if not (frame_start <= o_abs < frame_start + self.frame_n):
-                continue
+        for jb in found[:count]:
+            o_abs = (int(jb) + e0) * L
             if o_abs - self.last_onset < holdoff * self.fs:
                 continue
             self.last_onset = o_abs
@@ -470,8 +522,17 @@ class BlockCore:
                 d = np.diff(self.onsets[-5:]) / self.fs
                 if np.ptp(d) < 0.1 * np.median(d):
                     self.period_s = float(np.median(d))
-            out.append(self._ping(o_abs, det_band))
+            if self._det_band is None:  # once per capture, from the first frame with a pulse
+                self._det_band = self._frame_band(frame_start)
+            out.append(self._ping(o_abs, self._det_band))
         return out
+
+    def _frame_band(self, frame_start: int) -> tuple[float, float]:
+        a = max(0, frame_start - self.head_n)
+        x = self._take(a, min(frame_start + self.frame_n + self.tail_n, self.n_fed))[:, self.available]
+        if not np.all(np.isfinite(x)):
+            x = np.where(np.isfinite(x), x, 0.0)
+        return self._auto_band(dsp.remove_dc(x)) if x.shape[0] > 64 else (0.0, self.fs / 2)
 
     def _ping(self, onset: int, band: tuple[float, float]) -> Estimate:
         fs = self.fs
@@ -490,7 +551,12 @@ class BlockCore:
         if why:
             est.status, est.reason = "no_source", why
             return est
-        x = dsp.remove_dc(seg[:, use])
+        # DC from the samples before the onset: the mean of the whole segment holds the
+        # pulse's low-frequency content, and subtracting it would leave a step before the
+        # onset that a short segment's high-pass cannot remove (it raises the noise level
+        # the first-arrival gate is set from)
+        n_pre = onset - a
+        x = seg[:, use] - (seg[:n_pre, use].mean(axis=0) if n_pre >= 16 else seg[:, use].mean(axis=0))
         pos = self.pos[use]
         c = self.o.speed_m_s
         carrier = self.o.carrier_hz
@@ -499,10 +565,21 @@ class BlockCore:
         if carrier:
             return self._ping_carrier(x, a, carrier, use, est)
         # broadband pulse: GCC on the gate opened by the first arrival
-        y = self._condition(x, band)
+        # a high-pass edge far below the segment's reciprocal length rings for longer than the
+        # segment: the zero-phase filter would spread the pulse's edge back over the samples
+        # before it, where the gate reads the noise level
+        band = (max(band[0], _LOW_EDGE_CYCLES * fs / max(1, x.shape[0])), band[1])
+        y = self._condition(x, band, dc=False)
         bb_window = self.o.edge_window_s if self.o.broadband_window_s is None else self.o.broadband_window_s
+        # first-arrival level from the noise before the onset (the detector's pre-time), not
+        # from a percentile of the whole segment: a long pulse (or its reverberation) fills
+        # more than 75 % of the segment, and a percentile inside the pulse opens the gate late
+        env = dsp.energy_envelope(y, fs, smooth_s=2e-4, combine=False)
+        quiet = env[: max(8, onset - a - int(round(2e-4 * fs)))]
+        level = np.maximum(np.median(quiet, axis=0), np.finfo(np.float64).tiny) * 10.0 ** (
+            PING_THRESHOLD_DB / 10.0)
         gt = dsp.gate(y, fs, self.transit_s, margin_s=2.0 / fs, window_s=bb_window,
-                      pre_s=5e-4, threshold_db=PING_THRESHOLD_DB)
+                      pre_s=5e-4, level=level)
         if gt is None:
             est.status, est.reason = "no_source", "no first arrival found in the ping"
             return est
@@ -511,7 +588,11 @@ class BlockCore:
         pd = dsp.pair_delays(z, fs, max_lag_s=dsp.pair_max_lags_s(pos, c, margin_s=2.0 / fs),
                              weighting=self.o.weighting, band_hz=band)
         fused = dsp.fuse_pair_delays(pd.delays_s)
-        sigma = _gcc_channel_sigma_s(pd.peak, z.shape[0], band, fs, float(fused.residual_rms_s))
+        n_win = z.shape[0]
+        if _ALIGN_BROADBAND:
+            pd, fused, n_win = _aligned_pass(y, gt, fused.delays_s, fs, bb_window, pos, c,
+                                             self.o.weighting, band)
+        sigma = _gcc_channel_sigma_s(pd.peak, n_win, band, fs, float(fused.residual_rms_s))
         est = self._solve(fused.delays_s, use, sigma, est)
         if est.status == "ok":
             q = min(1.0, float(np.mean(pd.peak)))
@@ -560,6 +641,44 @@ class BlockCore:
                 q *= max(0.0, margin / 4.0)
             est.quality = max(0.0, min(1.0, q))
         return est
+
+
+_ALIGN_BROADBAND = True
+#: Broadband pulses: the high-pass edge is raised to this many cycles per segment (see _ping).
+_LOW_EDGE_CYCLES = 2.0
+
+
+def _aligned_pass(y, gt, coarse_s, fs, window_s, pos, c, weighting, band):
+    """Second GCC pass on per-channel windows that start at each channel's own arrival.
+
+    The gate's common window holds a different part of the pulse on each channel
+    (they receive it up to the transit time apart): the parts that are not shared
+    act as noise on the correlation, and the earliest channel's window stays open
+    for the whole transit after its arrival, letting in reflections that the
+    others exclude. Shifting each channel's window by its (whole-sample) coarse
+    delay makes the windows hold the same part of the pulse, each from just before
+    its own direct arrival to ``window_s`` after it; GCC of the aligned windows
+    gives the remaining sub-sample delays.
+    """
+    d = np.round((coarse_s - np.min(coarse_s)) * fs).astype(np.int64)
+    pre = gt.first_sample - gt.start
+    n_win = int(math.ceil(pre + window_s * fs + 2.0)) + 1
+    s0 = gt.start
+    m = y.shape[1]
+    stop = min(y.shape[0], s0 + int(d.max()) + n_win)
+    n_win = stop - s0 - int(d.max())
+    if n_win < 16:
+        pd = dsp.pair_delays(gt.apply(y), fs, max_lag_s=dsp.pair_max_lags_s(pos, c, margin_s=2.0 / fs),
+                             weighting=weighting, band_hz=band)
+        return pd, dsp.fuse_pair_delays(pd.delays_s), gt.stop - gt.start
+    w = np.empty((n_win, m))
+    for k in range(m):
+        w[:, k] = y[s0 + d[k]: s0 + d[k] + n_win, k]
+    pd = dsp.pair_delays(w, fs, max_lag_s=3.0 / fs, weighting=weighting, band_hz=band)
+    pr = dsp.channel_pairs(m)
+    total = pd.delays_s + (d[pr[:, 0]] - d[pr[:, 1]]) / fs
+    pd = dsp.PairDelays(total, pd.peak, pd.at_bound, pd.pairs, pd.weighting)
+    return pd, dsp.fuse_pair_delays(total), n_win
 
 
 #: Scale of the coherence-based GCC delay noise, measured: over 50 blocks each of

@@ -3,9 +3,12 @@
 Source: broadband noise bursts (300 Hz - 12 kHz, 20 ms, every 0.3 s), 2 m from a
 0.2 m tetrahedron at a random position and rotation in a 6 x 5 x 3 m room; sensor
 noise 30 dB below the direct sound. Ping mode gates each burst on its first arrival
-(paper Section 7.1), so reflections, which arrive >= ~1 ms later in these scenes,
-fall outside the 1 ms GCC window; ``exact`` removes the near-field curvature error
-of a 2 m source (a far-field solve would be biased by ~0.7 deg on this array).
+(paper Section 7.1): each channel's GCC window runs from just before its own direct
+arrival to 1 ms after it, so reflections, which arrive >= ~1 ms later in these
+scenes, fall outside it; ``exact`` removes the near-field curvature error of a 2 m
+source (a far-field solve would be biased by ~0.7 deg on this array). The first
+burst starts 0.05 s into the capture (the detector has little noise to learn from)
+and the last one's reverberation runs into the end of the capture: both must work.
 
 ``room_scene`` is shared with benchmarks/room_compare.py.
 """
@@ -98,9 +101,6 @@ def test_room_bursts_are_located(errors):
     assert n >= 2 * len(errors), f"only {n} bursts located in {len(errors)} scenes"
 
 
-@pytest.mark.xfail(strict=True, reason="not met yet: median ~0.5 deg, worst > 1 deg (the exact solver "
-                   "falls back to a far-field direction when the 2 m range is not observable, and "
-                   "some gates catch a reflection); see the report")
 def test_room_median_and_worst(errors):
     flat = np.concatenate([np.asarray(e, dtype=float) for e in errors])
     med, worst = float(np.median(flat)), float(np.max(flat))
