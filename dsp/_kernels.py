@@ -429,6 +429,25 @@ def _block_energy(x, length, out):
     s2 = np.empty(m)
     cnt = np.empty(m)
     for b in range(nb):
+        # fast path without a finiteness test per sample (it vectorises); a block whose
+        # sums are not finite is summed again, leaving the non-finite samples out
+        tot = 0.0
+        bad = False
+        for k in range(m):
+            a1 = 0.0
+            a2 = 0.0
+            for i in range(b * length, (b + 1) * length):
+                v = x[i, k]
+                a1 += v
+                a2 += v * v
+            if not (a2 - a2 == 0.0):
+                bad = True
+            e = a2 - a1 * a1 / length
+            if e > 0.0:
+                tot += e
+        if not bad:
+            out[b] = tot
+            continue
         for k in range(m):
             s1[k] = 0.0
             s2[k] = 0.0

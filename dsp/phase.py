@@ -29,7 +29,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import signal
 
 from . import _kernels as K
 from ._checks import (
@@ -40,6 +39,7 @@ from ._checks import (
     check_speed,
     check_window,
 )
+from .filters import _design
 from .fusion import fuse_pair_delays
 from .gating import gate_window
 from .gcc import channel_pairs
@@ -107,12 +107,18 @@ def baseband(
         )
     n = np.arange(x.shape[0])
     mix = 2.0 * np.exp(-2j * np.pi * (f0 / fs) * n)
-    y = x * mix[:, None]
-    sos = signal.butter(int(order), bw / 2, btype="lowpass", fs=fs, output="sos")
+    m = x.shape[1]
+    # real and imaginary parts side by side: one pass of the numba forward-backward filter
+    # (scipy.signal.sosfiltfilt's arithmetic) with the design cached per (fs, cut-off, order)
+    y = np.empty((x.shape[0], 2 * m))
+    y[:, :m] = x * mix.real[:, None]
+    y[:, m:] = x * mix.imag[:, None]
+    sos, zi, _ = _design(fs, None, bw / 2, int(order))
     padlen = min(3 * (2 * len(sos) + 1), x.shape[0] - 1)
-    re = signal.sosfiltfilt(sos, y.real, axis=0, padlen=padlen)
-    im = signal.sosfiltfilt(sos, y.imag, axis=0, padlen=padlen)
-    return re + 1j * im
+    ext = np.empty((x.shape[0] + 2 * padlen, 2 * m))
+    out = np.empty_like(y)
+    K.sosfiltfilt(sos, zi, y, padlen, ext, out)
+    return out[:, :m] + 1j * out[:, m:]
 
 
 def _check_bb(bb) -> NDArray[np.complex128]:

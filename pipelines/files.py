@@ -100,14 +100,18 @@ def locate_file(
                 if progress:
                     progress(done, total)
             while True:
+                room = core.reserve(n_read)  # decode straight into the core's buffer
                 try:
-                    blk = f.read(n_read, dtype="float64", always_2d=True)
+                    if room is None:
+                        blk = f.read(n_read, dtype="float64", always_2d=True)
+                    else:
+                        blk = f.read(n_read, dtype="float64", always_2d=True, out=room)
                 except RuntimeError as exc:  # truncated or corrupt data
                     raise LocateError(f"capture {f.name!r}: reading stopped at frame {done}: {exc}") from None
                 if blk.shape[0] == 0:
                     break
                 done += blk.shape[0]
-                for e in core.feed(blk):
+                for e in (core.feed(blk) if room is None else core.feed_reserved(blk.shape[0])):
                     n_est += 1
                     yield e
                 if progress:

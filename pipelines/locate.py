@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import fft as sfft
 
 import dsp
 import solver
@@ -263,9 +264,31 @@ class BlockCore:
         self._det_band: tuple[float, float] | None = options.band_hz
 
     # feeding ---------------------------------------------------------------------------
-    def _append(self, block: NDArray) -> None:
-        """Copy a capture block's sensor channels to the end of the buffer (one copy)."""
-        n = block.shape[0]
+    def reserve(self, n: int) -> NDArray | None:
+        """Room for ``n`` samples at the end of the input buffer, to be filled in place.
+
+        For a reader that can decode straight into memory (``soundfile.read(out=...)``)
+        and saves the copy that :meth:`feed` makes: fill the first rows of the array
+        returned, shape (n, n_channels), then call :meth:`feed_reserved` with how many.
+        None when the capture's channels are not the sensors in order (use :meth:`feed`).
+        """
+        if not self._identity:
+            return None
+        self._make_room(int(n))
+        return self._store[self._used:self._used + int(n)]
+
+    def feed_reserved(self, n: int) -> list[Estimate]:
+        """:meth:`feed` for ``n`` samples written into the array from :meth:`reserve`."""
+        n = int(n)
+        start = self._used - self.buf.shape[0]
+        if not 0 <= n <= self._store.shape[0] - self._used:
+            raise ValueError(f"feed_reserved({n}): more samples than reserved")
+        self._used += n
+        self.buf = self._store[start:self._used]
+        self.n_fed += n
+        return self._drain(final=False)
+
+    def _make_room(self, n: int) -> None:
         m = self._store.shape[1]
         live = self.buf.shape[0]
         start = self._used - live
@@ -274,7 +297,14 @@ class BlockCore:
             new = np.zeros((cap, m)) if cap > self._store.shape[0] else self._store
             new[:live] = self._store[start:self._used]  # overlapping move is safe (copy first)
             self._store = new
-            start, self._used = 0, live
+            self._used = live
+            self.buf = self._store[:live]
+
+    def _append(self, block: NDArray) -> None:
+        """Copy a capture block's sensor channels to the end of the buffer (one copy)."""
+        n = block.shape[0]
+        self._make_room(n)
+        start = self._used - self.buf.shape[0]
         dst = self._store[self._used:self._used + n]
         if self._identity:
             dst[...] = block
@@ -355,17 +385,22 @@ class BlockCore:
             return self.o.band_hz
         # the band where the summed power spectrum is within 30 dB of its peak
         n = x.shape[0]
-        spec = np.sum(np.abs(np.fft.rfft(x * np.hanning(n)[:, None], axis=0)) ** 2, axis=1)
-        f = np.fft.rfftfreq(n, 1 / self.fs)
-        w = max(1, n // 256)
-        sm = np.convolve(spec, np.ones(w) / w, mode="same")
-        sm[f < 20.0] = 0.0
+        nfft = sfft.next_fast_len(n, real=True)  # the raw length may have a large prime factor
+        spec = np.sum(np.abs(sfft.rfft(x * _hann(n)[:, None], nfft, axis=0)) ** 2, axis=1)
+        df = self.fs / nfft
+        w = max(1, nfft // 256)
+        c = np.concatenate([[0.0], np.cumsum(spec)])  # moving average of w bins, centred
+        k = np.arange(spec.shape[0])
+        lo_i = np.clip(k - (w - 1) // 2, 0, spec.shape[0])
+        hi_i = np.clip(k + w // 2 + 1, 0, spec.shape[0])
+        sm = (c[hi_i] - c[lo_i]) / w
+        sm[: int(math.ceil(20.0 / df))] = 0.0
         top = sm.max()
         if not top > 0:
             return (0.0, self.fs / 2)
         idx = np.nonzero(sm >= top * 1e-3)[0]
-        lo = float(f[idx[0]])
-        hi = float(min(f[idx[-1]], 0.98 * self.fs / 2))
+        lo = float(idx[0] * df)
+        hi = float(min(idx[-1] * df, 0.98 * self.fs / 2))
         return (lo, hi) if hi > lo else (0.0, self.fs / 2)
 
     def _condition(self, x: NDArray, band: tuple[float, float], *, dc: bool = True) -> NDArray:
@@ -447,8 +482,12 @@ class BlockCore:
         if why:
             est.status, est.reason = "no_source", why
             return est
-        band = self._auto_band(dsp.remove_dc(x[:, use]))
-        y = self._condition(x[:, use], band)
+        y = dsp.remove_dc(x[:, use])
+        band = self._auto_band(y)
+        if self.o.limiter:
+            y = self._condition(y, band, dc=False)
+        # else no time-domain band-pass: GCC uses only the band's bins, and a filter that is
+        # the same on every channel cancels in the whitened cross-spectrum
         pos = self.pos[use]
         margin = 2.0 / self.fs
         pd = dsp.pair_delays(y, self.fs, max_lag_s=dsp.pair_max_lags_s(pos, self.o.speed_m_s, margin_s=margin),
@@ -725,6 +764,13 @@ ECHO_CHI2 = 30.0
 _ECHO_BACKOFF_CHUNKS = 2
 
 
+@functools.lru_cache(maxsize=16)
+def _hann(n: int) -> NDArray:
+    w = np.hanning(n)
+    w.flags.writeable = False
+    return w
+
+
 @functools.lru_cache(maxsize=32)
 def _lowpass_power_gain(fs: float, bw: float, order: int = 4) -> float:
     """Sum of the squared impulse response of ``dsp.baseband``'s zero-phase low-pass.
@@ -808,9 +854,9 @@ def _narrowband_carrier(x: NDArray, fs: float) -> float:
     n = min(x.shape[0], int(round(5e-3 * fs)))
     if n < 32:
         return 0.0
-    seg = x[:n] * np.hanning(n)[:, None]
+    seg = x[:n] * _hann(n)[:, None]
     nf = 1 << int(math.ceil(math.log2(4 * n)))
-    p = np.sum(np.abs(np.fft.rfft(seg, nf, axis=0)) ** 2, axis=1)
+    p = np.sum(np.abs(sfft.rfft(seg, nf, axis=0)) ** 2, axis=1)
     f = np.fft.rfftfreq(nf, 1 / fs)
     p[f < 20] = 0
     k = int(np.argmax(p))

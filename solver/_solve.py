@@ -400,8 +400,29 @@ def _check_up(up_vertex) -> int:
 
 
 def _propagate(r, geometry, method, up, out, sig, parallel, min_range_m):
-    """First-order covariance of the direction by central differences of the kernel."""
+    """First-order covariance of the direction: analytic for ``farfield``, else by central
+    differences of the kernel (2 M + 1 kernel calls).
+
+    ``farfield``: u = v / |v| with v = -pinv(S_c) r (pinv(S_c) annihilates a common
+    offset), so du/dr = -(I - u u^T) pinv(S_c) / |v|, and the covariance
+    ``sigma^2 J J^T`` projected onto the azimuth and elevation unit vectors (which
+    are orthogonal to u) needs no further kernel call.
+    """
     n, m = r.shape
+    if method == "farfield":
+        p = _prepared(geometry).pinv
+        v = -(r @ p.T)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / np.linalg.norm(v, axis=1)
+        az, el = out["azimuth"], out["elevation"]
+        e_az = np.stack([-np.sin(az), np.cos(az), np.zeros_like(az)], axis=1)
+        e_el = np.stack([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)], axis=1)
+        g_az = (e_az @ p) * inv[:, None]
+        g_el = (e_el @ p) * inv[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            az_std = sig * np.linalg.norm(g_az, axis=1) / np.cos(el)
+            el_std = sig * np.linalg.norm(g_el, axis=1)
+        return az_std, el_std, _constant(np.nan, (n,))
     h = 1e-6 * _prepared(geometry).scale_m
     jac = np.empty((n, 3, m))
     jr = np.empty((n, m))
