@@ -52,7 +52,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 import dsp
-import solver
 
 from .locate import BlockCore, Estimate, LocateError, LocateOptions, decide_mode
 
@@ -228,27 +227,46 @@ def find_input_device(device: int | str | None, channels: int = 4,
 
 
 # -- warm-up -----------------------------------------------------------------------------
-_warm = False
+def _warmup_signals(fs_hz: float, n_channels: int) -> list[tuple[str, NDArray]]:
+    """Short inputs that take the core down each of its paths: coherent noise, one dead channel, pulses."""
+    rng = np.random.default_rng(0)
+    n = int(0.6 * fs_hz)
+    lags = [0, 1, 2, 3] + [0] * max(0, n_channels - 4)
+    src = rng.standard_normal(n + 8)
+    noise = np.stack([src[8 - lags[k]: 8 - lags[k] + n] for k in range(n_channels)], axis=1)
+    noise += 0.01 * rng.standard_normal(noise.shape)
+    dead = noise.copy()
+    dead[:, min(3, n_channels - 1)] = 0.0
+    t = np.arange(int(4e-3 * fs_hz)) / fs_hz
+    tone = np.sin(2 * np.pi * 0.2 * fs_hz * t)
+    pings, clicks = (1e-3 * rng.standard_normal((n, n_channels)) for _ in range(2))
+    at = int(0.3 * fs_hz)
+    for k in range(n_channels):
+        pings[at + lags[k]: at + lags[k] + t.size, k] += tone
+        clicks[at + lags[k]: at + lags[k] + t.size, k] += src[: t.size]
+    return [("continuous", noise), ("continuous", dead), ("ping", pings), ("ping", clicks)]
 
 
 def warmup(options: LocateOptions | None = None, fs_hz: float = 48_000.0, n_channels: int = 4) -> None:
-    """Compile the numba kernels (dsp, solver) and run the core once on noise, before a device opens."""
-    global _warm
-    if not _warm:
-        dsp.warmup()
-        solver.warmup()
-        _warm = True
-    if options is not None:
-        rng = np.random.default_rng(0)
-        for mode in ("continuous", "ping"):
-            try:
-                core = BlockCore(options, fs_hz, n_channels, mode)
-                x = 1e-3 * rng.standard_normal((int(0.6 * fs_hz), n_channels))
-                x[int(0.3 * fs_hz):int(0.302 * fs_hz)] += 0.5
-                core.feed(x)
-                core.flush()
-            except (ValueError, ArithmeticError):  # the core's own checks come again at the real start
-                pass
+    """Compile, before a device opens, every numba kernel the stream will call.
+
+    ``dsp.warmup()``, then the core run once on short synthetic inputs through
+    each of its paths (continuous, a dead channel: degraded solver, pinger
+    tone bursts, broadband pulses) with ``options``' solver method, so that the
+    kernels it uses are compiled (or loaded from numba's cache). The other
+    solver builds (``solver.warmup()``: every method, serial and parallel,
+    about two minutes from a cold cache) are not needed by the stream.
+    """
+    dsp.warmup()
+    if options is None:
+        return
+    for mode, x in _warmup_signals(fs_hz, n_channels):
+        try:
+            core = BlockCore(options, fs_hz, n_channels, mode)
+            core.feed(x)
+            core.flush()
+        except (ValueError, ArithmeticError):  # the core's own checks come again at the real start
+            pass
 
 
 # -- the stream --------------------------------------------------------------------------
