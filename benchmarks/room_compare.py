@@ -8,6 +8,16 @@ steps), on the STFT of the whole capture (300 Hz - 12 kHz). Prints per-method
 median and worst error (degrees) and seconds of processing per second of audio.
 
 Run: python benchmarks/room_compare.py [n_scenes]
+
+Measured (12 scenes, one core of an Intel Xeon, another session loading the machine):
+
+    method                      n   median    worst  s / audio s
+    tetraloc (ping, exact)     36    0.025    0.273       0.0436
+    SRP-PHAT                   12    0.853    1.433       4.5852
+    MUSIC                      12    1.208  149.544       7.5114
+
+Before the detector/gate fixes tetraloc located 12 of 18 bursts of 6 scenes with a
+median of 0.49 deg and a worst of 62.5 deg.
 """
 
 import math
@@ -40,7 +50,7 @@ def doa_errors(name, x, g, az, el):
     return [angle_deg(a, e, az, el)], dt
 
 
-def main(n_scenes=10):
+def main(n_scenes=12):
     rows = {"tetraloc (ping, exact)": ([], 0.0), "SRP-PHAT": ([], 0.0), "MUSIC": ([], 0.0)}
     audio_s = 0.0
     for seed in range(n_scenes):
@@ -65,4 +75,4 @@ def main(n_scenes=10):
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 10)
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 12)
