@@ -242,26 +242,126 @@ class Feeder:
         self.close()
 
 
+class FeederProcess:
+    """A :class:`Feeder` in a process of its own, driven through its stdin (stopped by its PID).
+
+    A feeder in the test process would run its JACK callback under the test
+    process's GIL: a busy test thread makes it late, JACK reports an xrun and
+    PortAudio flags ``input_overflow`` on the stream under test. In its own
+    process it is never held up by the code under test.
+
+    Same interface as :class:`Feeder`: :meth:`play`, :meth:`stop_playing`,
+    ``done`` (an Event), ``name``.
+    """
+
+    def __init__(self, name: str, n_ports: int, env: dict, workdir: str):
+        self.name = name
+        self.n_ports = n_ports
+        self.workdir = workdir
+        self.done = threading.Event()
+        self.started = threading.Event()
+        self._ack = threading.Event()
+        self._files: dict[int, str] = {}
+        self.proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "serve", "--name", name,
+                                      "--ports", str(n_ports)], env=env, stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True, bufsize=1)
+        line = self.proc.stdout.readline()
+        if not line.startswith("ready"):
+            self.close()
+            raise RuntimeError(f"feeder {name!r} did not start: {line!r}")
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            word = line.strip()
+            if word == "started":
+                self.started.set()
+            elif word == "done":
+                self.done.set()
+            elif word == "ok":
+                self.done.clear()
+                self._ack.set()
+
+    def play(self, data: np.ndarray, loop: bool = False) -> None:
+        key = id(data)
+        if key not in self._files:
+            path = os.path.join(self.workdir, f"{self.name}-{len(self._files)}.npy")
+            np.save(path, np.ascontiguousarray(data, dtype=np.float32))
+            self._files[key] = path
+        self.started.clear()
+        self._send(f"play {'loop' if loop else 'once'} {self._files[key]}")
+
+    def stop_playing(self) -> None:
+        self._send("stop")
+
+    def _send(self, cmd: str, timeout_s: float = 10.0) -> None:
+        """Send a command and wait until the feeder process has applied it."""
+        self._ack.clear()
+        self.proc.stdin.write(cmd + "\n")
+        self.proc.stdin.flush()
+        if not self._ack.wait(timeout_s):
+            raise RuntimeError(f"feeder {self.name!r} did not take {cmd.split()[0]!r} within {timeout_s:g} s")
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                os.kill(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(timeout_s)
+
+
 def _main(argv: list[str]) -> int:
     import argparse
 
-    p = argparse.ArgumentParser(description="play a (frames, ports) .npy array into JACK")
-    p.add_argument("cmd", choices=["feed"])
-    p.add_argument("capture")
-    p.add_argument("--name", default="tetraloc_feeder")
-    p.add_argument("--loop", action="store_true")
+    p = argparse.ArgumentParser(description="a JACK feeder client in its own process")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    f1 = sub.add_parser("feed", help="play a (frames, ports) .npy array (once or looped) until killed")
+    f1.add_argument("capture")
+    f1.add_argument("--name", default="tetraloc_feeder")
+    f1.add_argument("--loop", action="store_true")
+    f2 = sub.add_parser("serve", help="take 'play once|loop FILE.npy' and 'stop' lines on stdin")
+    f2.add_argument("--name", default="tetraloc_feeder")
+    f2.add_argument("--ports", type=int, default=4)
     a = p.parse_args(argv)
-    data = np.load(a.capture)
-    f = Feeder(a.name, n_ports=data.shape[1])
-    f.play(data, loop=a.loop)
+    signal.signal(signal.SIGTERM, lambda *_: os._exit(0))  # stopped by its PID
+    if a.cmd == "feed":
+        data = np.load(a.capture)
+        f = Feeder(a.name, n_ports=data.shape[1])
+        f.play(data, loop=a.loop)
+        print(f"ready {f.name}", flush=True)
+        while True:
+            time.sleep(0.2)
+            if f.done.is_set() and not a.loop:
+                print("done", flush=True)
+                f.done.clear()
+    f = Feeder(a.name, n_ports=a.ports)
     print(f"ready {f.name}", flush=True)
-    # until killed: the test stops this process by its PID
-    signal.signal(signal.SIGTERM, lambda *_: os._exit(0))
-    while True:
-        time.sleep(0.2)
-        if f.done.is_set() and not a.loop:
+
+    def report():
+        while True:
+            f.started.wait()
+            print("started", flush=True)
+            f.done.wait()
+            f.started.clear()
             print("done", flush=True)
-            f.done.clear()
+
+    threading.Thread(target=report, daemon=True).start()
+    for line in sys.stdin:
+        words = line.split()
+        if words[:1] == ["play"]:
+            f.play(np.load(words[2]), loop=words[1] == "loop")
+        elif words[:1] == ["stop"]:
+            f.stop_playing()
+            time.sleep(0.05)  # let the "done" of this play go out before the ack
+        print("ok", flush=True)
+    os._exit(0)
 
 
 if __name__ == "__main__":  # pragma: no cover

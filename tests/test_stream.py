@@ -74,8 +74,8 @@ def locate_ref(capture):
 
 
 @pytest.fixture(scope="module")
-def jack():
-    """A JACK server, a four-port feeder and a two-port feeder in this process; PortAudio sees them."""
+def jack(tmp_path_factory):
+    """A JACK server and a four-port feeder (in a process of its own); PortAudio sees it."""
     why = jack_rig.jack_missing()
     if why:
         pytest.fail(why)
@@ -85,11 +85,13 @@ def jack():
     os.environ.update(srv.env({}))
     feeders = []
     try:
-        feeders = [jack_rig.Feeder(FEEDER, 4), jack_rig.Feeder(TWO_CH, 2)]
+        # in processes of their own: under this process's GIL their callbacks could be late (xruns)
+        work = str(tmp_path_factory.mktemp("feeders"))
+        feeders = [jack_rig.FeederProcess(FEEDER, 4, srv.env(), work)]
         from pipelines.stream import rescan_devices
 
         rescan_devices()  # PortAudio lists JACK clients (and the JACK host API) only when it starts
-        yield {"server": srv, "feeder": feeders[0], "two": feeders[1], "env": srv.env()}
+        yield {"server": srv, "feeder": feeders[0], "env": srv.env(), "work": work}
     finally:
         for f in feeders:
             f.close()
@@ -103,6 +105,20 @@ def jack():
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+@pytest.fixture
+def two_ch(jack):
+    """A two-port feeder, only for the tests that need it (every client in the graph can cause xruns)."""
+    from pipelines.stream import rescan_devices
+
+    f = jack_rig.FeederProcess(TWO_CH, 2, jack["env"], jack["work"])
+    try:
+        rescan_devices()
+        yield f
+    finally:
+        f.close()
+        rescan_devices()
 
 
 def _opts(**kw):
@@ -164,7 +180,7 @@ def test_live_estimate_dict_has_overflows_and_latency():
     assert {"time_s", "azimuth_deg", "elevation_deg", "quality", "status"} <= set(d)
 
 
-def test_devices_lists_inputs_with_channels_and_rates(jack):
+def test_devices_lists_inputs_with_channels_and_rates(jack, two_ch):
     r = subprocess.run(["tetraloc", "devices", "--json"], env=jack["env"], capture_output=True, text=True,
                        timeout=LISTEN_TIMEOUT_S)
     assert r.returncode == 0, r.stderr
@@ -292,7 +308,7 @@ def test_slow_audio_callback_counts_input_overflow(jack, capture):
     assert len(live) == 20 and sum(e.status == "ok" for e in live) >= 18
 
 
-def test_device_errors_name_what_the_device_has(jack):
+def test_device_errors_name_what_the_device_has(jack, two_ch):
     from pipelines.stream import StreamError, find_input_device
 
     with pytest.raises(StreamError, match=r"has 2 input channel\(s\); the array needs 4"):
