@@ -262,6 +262,234 @@ def _gcc_refine(psi_re, psi_im, omega, coef, tau0, lo, hi, iters, out_tau, out_v
         out_val[p] = f0
 
 
+def _interp_corr4(psi_re, psi_im, omega, coef, tau, step):
+    """:func:`_interp_corr` for evenly spaced bins (``step`` > 0), as four interleaved chains.
+
+    Bin k0 + c + 4 t of each reseed block belongs to chain c: its phasor advances
+    by four bins' rotation and it has its own sums, so the four recurrences run in
+    parallel (one chain is bound by its multiply-add latency). The same sums up to
+    their order of addition (round-off).
+    """
+    nk = omega.shape[0]
+    rc = math.cos(step * tau)
+    rs = math.sin(step * tau)
+    r2c = rc * rc - rs * rs
+    r2s = 2.0 * rs * rc
+    qc = r2c * r2c - r2s * r2s
+    qs = 2.0 * r2s * r2c
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    b0 = 0.0
+    b1 = 0.0
+    b2 = 0.0
+    c0 = 0.0
+    c1 = 0.0
+    c2 = 0.0
+    d0 = 0.0
+    d1 = 0.0
+    d2 = 0.0
+    for k0 in range(0, nk, _RESEED):
+        k1 = min(k0 + _RESEED, nk)
+        ph = omega[k0] * tau
+        ca = math.cos(ph)
+        sa = math.sin(ph)
+        cb = ca * rc - sa * rs
+        sb = sa * rc + ca * rs
+        cc = ca * r2c - sa * r2s
+        sc = sa * r2c + ca * r2s
+        cd = cb * r2c - sb * r2s
+        sd = sb * r2c + cb * r2s
+        k = k0
+        while k + 3 < k1:
+            w = omega[k]
+            re = psi_re[k] * ca - psi_im[k] * sa
+            im = psi_re[k] * sa + psi_im[k] * ca
+            c = coef[k]
+            a0 += c * re
+            a1 -= c * w * im
+            a2 -= c * w * w * re
+            w = omega[k + 1]
+            re = psi_re[k + 1] * cb - psi_im[k + 1] * sb
+            im = psi_re[k + 1] * sb + psi_im[k + 1] * cb
+            c = coef[k + 1]
+            b0 += c * re
+            b1 -= c * w * im
+            b2 -= c * w * w * re
+            w = omega[k + 2]
+            re = psi_re[k + 2] * cc - psi_im[k + 2] * sc
+            im = psi_re[k + 2] * sc + psi_im[k + 2] * cc
+            c = coef[k + 2]
+            c0 += c * re
+            c1 -= c * w * im
+            c2 -= c * w * w * re
+            w = omega[k + 3]
+            re = psi_re[k + 3] * cd - psi_im[k + 3] * sd
+            im = psi_re[k + 3] * sd + psi_im[k + 3] * cd
+            c = coef[k + 3]
+            d0 += c * re
+            d1 -= c * w * im
+            d2 -= c * w * w * re
+            ca, sa = ca * qc - sa * qs, sa * qc + ca * qs
+            cb, sb = cb * qc - sb * qs, sb * qc + cb * qs
+            cc, sc = cc * qc - sc * qs, sc * qc + cc * qs
+            cd, sd = cd * qc - sd * qs, sd * qc + cd * qs
+            k += 4
+        while k < k1:  # the block's last bins (fewer than four): chain a, one bin at a time
+            w = omega[k]
+            re = psi_re[k] * ca - psi_im[k] * sa
+            im = psi_re[k] * sa + psi_im[k] * ca
+            c = coef[k]
+            a0 += c * re
+            a1 -= c * w * im
+            a2 -= c * w * w * re
+            ca, sa = ca * rc - sa * rs, sa * rc + ca * rs
+            k += 1
+    return (a0 + b0) + (c0 + d0), (a1 + b1) + (c1 + d1), (a2 + b2) + (c2 + d2)
+
+
+def _gcc_refine_fast(psi_re, psi_im, omega, coef, tau0, start, lo, hi, iters, tol, out_tau, out_val):
+    """:func:`_gcc_refine` from a sub-sample start, with a step tolerance, on :func:`_interp_corr4`.
+
+    ``start`` (P,) is where the Newton steps begin (a parabolic fit of the integer
+    peak: within a few hundredths of a sample of the maximum for a broadband
+    peak); the bracket is still one sample either side of ``tau0``. The steps stop
+    when one is below ``tol`` samples: Newton converges quadratically, so the lag
+    reached is then within about ``tol**2`` of the maximum (the maximum itself, not
+    a biased point). The value at the last lag is the Taylor expansion of the last
+    evaluation (f0 + f1 h + f2 h^2 / 2 for the last step h), which saves an
+    evaluation. Needs evenly spaced bins (else :func:`_gcc_refine`).
+    """
+    dw = _even_step(omega)
+    if not dw > 0.0:
+        gcc_refine(psi_re, psi_im, omega, coef, tau0, lo, hi, iters, out_tau, out_val)
+        return
+    for p in range(psi_re.shape[0]):
+        a = tau0[p] - 1.0
+        b = tau0[p] + 1.0
+        if a < lo[p]:
+            a = lo[p]
+        if b > hi[p]:
+            b = hi[p]
+        tau = start[p]
+        if not (tau >= a):
+            tau = a
+        if tau > b:
+            tau = b
+        val = np.nan
+        done = False
+        for _ in range(iters):
+            f0, f1, f2 = _interp_corr4(psi_re[p], psi_im[p], omega, coef, tau, dw)
+            if f2 < 0.0:
+                step = -f1 / f2
+            else:
+                step = 0.25 if f1 > 0.0 else -0.25
+            if step > 0.5:
+                step = 0.5
+            elif step < -0.5:
+                step = -0.5
+            new = tau + step
+            if new < a:
+                new = a
+            if new > b:
+                new = b
+            h = new - tau
+            done = abs(h) < tol
+            tau = new
+            if done:
+                val = f0 + h * (f1 + 0.5 * h * f2)
+                break
+        if not done:
+            f0, f1, f2 = _interp_corr4(psi_re[p], psi_im[p], omega, coef, tau, dw)
+            val = f0
+        out_tau[p] = tau
+        out_val[p] = val
+
+def _phat_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, norm):
+    """PHAT-weighted cross-spectra of the pairs (pi[p], pj[p]) on the bins k_lo..k_hi.
+
+    X : (K, M) complex rfft of the channels. Writes psi (P, K) (zero outside the
+    bins, and at the last bin when ``zero_last``), its bins k_lo..k_hi into
+    ps_re / ps_im (P, k_hi - k_lo + 1), and norm[p] = sum of coef * |psi| (coef 1
+    at DC, 2 inside, 0 at a zeroed last bin). The whitening regulariser is
+    ``reg`` times the mean |X_i conj(X_j)| over all K bins.
+    """
+    nk = X.shape[0]
+    npair = pi.shape[0]
+    tiny = np.finfo(np.float64).tiny
+    xr = np.empty((X.shape[1], nk))
+    xi = np.empty((X.shape[1], nk))
+    for k in range(nk):
+        for c in range(X.shape[1]):
+            xr[c, k] = X[k, c].real
+            xi[c, k] = X[k, c].imag
+    gr = np.empty(nk)
+    gi = np.empty(nk)
+    mag = np.empty(nk)
+    for p in range(npair):
+        i = pi[p]
+        j = pj[p]
+        s = 0.0
+        for k in range(nk):
+            a = xr[i, k] * xr[j, k] + xi[i, k] * xi[j, k]
+            b = xi[i, k] * xr[j, k] - xr[i, k] * xi[j, k]
+            gr[k] = a
+            gi[k] = b
+            m = math.sqrt(a * a + b * b)
+            mag[k] = m
+            s += m
+        m = s / nk
+        if m < tiny:
+            m = tiny
+        eps = reg * m
+        for k in range(nk):
+            psi[p, k] = 0.0
+        acc = 0.0
+        top = k_hi
+        if zero_last and k_hi == nk - 1:
+            top = k_hi - 1
+            ps_re[p, k_hi - k_lo] = 0.0
+            ps_im[p, k_hi - k_lo] = 0.0
+        for k in range(k_lo, top + 1):
+            d = mag[k] + eps
+            vr = gr[k] / d
+            vi = gi[k] / d
+            psi[p, k] = complex(vr, vi)
+            ps_re[p, k - k_lo] = vr
+            ps_im[p, k - k_lo] = vi
+            acc += 2.0 * math.sqrt(vr * vr + vi * vi)
+        if k_lo == 0 and top >= 0:
+            acc -= math.sqrt(ps_re[p, 0] ** 2 + ps_im[p, 0] ** 2)
+        norm[p] = acc if acc > 0.0 else 1.0
+
+
+def _lag_peaks(r, bounds, out, start):
+    """Integer lag of each row's largest value within +-(floor(bounds[p]) + 1) (first on ties),
+    and the vertex of the parabola through it and its neighbours (within half a sample)."""
+    nfft = r.shape[1]
+    for p in range(r.shape[0]):
+        L = int(math.floor(bounds[p])) + 1
+        if L > nfft // 2 - 1:
+            L = nfft // 2 - 1
+        best = -np.inf
+        arg = -L
+        for lag in range(-L, L + 1):
+            v = r[p, lag % nfft]
+            if v > best:
+                best = v
+                arg = lag
+        out[p] = arg
+        ym = r[p, (arg - 1) % nfft]
+        y0 = r[p, arg % nfft]
+        yp = r[p, (arg + 1) % nfft]
+        den = ym - 2.0 * y0 + yp
+        d = 0.5 * (ym - yp) / den if den < 0.0 else 0.0
+        if d > 0.5:
+            d = 0.5
+        elif d < -0.5:
+            d = -0.5
+        start[p] = arg + d
+
 def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax, out_n, out_stats):
     """Whole-cycle choice for carrier-phase delays (one channel is the reference).
 
@@ -520,12 +748,16 @@ def _compile(fn):
 
 _interp_corr = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_corr)
 _even_step = njit(fastmath=FASTMATH, cache=CACHE)(_even_step)
+_interp_corr4 = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_corr4)
 
 health_stats = _compile(_health_stats)
 detect_onsets = _compile(_detect_onsets)
 first_crossings = _compile(_first_crossings)
 zero_crossings_after = _compile(_zero_crossings_after)
 gcc_refine = _compile(_gcc_refine)
+gcc_refine_fast = _compile(_gcc_refine_fast)
+phat_spectra = _compile(_phat_spectra)
+lag_peaks = _compile(_lag_peaks)
 cycle_search = _compile(_cycle_search)
 block_energy = _compile(_block_energy)
 detect_blocks = _compile(_detect_blocks)

@@ -11,6 +11,7 @@ delays and flag multipath, a wrong peak or a wrong channel order.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 
@@ -111,6 +112,48 @@ def _fuse_row(d, w, pairs, m):
     return tau, float(np.sqrt(np.mean(res**2))), int(use.sum())
 
 
+@functools.lru_cache(maxsize=8)
+def _complete_design(m: int):
+    """Incidence matrix A (P, M) of all pairs, its pseudo-inverse (M, P), and the loop-closure
+    indices (ij, jk, ik) of every triangle, for the complete, equally weighted case."""
+    pairs = channel_pairs(m)
+    a = np.zeros((pairs.shape[0], m))
+    a[np.arange(pairs.shape[0]), pairs[:, 0]] = 1.0
+    a[np.arange(pairs.shape[0]), pairs[:, 1]] = -1.0
+    pinv = np.linalg.pinv(a)
+    tri = _triangles(m)
+    idx = {tuple(p): n for n, p in enumerate(pairs.tolist())}
+    ij = np.array([idx[(i, j)] for i, j, _ in tri], dtype=np.intp)
+    jk = np.array([idx[(j, k)] for _, j, k in tri], dtype=np.intp)
+    ik = np.array([idx[(i, k)] for i, _, k in tri], dtype=np.intp)
+    for v in (a, pinv, tri, ij, jk, ik):
+        v.flags.writeable = False
+    return a, pinv, tri, ij, jk, ik
+
+
+def _fuse_complete(d: NDArray, m: int) -> FusedDelays:
+    """Every pair finite, equal weights: the least-squares fit is the pseudo-inverse of the
+    incidence matrix (minimum norm: sum zero), precomputed; row by row, so that a row's
+    result does not depend on the batch it is in."""
+    a, pinv, tri, ij, jk, ik = _complete_design(m)
+    rows = np.atleast_2d(d)
+    n = rows.shape[0]
+    tau = np.empty((n, m))
+    rms = np.empty(n)
+    for r in range(n):
+        sol = pinv @ rows[r]
+        sol -= sol.mean()
+        tau[r] = sol
+        res = rows[r] - a @ sol
+        rms[r] = np.sqrt(np.mean(res**2))
+    used = np.full(n, a.shape[0], dtype=np.int64)
+    clos = rows[:, ij] + rows[:, jk] - rows[:, ik]
+    mx = np.max(np.abs(clos), axis=1) if clos.shape[1] else np.full(n, np.nan)
+    if d.ndim == 1:
+        return FusedDelays(tau[0], rms[0], clos[0], mx[0], used[0], tri)
+    return FusedDelays(tau, rms, clos, mx, used, tri)
+
+
 def fuse_pair_delays(
     pair_delays_s: ArrayLike,
     *,
@@ -150,6 +193,8 @@ def fuse_pair_delays(
         w = np.broadcast_to(np.asarray(weights, dtype=np.float64), d.shape)
         if not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError(f"weights must be finite and >= 0; got {np.asarray(weights).tolist()}")
+    if weights is None and np.all(np.isfinite(d)):
+        return _fuse_complete(d, m)
     pairs = channel_pairs(m)
     rows = np.atleast_2d(d)
     wr = np.atleast_2d(w)

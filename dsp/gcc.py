@@ -24,6 +24,7 @@ for a delayed copy its maximum is the delay exactly, whatever the fraction.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Literal
 
@@ -57,6 +58,9 @@ Refine = Literal["sinc", "parabolic", "none"]
 
 #: Newton iterations of the sinc refinement (converges in 3-5).
 _REFINE_ITERS = 20
+#: Step (samples) below which the fast refinement stops: the lag is then within about
+#: its square of the maximum (quadratic convergence).
+_REFINE_TOL = 1e-5
 #: Whitening regulariser, relative to the mean spectral level (PHAT, SCOT, Roth, HT).
 _WHITEN_REG = 1e-2
 #: Largest squared coherence used by the HT weighting (avoids 1 / 0).
@@ -251,6 +255,65 @@ def _delays_from_spectra(psi, nfft, lag_bounds, refine):
     return tau, val / norm, at_bound
 
 
+@functools.lru_cache(maxsize=8)
+def _pairs(m):
+    p = channel_pairs(m)
+    p.flags.writeable = False
+    return p
+
+
+@functools.lru_cache(maxsize=16)
+def _taper_cached(taper, n):
+    t = _taper(taper, n)
+    t.flags.writeable = False
+    return t
+
+
+def _phat_sinc(X, pairs, mask, nfft, bounds):
+    """PHAT weighting and sinc refinement in two kernels: :func:`_weighted_cross_spectra`
+    and :func:`_delays_from_spectra` for ``weighting="phat"``, ``refine="sinc"`` (same
+    arithmetic up to round-off), without their temporaries over all bins and pairs."""
+    idx = np.flatnonzero(mask)
+    nk = X.shape[0]
+    npair = pairs.shape[0]
+    if idx.size == 0 or idx[-1] - idx[0] + 1 != idx.size:  # not one run of bins: general path
+        psi = _weighted_cross_spectra(X, pairs, "phat", 1)
+        psi = np.where(mask[None, :], psi, 0.0)
+        if nfft % 2 == 0:
+            psi[:, -1] = 0.0
+        return _delays_from_spectra(psi, nfft, bounds, "sinc")
+    k_lo, k_hi = int(idx[0]), int(idx[-1])
+    psi = np.empty((npair, nk), dtype=np.complex128)
+    ps_re = np.empty((npair, k_hi - k_lo + 1))
+    ps_im = np.empty((npair, k_hi - k_lo + 1))
+    norm = np.empty(npair)
+    K.phat_spectra(np.ascontiguousarray(X), pairs[:, 0], pairs[:, 1], k_lo, k_hi, nfft % 2 == 0,
+                   _WHITEN_REG, psi, ps_re, ps_im, norm)
+    r = sfft.irfft(psi, nfft, axis=1)
+    tau0 = np.empty(npair)
+    start = np.empty(npair)
+    K.lag_peaks(r, bounds, tau0, start)
+    omega, coef = _refine_bins(nfft, nk, k_lo, k_hi)
+    tau = np.empty(npair)
+    val = np.empty(npair)
+    K.gcc_refine_fast(ps_re, ps_im, omega, coef, tau0, start, -bounds, bounds.copy(), _REFINE_ITERS,
+                      _REFINE_TOL, tau, val)
+    at_bound = np.abs(tau) >= bounds - 1e-9
+    return tau, val / norm, at_bound
+
+
+@functools.lru_cache(maxsize=32)
+def _refine_bins(nfft, nk, k_lo, k_hi):
+    k = np.arange(k_lo, k_hi + 1)
+    omega = 2.0 * np.pi * k / nfft
+    coef = np.where(k == 0, 1.0, 2.0)
+    if nfft % 2 == 0:
+        coef[k == nk - 1] = 0.0
+    omega.flags.writeable = False
+    coef.flags.writeable = False
+    return omega, coef
+
+
 def _taper(taper, n):
     try:
         a = float(taper)
@@ -332,12 +395,15 @@ def pair_delays(
     fs = check_fs(fs_hz)
     w = _check_weighting(weighting)
     n, m = x.shape
-    pairs = channel_pairs(m)
+    pairs = _pairs(m)
     bounds = _lag_bounds(max_lag_s, len(pairs), fs, n)
     nfft = sfft.next_fast_len(2 * n - 1, real=True)
-    X = sfft.rfft(x * _taper(taper, n)[:, None], nfft, axis=0)
+    X = sfft.rfft(x * _taper_cached(taper, n)[:, None], nfft, axis=0)
     freqs = np.arange(X.shape[0]) * fs / nfft
     mask = _band_mask(freqs, band_hz, fs)
+    if w == "phat" and refine == "sinc":
+        tau, peak, at_bound = _phat_sinc(X, pairs, mask, nfft, bounds)
+        return PairDelays(tau / fs, peak, at_bound, pairs.copy(), w)
     psi = _weighted_cross_spectra(X, pairs, w, _smooth_bins(smooth_bins, nfft, n))
     psi = np.where(mask[None, :], psi, 0.0)
     if nfft % 2 == 0:

@@ -342,14 +342,17 @@ class BlockCore:
     def _drain(self, final: bool) -> list[Estimate]:
         out: list[Estimate] = []
         if self.mode == "continuous":
+            blocks = []  # every block complete now: processed as one batch
             while self.next_block + self.block_n <= self.n_fed or (
                 final and self.next_block < self.n_fed
             ):
                 a = self.next_block
                 b = min(a + self.block_n, self.n_fed)
                 if b - a >= max(16, self.block_n // 4):
-                    out.append(self._continuous(self._take(a, b), a))
+                    blocks.append((self._take(a, b), a))
                 self.next_block = a + self.block_n
+            if blocks:
+                out.extend(self._continuous_batch(blocks))
             self._trim(self.next_block)
         else:
             while self.next_frame + self.frame_n + self.tail_n <= self.n_fed or (
@@ -386,13 +389,11 @@ class BlockCore:
         # the band where the summed power spectrum is within 30 dB of its peak
         n = x.shape[0]
         nfft = sfft.next_fast_len(n, real=True)  # the raw length may have a large prime factor
-        spec = np.sum(np.abs(sfft.rfft(x * _hann(n)[:, None], nfft, axis=0)) ** 2, axis=1)
+        X = sfft.rfft(x * _hann(n)[:, None], nfft, axis=0)
+        spec = np.sum(X.real**2 + X.imag**2, axis=1)
         df = self.fs / nfft
-        w = max(1, nfft // 256)
+        w, lo_i, hi_i = _moving_average_index(spec.shape[0], nfft)
         c = np.concatenate([[0.0], np.cumsum(spec)])  # moving average of w bins, centred
-        k = np.arange(spec.shape[0])
-        lo_i = np.clip(k - (w - 1) // 2, 0, spec.shape[0])
-        hi_i = np.clip(k + w // 2 + 1, 0, spec.shape[0])
         sm = (c[hi_i] - c[lo_i]) / w
         sm[: int(math.ceil(20.0 / df))] = 0.0
         top = sm.max()
@@ -418,23 +419,8 @@ class BlockCore:
         c = o.speed_m_s
         idx = np.nonzero(use)[0]
         if len(idx) >= 4:
-            g = o.geometry if len(idx) == o.geometry.n_sensors else o.geometry.subset(idx)
-            method = o.method if (o.method != "simplex" or g.is_regular_tetrahedron) else "farfield"
-            s = solver.solve_delays(delays_s, g, c, method, sigma_s=sigma_s, min_range_m=o.min_range_m)
-            est.mode = "full"
-            est.method = method
-            if not s.ok:
-                est.status = "no_source"
-                est.reason = "the delays give no direction (" + ", ".join(solver.flag_names(s.flags)) + ")"
-                est.flags = solver.flag_names(s.flags)
-                return est
-            est.azimuth_deg = math.degrees(float(s.azimuth))
-            est.elevation_deg = math.degrees(float(s.elevation))
-            est.range_m = float(s.range_m)
-            est.azimuth_std_deg = math.degrees(float(s.azimuth_std))
-            est.elevation_std_deg = math.degrees(float(s.elevation_std))
-            est.consistency = float(s.consistency)
-            est.flags = solver.flag_names(s.flags)
+            method, s = self._solve_full(delays_s, use, sigma_s)
+            return self._fill_full(est, method, s, None)
         else:
             d = solver.solve_degraded(delays_s * c, o.geometry, tuple(int(i) for i in idx),
                                       height_sign=o.height_sign)
@@ -455,6 +441,38 @@ class BlockCore:
                 est.reason = "the three working channels give no direction"
         return est
 
+    def _solve_full(self, delays_s: NDArray, use: NDArray, sigma_s):
+        """The solver on four or more sensors ``use``: (method, Solution); delays (M,) or (N, M)."""
+        o = self.o
+        idx = np.nonzero(use)[0]
+        g = o.geometry if len(idx) == o.geometry.n_sensors else o.geometry.subset(idx)
+        method = o.method if (o.method != "simplex" or g.is_regular_tetrahedron) else "farfield"
+        s = solver.solve_delays(delays_s, g, o.speed_m_s, method, sigma_s=sigma_s, min_range_m=o.min_range_m)
+        return method, s
+
+    @staticmethod
+    def _fill_full(est: Estimate, method: str, s, i: int | None) -> Estimate:
+        """Fill ``est`` from a solution (row ``i`` of a batch, or the single one for None)."""
+        def at(v):
+            return v if i is None else v[i]
+
+        est.mode = "full"
+        est.method = method
+        flags = solver.flag_names(at(s.flags))
+        if not bool(at(s.ok)):
+            est.status = "no_source"
+            est.reason = "the delays give no direction (" + ", ".join(flags) + ")"
+            est.flags = flags
+            return est
+        est.azimuth_deg = math.degrees(float(at(s.azimuth)))
+        est.elevation_deg = math.degrees(float(at(s.elevation)))
+        est.range_m = float(at(s.range_m))
+        est.azimuth_std_deg = math.degrees(float(at(s.azimuth_std)))
+        est.elevation_std_deg = math.degrees(float(at(s.elevation_std)))
+        est.consistency = float(at(s.consistency))
+        est.flags = flags
+        return est
+
     def _choose_sensors(self, h) -> tuple[NDArray, str | None]:
         ok = h.ok & self.available
         if ok.sum() >= 3:
@@ -467,30 +485,86 @@ class BlockCore:
 
     # continuous mode -------------------------------------------------------------------
     def _continuous(self, x: NDArray, start: int) -> Estimate:
+        """One analysis block (a batch of one: :meth:`_continuous_batch`)."""
+        return self._continuous_batch([(x, start)])[0]
+
+    def _max_lags_s(self, use: NDArray) -> NDArray:
+        """Geometric GCC lag bounds of the sensors ``use`` (cached per sensor set)."""
+        key = use.tobytes()
+        b = self._lag_cache.get(key) if hasattr(self, "_lag_cache") else None
+        if b is None:
+            if not hasattr(self, "_lag_cache"):
+                self._lag_cache = {}
+            b = dsp.pair_max_lags_s(self.pos[use], self.o.speed_m_s, margin_s=2.0 / self.fs)
+            b.flags.writeable = False
+            self._lag_cache[key] = b
+        return b
+
+    def _continuous_batch(self, blocks: list[tuple[NDArray, int]]) -> list[Estimate]:
+        """Estimates of analysis blocks ``(samples, start)``, each on its own.
+
+        Every block goes through the same arithmetic as alone (health, band, GCC,
+        fusion); only the solver runs once on the stacked delays of the blocks that
+        reach it with the same sensors (its rows are independent), which saves the
+        per-call overhead when a reader delivers many blocks at once.
+        """
+        out: list[Estimate] = []
+        pending: dict[bytes, list] = {}
+        for x, start in blocks:
+            r = self._continuous_delays(x, start)
+            out.append(r[0])
+            if r[1] is not None:
+                est, use, delays, sigma, peak, at_bound = r
+                if int(use.sum()) >= 4:
+                    pending.setdefault(use.tobytes(), []).append(r)
+                else:
+                    self._finish_continuous(self._solve(delays, use, sigma, est), peak, at_bound)
+        for group in pending.values():
+            use = group[0][1]
+            d = np.stack([g[2] for g in group])
+            sig = np.array([g[3] for g in group])
+            method, sol = self._solve_full(d, use, sig)
+            for i, (est, _, _, _, peak, at_bound) in enumerate(group):
+                self._finish_continuous(self._fill_full(est, method, sol, i), peak, at_bound)
+        return out
+
+    def _finish_continuous(self, est: Estimate, peak: float, at_bound: NDArray) -> None:
+        if est.status == "ok":
+            q = min(1.0, peak)
+            if est.consistency is not None:
+                q *= math.exp(-abs(est.consistency - 1.0) / 0.2)
+            est.quality = q
+            if np.any(at_bound):
+                est.flags = [*est.flags, "delay_at_bound"]
+
+    def _continuous_delays(self, x: NDArray, start: int):
+        """A block's estimate shell and, when it has a source, what the solver needs:
+        ``(est, use, delays_s, sigma_s, mean peak, at_bound)`` (``use`` None: est is final)."""
         n = x.shape[0]
         est = Estimate(time_s=(start + n / 2) / self.fs, status="ok", kind="continuous",
                        method=self.o.method, samples=(start, start + n))
+        none = (est, None, None, None, None, None)
         h, est.channels = self._health(x)
         if np.any(h.n_nonfinite[self.available] > 0):
             self.skipped_nonfinite += 1
             est.status, est.reason = "bad_block", "non-finite samples (NaN or inf): block skipped"
-            return est
+            return none
         if np.all(h.dead | ~self.available):
             est.status, est.reason = "no_source", "silence: no signal on any channel"
-            return est
+            return none
         use, why = self._choose_sensors(h)
         if why:
             est.status, est.reason = "no_source", why
-            return est
-        y = dsp.remove_dc(x[:, use])
+            return none
+        xu = x[:, use]
+        y = xu - xu.mean(axis=0, keepdims=True)  # dsp.remove_dc without its input checks
         band = self._auto_band(y)
         if self.o.limiter:
             y = self._condition(y, band, dc=False)
         # else no time-domain band-pass: GCC uses only the band's bins, and a filter that is
         # the same on every channel cancels in the whitened cross-spectrum
-        pos = self.pos[use]
         margin = 2.0 / self.fs
-        pd = dsp.pair_delays(y, self.fs, max_lag_s=dsp.pair_max_lags_s(pos, self.o.speed_m_s, margin_s=margin),
+        pd = dsp.pair_delays(y, self.fs, max_lag_s=self._max_lags_s(use),
                              weighting=self.o.weighting, band_hz=band)
         bins = max(1.0, n * (band[1] - band[0]) / self.fs)
         lags = max(2.0, 2 * (self.transit_s + margin) * self.fs)
@@ -499,18 +573,10 @@ class BlockCore:
         if not peak > PEAK_OVER_NOISE * noise_peak:
             est.status = "no_source"
             est.reason = f"no coherent source (mean GCC peak {peak:.3f}, noise level {noise_peak:.3f})"
-            return est
+            return none
         fused = dsp.fuse_pair_delays(pd.delays_s)
         sigma = _gcc_channel_sigma_s(pd.peak, n, band, self.fs, float(fused.residual_rms_s))
-        est = self._solve(fused.delays_s, use, sigma, est)
-        if est.status == "ok":
-            q = min(1.0, peak)
-            if est.consistency is not None:
-                q *= math.exp(-abs(est.consistency - 1.0) / 0.2)
-            est.quality = q
-            if np.any(pd.at_bound):
-                est.flags = [*est.flags, "delay_at_bound"]
-        return est
+        return est, use, fused.delays_s, sigma, peak, pd.at_bound
 
     # ping mode -------------------------------------------------------------------------
     def _ping_frame(self, frame_start: int) -> list[Estimate]:
@@ -762,6 +828,18 @@ _PINGER_MARGIN_S = 5e-5
 ECHO_CHI2 = 30.0
 #: Chunks dropped before a detected echo (its leading edge rises gradually).
 _ECHO_BACKOFF_CHUNKS = 2
+
+
+@functools.lru_cache(maxsize=16)
+def _moving_average_index(nk: int, nfft: int) -> tuple[int, NDArray, NDArray]:
+    """Width (bins) and the cumulative-sum indices of the auto band's centred moving average."""
+    w = max(1, nfft // 256)
+    k = np.arange(nk)
+    lo_i = np.clip(k - (w - 1) // 2, 0, nk)
+    hi_i = np.clip(k + w // 2 + 1, 0, nk)
+    lo_i.flags.writeable = False
+    hi_i.flags.writeable = False
+    return w, lo_i, hi_i
 
 
 @functools.lru_cache(maxsize=16)
