@@ -451,15 +451,15 @@ def _phat_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, norm
             ps_re[p, k_hi - k_lo] = 0.0
             ps_im[p, k_hi - k_lo] = 0.0
         for k in range(k_lo, top + 1):
-            d = mag[k] + eps
-            vr = gr[k] / d
-            vi = gi[k] / d
+            u = 1.0 / (mag[k] + eps)
+            vr = gr[k] * u
+            vi = gi[k] * u
             psi[p, k] = complex(vr, vi)
             ps_re[p, k - k_lo] = vr
             ps_im[p, k - k_lo] = vi
-            acc += 2.0 * math.sqrt(vr * vr + vi * vi)
+            acc += 2.0 * (mag[k] * u)  # |psi_k| = |G_k| / (|G_k| + eps)
         if k_lo == 0 and top >= 0:
-            acc -= math.sqrt(ps_re[p, 0] ** 2 + ps_im[p, 0] ** 2)
+            acc -= mag[0] / (mag[0] + eps)
         norm[p] = acc if acc > 0.0 else 1.0
 
 

@@ -97,7 +97,9 @@ def channel_health(
         rms = np.sqrt(stats[:, 0] / stats[:, 1])
     clip = stats[:, 2] / n
     bad = stats[:, 3].astype(np.int64)
-    med = np.nanmedian(rms) if np.any(np.isfinite(rms)) else np.nan
+    fin = np.isfinite(rms)
+    # np.median when every RMS is finite: the same value, without nanmedian's overhead
+    med = np.median(rms) if fin.all() else np.nanmedian(rms) if fin.any() else np.nan
     with np.errstate(invalid="ignore"):
         dead = ~(rms > dead_abs) | (rms < med * 10.0 ** (-rel / 20.0))
     clipped = clip > float(max_clip_fraction)

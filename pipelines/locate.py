@@ -367,18 +367,22 @@ class BlockCore:
     def _health(self, x: NDArray):
         h = dsp.channel_health(x)
         chans = []
+        # Python scalars once (numpy scalar indexing per field costs more than the figures)
+        rms, clip, bad = h.rms.tolist(), h.clip_fraction.tolist(), h.n_nonfinite.tolist()
+        ok, dead, clipped = h.ok.tolist(), h.dead.tolist(), h.clipped.tolist()
+        four = self.o.geometry.n_sensors == 4
         for k, c in enumerate(self.sensor_channel):
             chans.append(
                 {
-                    "sensor": solver.VERTEX_NAMES[k] if k < 4 and self.o.geometry.n_sensors == 4 else k,
+                    "sensor": solver.VERTEX_NAMES[k] if k < 4 and four else k,
                     "channel": c if c >= 0 else None,
-                    "rms_dbfs": _num(20 * np.log10(h.rms[k])) if c >= 0 and h.rms[k] > 0 else None,
-                    "clip_fraction": _num(h.clip_fraction[k]) if c >= 0 else None,
-                    "nonfinite": int(h.n_nonfinite[k]) if c >= 0 else 0,
-                    "ok": bool(h.ok[k] and c >= 0),
+                    "rms_dbfs": _num(20 * np.log10(h.rms[k])) if c >= 0 and rms[k] > 0 else None,
+                    "clip_fraction": _num(clip[k]) if c >= 0 else None,
+                    "nonfinite": int(bad[k]) if c >= 0 else 0,
+                    "ok": bool(ok[k] and c >= 0),
                     "state": "missing" if c < 0 else (
-                        "nonfinite" if h.n_nonfinite[k] else "dead" if h.dead[k] else
-                        "clipped" if h.clipped[k] else "ok"),
+                        "nonfinite" if bad[k] else "dead" if dead[k] else
+                        "clipped" if clipped[k] else "ok"),
                 }
             )
         return h, chans
