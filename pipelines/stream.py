@@ -381,7 +381,7 @@ class LiveStream:
     def stats(self) -> dict:
         """Counters: frames, callbacks, input_overflows, dropped_blocks, dropped_frames, estimates."""
         return {
-            "frames": self._frames_in,
+            "frames": self._frames_in if self._frames_limit is None else min(self._frames_in, self._frames_limit),
             "callbacks": self._callbacks,
             "input_overflows": self._input_overflows,
             "dropped_blocks": self._dropped_blocks,
@@ -589,7 +589,10 @@ class LiveStream:
                     if limit is not None:
                         gap = min(gap, limit - next_frame)
                     gaps.append((next_frame, next_frame + gap))
-                    feed(np.full((gap, self.n_channels), np.nan, dtype=np.float32), next_frame, t)
+                    step = max(1, int(fs))  # in pieces of 1 s: a long stall does not need a long array
+                    for k in range(0, gap, step):
+                        n = min(step, gap - k)
+                        feed(np.full((n, self.n_channels), np.nan, dtype=np.float32), next_frame + k, t)
                     next_frame += gap
                     if limit is not None and next_frame >= limit:
                         break
