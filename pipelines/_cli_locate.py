@@ -161,9 +161,9 @@ def _cmd_locate(args) -> int:
 
     estimates = []
     try:
-        if not args.json:
-            print_table_header()
         for e in locate_file(args.capture, opts, progress=progress, summary=summary):
+            if not args.json and not estimates:
+                print_table_header()
             estimates.append(e)
             if args.json:
                 print(dump_json(e.to_dict()), flush=True)

@@ -534,10 +534,7 @@ class BlockCore:
 
     def _finish_continuous(self, est: Estimate, peak: float, at_bound: NDArray) -> None:
         if est.status == "ok":
-            q = min(1.0, peak)
-            if est.consistency is not None:
-                q *= math.exp(-abs(est.consistency - 1.0) / 0.2)
-            est.quality = q
+            est.quality = min(1.0, peak) * _consistency_factor(est)
             if np.any(at_bound):
                 est.flags = [*est.flags, "delay_at_bound"]
 
@@ -704,10 +701,7 @@ class BlockCore:
         sigma = _gcc_channel_sigma_s(pd.peak, n_win, band, fs, float(fused.residual_rms_s))
         est = self._solve(fused.delays_s, use, sigma, est)
         if est.status == "ok":
-            q = min(1.0, float(np.mean(pd.peak)))
-            if est.consistency is not None:
-                q *= math.exp(-abs(est.consistency - 1.0) / 0.2)
-            est.quality = q
+            est.quality = min(1.0, float(np.mean(pd.peak))) * _consistency_factor(est)
         return est
 
     def _ping_carrier(self, x: NDArray, a: int, carrier: float, use: NDArray, est: Estimate) -> Estimate:
@@ -925,6 +919,17 @@ def _echo_free_stop(bb: NDArray, start: int, open_end: int, s0: NDArray, chunk: 
             break
         end = max(0, t - _ECHO_BACKOFF_CHUNKS)
     return open_end + end * chunk
+
+
+def _consistency_factor(est: Estimate) -> float:
+    """Quality factor from the far-field consistency ratio (1 for a plane wave).
+
+    A near source that the exact solver located with a range departs from far-field
+    consistency by its curvature, not by an error: no penalty then.
+    """
+    if est.consistency is None or (est.range_m is not None and math.isfinite(est.range_m)):
+        return 1.0
+    return math.exp(-abs(est.consistency - 1.0) / 0.2)
 
 
 def _narrowband_carrier(x: NDArray, fs: float) -> float:
