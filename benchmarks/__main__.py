@@ -1,0 +1,473 @@
+"""Run every benchmark and write latest.json, report.md and the plots.
+
+    python -m benchmarks [--quick] [--out benchmarks/results] [--core 1] [--parts 1,2,3,4]
+
+Everything runs on one core (``--core``, default 1; every subprocess inherits
+the affinity) with BLAS / OpenMP / numba threads = 1. ``--quick`` uses fewer
+trials, a coarser grid for the grid-search peers and shorter captures, and
+finishes in a few minutes.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+
+def _pin(core: int) -> None:
+    try:
+        os.sched_setaffinity(0, {core})
+    except (AttributeError, OSError):  # not Linux
+        pass
+    for k in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[k] = "1"
+
+
+def _core_arg(argv) -> int:
+    for i, a in enumerate(argv):
+        if a == "--core" and i + 1 < len(argv):
+            return int(argv[i + 1])
+        if a.startswith("--core="):
+            return int(a.split("=", 1)[1])
+    return 1
+
+
+# pin before numpy / numba load (their thread pools read the environment at import)
+_pin(_core_arg(sys.argv[1:]))
+
+import argparse  # noqa: E402
+import contextlib  # noqa: E402
+import datetime  # noqa: E402
+import io  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import platform  # noqa: E402
+import re  # noqa: E402
+import shutil  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+
+def machine(core: int) -> dict:
+    import numba
+    import numpy as np
+    import scipy
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        import pyroomacoustics as pra
+        pra_v = pra.__version__
+    except ImportError:  # pragma: no cover
+        pra_v = None
+    try:
+        commit = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True).stdout.strip() or None
+    except OSError:
+        commit = None
+    return {"cpu": cpu, "cores": os.cpu_count(), "measured_on_core": core, "python": platform.python_version(),
+            "numpy": np.__version__, "scipy": scipy.__version__, "numba": numba.__version__,
+            "pyroomacoustics": pra_v, "platform": platform.platform(), "commit": commit,
+            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
+
+
+# -- part 4: speed ------------------------------------------------------------------------
+def _num(s: str) -> float:
+    return float(s.replace(",", ""))
+
+
+def solver_speed(quick: bool) -> dict:
+    from benchmarks import solver_throughput as st
+
+    rows = "400000" if quick else "4000000"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        st.main(["--rows", rows, "--repeat", "2" if quick else "3", "--lstsq-rows", "5000" if quick else "20000"])
+    text = buf.getvalue()
+    rates = {}
+    for line in text.splitlines():
+        m = re.match(r"^(.+?)\s+([\d,]+)\s+([\d.]+)\s+([\d.]+)\s*$", line)
+        if m and not line.startswith("case"):
+            rates[m.group(1).strip()] = {"solutions_per_s": _num(m.group(2)), "x_numpy_ls": float(m.group(3)),
+                                         "x_memory_copy": float(m.group(4))}
+    best = {}
+    for line in text.splitlines():
+        m = re.match(r"^(\w+)\s+best\s+([\d.]+)x numpy vectorised LS,\s+([\d,]+)x per-row lstsq, "
+                     r"([\d.]+) of a memory copy", line)
+        if m:
+            best[m.group(1)] = {"x_numpy_ls": float(m.group(2)), "x_lstsq_per_row": _num(m.group(3)),
+                                "of_memory_copy": float(m.group(4))}
+    return {"rows": int(rows), "rates": rates, "best": best, "text": text}
+
+
+def rtf_speed(quick: bool, core: int) -> dict:
+    """Marginal real-time factor of locate_file (benchmarks/pipeline_rtf.py's cases and worker).
+
+    The worker runs in this process (its affinity set to ``core``): the captures are
+    simulated with ``tetraloc synth`` (not timed); marginal RTF = (long - short audio
+    s) / (long - short wall s), so imports and caches cancel.
+    """
+    from benchmarks import pipeline_rtf as pr
+
+    pr.CORE = core
+    short_s, long_s = (2.0, 20.0) if quick else (2.0, 60.0)
+    formats = ("wav",) if quick else ("wav", "flac")
+    repeat = 2 if quick else 3
+    folder = tempfile.mkdtemp(prefix="tetraloc_bench_rtf_")
+    out = {"short_s": short_s, "long_s": long_s, "floor_rtf": pr.FLOOR_RTF, "repeat": repeat, "cases": {}}
+    try:
+        import soundfile as sf
+
+        for base in pr.CASES:
+            for d in (short_s, long_s):
+                path = os.path.join(folder, f"{base}_{d:g}s.flac")
+                subprocess.run([*pr._tetraloc(), "synth", path, *pr.CASES[base]["synth"], "--duration-s", f"{d:g}"],
+                               check=True, capture_output=True, env=pr._child_env())
+                x, fs = sf.read(path)
+                sf.write(path[:-5] + ".wav", x, fs, subtype="PCM_24")
+            for fmt in formats:
+                case = f"{base}/{fmt}"
+                ext = ".wav" if fmt == "wav" else ".flac"
+                f_short = os.path.join(folder, f"{base}_{short_s:g}s{ext}")
+                f_long = os.path.join(folder, f"{base}_{long_s:g}s{ext}")
+                res = {}
+                for kind in ("read", "api"):
+                    walls = {}
+                    for d, f in ((short_s, f_short), (long_s, f_long)):
+                        best = math.inf
+                        for _ in range(repeat):
+                            buf = io.StringIO()
+                            with contextlib.redirect_stdout(buf):
+                                pr.worker(kind, case, f, f_short)
+                            r = json.loads(buf.getvalue().strip().splitlines()[-1])
+                            best = min(best, r["wall_s"])
+                            if kind == "api":
+                                res["located"] = f"{r['ok']} of {r['estimates']}"
+                        walls[d] = best
+                    dt = walls[long_s] - walls[short_s]
+                    res[kind] = {"wall_short_s": walls[short_s], "wall_long_s": walls[long_s],
+                                 "rtf_long": long_s / walls[long_s],
+                                 "marginal_rtf": (long_s - short_s) / dt if dt > 0 else math.inf}
+                res["x_floor"] = res["api"]["marginal_rtf"] / pr.FLOOR_RTF
+                res["decoding_share"] = ((res["read"]["wall_long_s"] - res["read"]["wall_short_s"])
+                                         / (res["api"]["wall_long_s"] - res["api"]["wall_short_s"]))
+                out["cases"][case] = res
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    return out
+
+
+def sonar_speed(quick: bool, core: int) -> dict:
+    from benchmarks import sonar_speed as ss
+
+    real = os.sched_setaffinity
+    argv = sys.argv
+    buf = io.StringIO()
+    try:
+        os.sched_setaffinity = lambda pid, cpus: real(pid, {core})  # the script pins to core 0
+        sys.argv = ["sonar_speed.py", "--pings", "100" if quick else "400", "--repeat", "1" if quick else "3"]
+        with contextlib.redirect_stdout(buf):
+            ss.main()
+    finally:
+        os.sched_setaffinity = real
+        sys.argv = argv
+    text = buf.getvalue()
+    rows = {}
+    for line in text.splitlines():
+        m = re.match(r"^(.+?)\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s*$", line)
+        if m:
+            rows[m.group(1).strip()] = {"pings": int(m.group(2)), "wall_s": float(m.group(3)),
+                                        "pings_per_s": float(m.group(4)), "x_real_time": float(m.group(5))}
+    return {"rows": rows, "text": text}
+
+
+def speed(quick: bool, core: int, log) -> dict:
+    out = {}
+    for name, fn in (("solver", lambda: solver_speed(quick)), ("pipeline_rtf", lambda: rtf_speed(quick, core)),
+                     ("sonar", lambda: sonar_speed(quick, core))):
+        t = time.perf_counter()
+        try:
+            out[name] = fn()
+        except Exception as exc:  # keep the other parts
+            out[name] = {"error": f"{type(exc).__name__}: {exc}"}
+        log(f"  speed/{name}: {time.perf_counter() - t:.1f} s")
+    return out
+
+
+# -- report --------------------------------------------------------------------------------
+def _f(x, fmt="{:.3g}") -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float) and not math.isfinite(x):
+        return "inf"
+    return fmt.format(x)
+
+
+def tables(res: dict) -> dict[str, str]:
+    t = {}
+    c = res.get("crlb")
+    if c:
+        lines = ["| method | far field: max | mean | 5 m: max | 1.5 m: max | 1.5 m: max vs near-field CRLB |",
+                 "|---|---|---|---|---|---|"]
+        for m in ("farfield", "simplex", "exact"):
+            b = c[m]["by_range"]
+            lines.append(f"| {m} | {_f(c[m]['max_ratio'])} | {_f(c[m]['mean_ratio'])} | "
+                         f"{_f(b['5m']['max_ratio'])} | {_f(b['1.5m']['max_ratio'])} | "
+                         f"{_f(b['1.5m']['max_ratio_to_near_field_bound'])} |")
+        t["crlb"] = "\n".join(lines)
+    p = res.get("pipeline")
+    if p:
+        lines = ["| signal | threshold SNR (dB) | max ratio above threshold | lowest SNR within 1.5x (dB) | "
+                 "max ratio above it | SNRs above it over 1.5x | RMS at 30 dB (deg) | bound at 30 dB (deg) |",
+                 "|---|---|---|---|---|---|---|---|"]
+        for k in ("broadband", "pinger"):
+            r30 = p[k]["rows"][-1]
+            over = ", ".join(f"{s:g}" for s in p[k]["snr_db_over_floor"]) or "none"
+            lines.append(f"| {k} | {_f(p[k]['threshold_snr_db'], '{:g}')} | {_f(p[k]['ratio_above_threshold'])} | "
+                         f"{_f(p[k]['low_snr_threshold_db'], '{:g}')} | {_f(p[k]['max_ratio_above_low_threshold'])} | "
+                         f"{over} | {_f(r30['rms_deg'])} | {_f(r30['bound_deg'])} |")
+        t["pipeline"] = "\n".join(lines)
+    q = res.get("peers")
+    if q:
+        lines = ["| method | estimates | median (deg) | p95 (deg) | max (deg) | s per audio s | "
+                 + " | ".join(f"median RT60 {rt:g} s" for rt in q["rt60_s"]) + " |",
+                 "|---|---|---|---|---|---|" + "---|" * len(q["rt60_s"])]
+        for k in ("tetraloc", "tetraloc_continuous", "SRP", "MUSIC", "NormMUSIC", "TOPS"):
+            r = q[k]
+            lines.append(f"| {k} | {r['n']} | {_f(r['median_deg'])} | {_f(r['p95_deg'])} | {_f(r['max_deg'])} | "
+                         f"{_f(r['seconds_per_audio_second'])} | "
+                         + " | ".join(_f(r["by_rt60"].get(f"{rt:g}", {}).get("median_deg")) for rt in q["rt60_s"])
+                         + " |")
+        t["peers"] = "\n".join(lines)
+    s = res.get("speed")
+    if s:
+        lines = []
+        sv = s.get("solver", {})
+        if "best" in sv:
+            lines += [f"Solver throughput ({sv['rows']:,} rows, one core):", "",
+                      "| method | x numpy vectorised LS | x per-row lstsq | of a memory copy |", "|---|---|---|---|"]
+            for m, b in sv["best"].items():
+                lines.append(f"| {m} | {b['x_numpy_ls']:.2f} | {b['x_lstsq_per_row']:,.0f} | "
+                             f"{b['of_memory_copy']:.3f} |")
+            lines.append("")
+        rt = s.get("pipeline_rtf", {})
+        if "cases" in rt:
+            lines += [f"File pipeline (`locate_file`, {rt['short_s']:g} s and {rt['long_s']:g} s captures):", "",
+                      "| case | marginal RTF | x the 100x floor | decoder-only marginal RTF | decoding share |",
+                      "|---|---|---|---|---|"]
+            for k, r in rt["cases"].items():
+                lines.append(f"| {k} | {r['api']['marginal_rtf']:.0f} | {r['x_floor']:.2f} | "
+                             f"{r['read']['marginal_rtf']:.0f} | {r['decoding_share']:.0%} |")
+            lines.append("")
+        so = s.get("sonar", {})
+        if "rows" in so:
+            lines += ["Sonar (4 ch x 192 kHz, 50 ms windows):", "", "| case | pings/s | x real time |", "|---|---|---|"]
+            for k, r in so["rows"].items():
+                lines.append(f"| {k} | {r['pings_per_s']:.1f} | {r['x_real_time']:.2f} |")
+        for k in ("solver", "pipeline_rtf", "sonar"):
+            if "error" in s.get(k, {}):
+                lines.append(f"\n{k}: failed ({s[k]['error']})")
+        t["speed"] = "\n".join(lines)
+    return t
+
+
+def write_report(res: dict, out: str) -> None:
+    t = tables(res)
+    mc = res["machine"]
+    head = (f"Measured {mc['date']} on {mc['cpu']} ({mc['cores']} cores; every figure on core "
+            f"{mc['measured_on_core']} only), Python {mc['python']}, numpy {mc['numpy']}, numba {mc['numba']}, "
+            f"pyroomacoustics {mc['pyroomacoustics']}, commit {mc['commit']}; "
+            f"`python -m benchmarks{' --quick' if res['quick'] else ''}` took {res['runtime_s']:.0f} s.")
+    md = ["# tetraloc benchmarks", "", head, ""]
+    if "crlb" in t:
+        c = res["crlb"]
+        md += ["## 1. Solvers against the Cramer-Rao bound", "",
+               f"0.5 m tetrahedron, exact range differences plus Gaussian noise sigma_r = {c['sigma_r_m'] * 1e3:g} mm "
+               f"per sensor, {c['trials']} trials per direction; RMS angular error divided by the far-field bound "
+               f"sqrt(3/2) sigma_r / R = {c['bound_deg']:.4f} deg (SPEC 3.2). Sweeps: elevation at bearing 30 deg and "
+               "bearing at elevation 20 deg; plane wave and sources 5 m and 1.5 m away. The last column divides by "
+               "the near-field CRLB (azimuth, elevation, range and the common offset unknown).", "",
+               t["crlb"], "", "![solvers vs CRLB](crlb.png)", ""]
+    if "pipeline" in t:
+        md += ["## 2. Whole pipeline against the bound", "",
+               "Simulated captures through `BlockCore` (the file pipeline's core). Bound: the delay CRLB for the "
+               "signal and SNR (Gaussian broadband signal in white noise, M = 4 channels, "
+               "sigma_tau^2 = 1 / (M 8 pi^2 T int f^2 s^2/(1 + M s) df), the M-channel form of Carter 1987; "
+               "pinger: sigma_tau^2 = 1 / ((2 pi f0)^2 2E/N0)) propagated through `solver.angular_rms_bound` "
+               "with sigma_r = c sigma_tau. Threshold: the lowest SNR from which on RMS / bound <= 1.5 at every "
+               "higher SNR (points with fewer than half the estimates located count as off the bound).", "",
+               t["pipeline"], "", "![pipeline vs CRLB](pipeline.png)", ""]
+        for k in ("broadband", "pinger"):
+            md += [f"{k}:", "", "| SNR dB | located | RMS deg | median deg | bound deg | ratio |",
+                   "|---|---|---|---|---|---|"]
+            for r in res["pipeline"][k]["rows"]:
+                md.append(f"| {r['snr_db']} | {r['located']}/{r['expected']} | {_f(r['rms_deg'])} | "
+                          f"{_f(r['median_deg'])} | {_f(r['bound_deg'])} | {_f(r['ratio'])} |")
+            md.append("")
+    if "peers" in t:
+        md += ["## 3. Against pyroomacoustics' DOA algorithms", "", res["peers"]["note"] + ".", "",
+               t["peers"], "", "![peers](peers.png)", ""]
+    if "speed" in t:
+        md += ["## 4. Speed", "", t["speed"], ""]
+    if res.get("findings"):
+        md += ["## Findings", ""] + [f"- {x}" for x in res["findings"]] + [""]
+    with open(os.path.join(out, "report.md"), "w") as fh:
+        fh.write("\n".join(md))
+    perf = ["<!-- generated by python -m benchmarks; paste into README.md's Performance section -->", "",
+            head, "Full report: [benchmarks/results/report.md](benchmarks/results/report.md).", ""]
+    for key, title in (("crlb", "Solvers: RMS error / Cramer-Rao bound (0.5 m tetrahedron)"),
+                       ("pipeline", "Whole pipeline against the bound"),
+                       ("peers", "Reverberant rooms: tetraloc vs pyroomacoustics DOA"), ("speed", "Speed")):
+        if key in t:
+            perf += [f"**{title}**", "", t[key], ""]
+    perf += ["![pipeline vs CRLB](benchmarks/results/pipeline.png)", "",
+             "![peers](benchmarks/results/peers.png)", ""]
+    with open(os.path.join(out, "README_performance.md"), "w") as fh:
+        fh.write("\n".join(perf))
+
+
+def findings(res: dict) -> list[str]:
+    import numpy as np
+
+    f = []
+    c = res.get("crlb")
+    if c:
+        b = {m: c[m]["by_range"] for m in ("farfield", "simplex", "exact")}
+        f.append(f"Far field: farfield is at the bound (max ratio {c['farfield']['max_ratio']:.2f}), simplex "
+                 f"within {100 * (c['simplex']['max_ratio'] - 1):.0f}% (max {c['simplex']['max_ratio']:.2f}); exact "
+                 f"reaches {c['exact']['max_ratio']:.1f}x at some directions (mean {c['exact']['mean_ratio']:.2f}): "
+                 "it fits the noise with a finite range instead of falling back to the far field there.")
+        f.append(f"Near field: farfield and simplex carry the plane-wave bias (1.5 m: up to "
+                 f"{b['farfield']['1.5m']['max_ratio']:.0f}x the far-field bound), exact stays within "
+                 f"{b['exact']['1.5m']['max_ratio_to_near_field_bound']:.2f}x of the near-field CRLB at 1.5 m "
+                 f"({b['exact']['5m']['max_ratio_to_near_field_bound']:.2f}x at 5 m).")
+    p = res.get("pipeline")
+    if p:
+        for k in ("broadband", "pinger"):
+            if p[k]["threshold_snr_db"] is not None:
+                f.append(f"Pipeline, {k}: threshold SNR {p[k]['threshold_snr_db']:g} dB; above it RMS / bound "
+                         f"<= {_f(p[k]['ratio_above_threshold'])} (floor 1.5).")
+            else:
+                f.append(f"Pipeline, {k}: no threshold in the issue's sense: the ratio first reaches 1.5 at "
+                         f"{_f(p[k]['low_snr_threshold_db'], '{:g}')} dB but exceeds it again at "
+                         f"{', '.join(f'{s:g}' for s in p[k]['snr_db_over_floor'])} dB (max "
+                         f"{_f(p[k]['max_ratio_above_low_threshold'])}): an error floor above the bound at high SNR.")
+        bc = p.get("bound_check", {})
+        if bc:
+            f.append("Delay bounds checked by Monte Carlo of ideal estimators (std / bound): " + "; ".join(
+                f"{k}: " + ", ".join(f"{a} {v:.2f}" for a, v in d.items() if a not in ("snr_db", "trials"))
+                for k, d in bc.items()) + ".")
+    q = res.get("peers")
+    if q:
+        t = q["tetraloc"]
+        best = min(("SRP", "MUSIC", "NormMUSIC", "TOPS"), key=lambda k: q[k]["median_deg"])
+        f.append(f"Rooms: tetraloc median {t['median_deg']:.3f} deg, p95 {t['p95_deg']:.3f} deg at "
+                 f"{t['seconds_per_audio_second']:.3f} s per audio s; best peer {best} median "
+                 f"{q[best]['median_deg']:.3f} deg, p95 {q[best]['p95_deg']:.3f} deg at "
+                 f"{q[best]['seconds_per_audio_second']:.3f} s per audio s ({q['grid_deg']:g} deg grid). "
+                 f"tetraloc missed {t['missed_bursts']} of {3 * t['scenes']} bursts; the peers always return a "
+                 "direction. The peers' steering model is a plane wave: at the scenes' 2 m range on a 0.2 m "
+                 "array that alone biases a far-field direction by up to ~0.7 deg (tests/test_locate_room.py), "
+                 "which tetraloc's exact solver removes.")
+        wins = []
+        for sc in q["scenes"]:
+            tm = float(np.median(sc["tetraloc"])) if sc["tetraloc"] else math.inf
+            for k in ("SRP", "MUSIC", "NormMUSIC", "TOPS"):
+                if k in sc and sc[k] < tm:
+                    wins.append(f"{k} in scene {sc['seed']} ({sc[k]:.2f} vs {tm:.2f} deg)")
+        f.append("A peer beat tetraloc's per-scene median error in " + (
+            f"{len(wins)} case(s): " + "; ".join(wins) if wins else "no scene") + ".")
+        tc = q.get("tetraloc_continuous")
+        if tc:
+            n_blocks = tc["n"] + tc["blocks_without_estimate"]
+            f.append(f"Without the ping gate (continuous mode, 0.1 s blocks, the same burst captures) tetraloc "
+                     f"located {tc['n']} blocks of {n_blocks} (about {3 * tc['scenes']} of them hold a burst's "
+                     f"direct sound), median {_f(tc['median_deg'])} deg, p95 {_f(tc['p95_deg'])} deg; by RT60: "
+                     + ", ".join(f"{k} s {_f(v['median_deg'])}" for k, v in tc["by_rt60"].items())
+                     + ". Elsewhere its coherence test declines to answer, where every peer still returns a "
+                     "direction (SRP: median " + _f(q["SRP"]["median_deg"]) + " deg): in reverberation without "
+                     "an echo-free onset to gate on, a peer wins on availability.")
+    return f
+
+
+def _clean(x):
+    """JSON-ready: numpy scalars to Python, non-finite floats to None."""
+    if isinstance(x, dict):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if hasattr(x, "item") and not isinstance(x, (str, bytes)):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="tetraloc benchmarks: CRLB, pipeline, peers, speed")
+    ap.add_argument("--quick", action="store_true", help="fewer trials; finishes in a few minutes")
+    ap.add_argument("--out", default=os.path.join(HERE, "results"), help="output folder")
+    ap.add_argument("--core", type=int, default=1, help="the one CPU core everything runs on (default 1)")
+    ap.add_argument("--parts", default="1,2,3,4", help="comma-separated subset of 1,2,3,4")
+    args = ap.parse_args(argv)
+    parts = {int(x) for x in args.parts.split(",") if x.strip()}
+    os.makedirs(args.out, exist_ok=True)
+    t0 = time.perf_counter()
+
+    def log(msg):
+        print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", flush=True)
+
+    res = {"quick": args.quick, "machine": machine(args.core), "timings_s": {}}
+    log(f"machine: {res['machine']['cpu']}, core {args.core}")
+    if 1 in parts:
+        from benchmarks import crlb
+        t = time.perf_counter()
+        res["crlb"] = crlb.run(quick=args.quick)
+        crlb.plot(res["crlb"], os.path.join(args.out, "crlb.png"))
+        res["timings_s"]["crlb"] = time.perf_counter() - t
+        log("part 1 (solvers vs CRLB) done")
+    if 2 in parts:
+        from benchmarks import pipeline_bound
+        t = time.perf_counter()
+        res["pipeline"] = pipeline_bound.run(quick=args.quick)
+        pipeline_bound.plot(res["pipeline"], os.path.join(args.out, "pipeline.png"))
+        res["timings_s"]["pipeline"] = time.perf_counter() - t
+        log("part 2 (pipeline vs CRLB) done")
+    if 3 in parts:
+        from benchmarks import peers
+        t = time.perf_counter()
+        res["peers"] = peers.run(quick=args.quick, log=log)
+        peers.plot(res["peers"], os.path.join(args.out, "peers.png"))
+        res["timings_s"]["peers"] = time.perf_counter() - t
+        log("part 3 (pyroomacoustics peers) done")
+    if 4 in parts:
+        t = time.perf_counter()
+        res["speed"] = speed(args.quick, args.core, log)
+        res["timings_s"]["speed"] = time.perf_counter() - t
+        log("part 4 (speed) done")
+    res["runtime_s"] = time.perf_counter() - t0
+    res["findings"] = findings(res)
+    with open(os.path.join(args.out, "latest.json"), "w") as fh:
+        json.dump(_clean(res), fh, indent=1, allow_nan=False)
+    write_report(res, args.out)
+    for line in res["findings"]:
+        print("-", line)
+    log(f"wrote {args.out}/latest.json, report.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
