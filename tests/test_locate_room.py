@@ -21,7 +21,7 @@ import pytest
 import solver
 from pipelines.locate import BlockCore, LocateOptions
 
-pra = pytest.importorskip("pyroomacoustics")
+import pyroomacoustics as pra  # a test dependency (pip install '.[test]'): the issue's room target
 
 #: Issue targets for the room.
 ROOM_MEDIAN_DEG = 0.3

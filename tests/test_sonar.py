@@ -214,7 +214,7 @@ ROOM_ANGLE_TOL_DEG = 3.0
 
 
 def test_room_first_order_wall_echoes():
-    pra = pytest.importorskip("pyroomacoustics")
+    import pyroomacoustics as pra  # a test dependency: the room test must run, not skip
     fs, c = 48_000, 343.0
     pulse = S.make_pulse("chirp", fs, 0.003, 2_000.0, 12_000.0)
     centre = np.array(ROOM_CENTRE)
