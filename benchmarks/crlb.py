@@ -68,7 +68,9 @@ def ratio_point(g, az, el, range_m, n, rng, sigma=SIGMA_R_M):
     bound = float(solver.angular_rms_bound(g, sigma, u))
     out = {}
     for m in METHODS:
-        kw = {"min_range_m": 0.5} if m == "exact" else {}
+        # the exact solver decides whether the range is observable against the noise it is
+        # told; without sigma_m it assumes round-off only and keeps noise-made near solutions
+        kw = {"min_range_m": 0.5, "sigma_m": sigma} if m == "exact" else {}
         d = solver.solve(r, g, m, **kw).direction
         e = _angle(d, u[None, :])
         e = e[np.isfinite(e)]

@@ -2,26 +2,13 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 
+from .cli import positive_number
 from ._cli_locate import add_common, format_row, options_from_args, print_table_header
 
 __all__ = ["add_listen", "add_devices"]
-
-
-def _positive(unit: str, kind=float):
-    def conv(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number ({unit})") from None
-        if not (math.isfinite(v) and v > 0):
-            raise argparse.ArgumentTypeError(f"must be a positive number of {unit}; got {text}")
-        return v
-
-    return conv
 
 
 def add_listen(sub) -> None:
@@ -39,13 +26,13 @@ def add_listen(sub) -> None:
                    help="input device: index or (part of) the name as `tetraloc devices` lists it "
                         "(default: the system's default input)")
     add_common(p)
-    p.add_argument("--samplerate-hz", type=_positive("Hz"), metavar="HZ",
+    p.add_argument("--samplerate-hz", type=positive_number("Hz"), metavar="HZ",
                    help="sampling rate (default: the device's default rate)")
-    p.add_argument("--blocksize", type=_positive("frames", int), default=1024,
+    p.add_argument("--blocksize", type=positive_number("frames", int), default=1024,
                    help="frames per audio callback (default 1024)")
-    p.add_argument("--duration", type=_positive("seconds"), metavar="S",
+    p.add_argument("--duration", type=positive_number("seconds"), metavar="S",
                    help="stop after S seconds of input (default: until Ctrl-C)")
-    p.add_argument("--watchdog-s", type=_positive("seconds"), default=1.0,
+    p.add_argument("--watchdog-s", type=positive_number("seconds"), default=1.0,
                    help="end with an error when the device delivers nothing for this long (default 1)")
     p.set_defaults(func=_cmd_listen)
 

@@ -27,10 +27,12 @@ class CliError(Exception):
 
 
 # -- subcommands ------------------------------------------------------------------
-def _positive_float(unit: str) -> Callable[[str], float]:
+def positive_number(unit: str, kind: Callable[[str], float] = float) -> Callable[[str], float]:
+    """An argparse type: a finite number > 0 (``kind`` float or int), with ``unit`` in the error."""
+
     def conv(text: str) -> float:
         try:
-            v = float(text)
+            v = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not a number ({unit})") from None
         if not (math.isfinite(v) and v > 0):
@@ -54,12 +56,12 @@ def _add_sweep(sub) -> None:
     p.add_argument("--method", choices=solver.METHODS, default="simplex",
                    help="solver: the paper's simplex method (default), far-field least squares, "
                         "or the exact near-field solver")
-    p.add_argument("--edge-m", type=_positive_float("metres"), default=0.5,
+    p.add_argument("--edge-m", type=positive_number("metres"), default=0.5,
                    help="edge length of the tetrahedron in metres (default 0.5)")
     p.add_argument("--best-vertex", action="store_true",
                    help="simplex: read each direction from the best-range vertex (paper "
                         "Section 6) instead of keeping d up")
-    p.add_argument("--distances-m", type=_positive_float("metres"), nargs="+", metavar="D",
+    p.add_argument("--distances-m", type=positive_number("metres"), nargs="+", metavar="D",
                    help="source distances in metres (default: 1 10 100 ... 1000000)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--plot", metavar="DIR",
