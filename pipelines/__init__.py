@@ -1,10 +1,55 @@
-"""tetraloc pipelines: simulation sweep, file and live pipelines, sonar, and the CLI.
+"""tetraloc pipelines: files, live input, simulation, sonar, the paper's sweep, and the CLI.
 
 Data flows one way: capture -> ``dsp`` -> ``solver`` -> ``pipelines``.
+
+Main entry points
+-----------------
+locate_file, LocateOptions, Estimate, BlockCore
+    A capture file to directions (``tetraloc locate``); the block core shared with live input.
+LiveStream, listen
+    Live input from a four-input device (``tetraloc listen``); imported on first use, so
+    file-only use needs no PortAudio.
+simulate_capture, write_capture
+    Simulated captures (``tetraloc synth``).
+run_sweep, plot_sweep
+    The paper's simulation protocol (``tetraloc sweep``).
 """
 
+from .files import locate_file, open_capture
+from .locate import BlockCore, Estimate, LocateError, LocateOptions
+from .simulate import simulate_capture, write_capture
 from .sweep import PAPER_DISTANCES_M, SweepResult, SweepRow, plot_sweep, run_sweep
 
 __version__ = "0.1.0"
 
-__all__ = ["run_sweep", "plot_sweep", "SweepResult", "SweepRow", "PAPER_DISTANCES_M", "__version__"]
+_LAZY = {"LiveStream": "stream", "listen": "stream", "LiveEstimate": "stream", "input_devices": "stream"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module 'pipelines' has no attribute {name!r}")
+
+
+__all__ = [
+    "locate_file",
+    "open_capture",
+    "LocateOptions",
+    "Estimate",
+    "BlockCore",
+    "LocateError",
+    "LiveStream",
+    "LiveEstimate",
+    "listen",
+    "input_devices",
+    "simulate_capture",
+    "write_capture",
+    "run_sweep",
+    "plot_sweep",
+    "SweepResult",
+    "SweepRow",
+    "PAPER_DISTANCES_M",
+    "__version__",
+]
