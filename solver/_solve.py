@@ -319,7 +319,12 @@ def solve(
         Standard deviation of the independent range-difference noise in metres
         (c times the delay noise). When given, ``azimuth_std``,
         ``elevation_std`` (and ``range_std_m`` for ``exact``) are propagated
-        through the solver to first order.
+        through the solver to first order. For ``exact`` give it with measured
+        data: the range is reported (and the near-field direction kept) only
+        where the inverse range exceeds 5 of its standard deviations, and
+        without ``sigma_m`` only round-off is assumed, so noise-made near
+        solutions are kept (for far sources with 0.3 mm noise on the 0.5 m
+        array: RMS error 37x the bound without it, 0.99x with it).
     min_range_m : float >= 0
         ``exact``: sources nearer than this to the centroid are not considered.
         With four sensors, a second source position often fits the same delays
