@@ -490,6 +490,59 @@ def _lag_peaks(r, bounds, out, start):
             d = -0.5
         start[p] = arg + d
 
+
+def _band_edges(X, w, cut, out):
+    """Auto band of a block from its rfft X (K, M): the bins where the channels' summed
+    power, averaged over w bins centred on each (the window clipped at the ends, still
+    divided by w), is at least 1e-3 of its largest value, bins below ``cut`` excluded.
+    Writes (largest average, first bin, last bin); bins -1 when the largest is not > 0.
+    """
+    nk = X.shape[0]
+    m = X.shape[1]
+    c = np.empty(nk + 1)
+    c[0] = 0.0
+    acc = 0.0
+    for k in range(nk):
+        s = 0.0
+        for ch in range(m):
+            v = X[k, ch]
+            s += v.real * v.real + v.imag * v.imag
+        acc += s
+        c[k + 1] = acc
+    sm = np.empty(nk)
+    top = 0.0
+    h0 = (w - 1) // 2
+    h1 = w // 2 + 1
+    for k in range(nk):
+        if k < cut:
+            v = 0.0
+        else:
+            lo = k - h0
+            if lo < 0:
+                lo = 0
+            hi = k + h1
+            if hi > nk:
+                hi = nk
+            v = (c[hi] - c[lo]) / w
+        sm[k] = v
+        if v > top:
+            top = v
+    out[0] = top
+    out[1] = -1.0
+    out[2] = -1.0
+    if not top > 0.0:
+        return
+    thr = top * 1e-3
+    for k in range(nk):
+        if sm[k] >= thr:
+            out[1] = k
+            break
+    for k in range(nk - 1, -1, -1):
+        if sm[k] >= thr:
+            out[2] = k
+            break
+
+
 def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax, out_n, out_stats):
     """Whole-cycle choice for carrier-phase delays (one channel is the reference).
 
@@ -758,6 +811,7 @@ gcc_refine = _compile(_gcc_refine)
 gcc_refine_fast = _compile(_gcc_refine_fast)
 phat_spectra = _compile(_phat_spectra)
 lag_peaks = _compile(_lag_peaks)
+band_edges = _compile(_band_edges)
 cycle_search = _compile(_cycle_search)
 block_energy = _compile(_block_energy)
 detect_blocks = _compile(_detect_blocks)

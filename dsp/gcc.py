@@ -157,6 +157,13 @@ def _band_mask(freqs_hz, band_hz, fs):
     return (freqs_hz >= lo) & (freqs_hz <= hi)
 
 
+@functools.lru_cache(maxsize=64)
+def _band_mask_cached(nk, nfft, fs, band_hz):
+    m = _band_mask(np.arange(nk) * fs / nfft, band_hz, fs)
+    m.flags.writeable = False
+    return m
+
+
 def _weighted_cross_spectra(X, pairs, weighting, smooth_bins):
     """Psi_p = W_p X_i conj(X_j) for each pair p = (i, j); X has shape (K, M)."""
     i, j = pairs[:, 0], pairs[:, 1]
@@ -397,13 +404,39 @@ def pair_delays(
     n, m = x.shape
     pairs = _pairs(m)
     bounds = _lag_bounds(max_lag_s, len(pairs), fs, n)
-    nfft = sfft.next_fast_len(2 * n - 1, real=True)
-    X = sfft.rfft(x * _taper_cached(taper, n)[:, None], nfft, axis=0)
-    freqs = np.arange(X.shape[0]) * fs / nfft
-    mask = _band_mask(freqs, band_hz, fs)
+    nfft, X = _block_spectrum(x, taper)
+    return _pair_delays_spectrum(X, nfft, n, fs, pairs, bounds, w, band_hz, refine, smooth_bins)
+
+
+def _block_spectrum(x, taper=0.1, nfft=None):
+    """(nfft, rfft of the tapered channels zero-padded to nfft): what :func:`pair_delays`
+    transforms (nfft >= 2n - 1 by default); x (n, M) float64, checked by the caller.
+
+    A caller that needs only lags ``|l| <= L`` may pass any ``nfft >= n + L + 2``: the
+    circular correlation of the zero-padded block equals the linear one at every lag
+    the search reads (the bounded lags and their neighbours), about half the work of
+    the default length for a short lag range."""
+    n = x.shape[0]
+    if nfft is None:
+        nfft = _gcc_nfft(n)
+    return nfft, sfft.rfft(x * _taper_cached(taper, n)[:, None], nfft, axis=0)
+
+
+@functools.lru_cache(maxsize=32)
+def _gcc_nfft(n):
+    return sfft.next_fast_len(2 * n - 1, real=True)
+
+
+def _pair_delays_spectrum(X, nfft, n, fs, pairs, bounds, w, band_hz, refine="sinc", smooth_bins=None):
+    """:func:`pair_delays` from the block's spectrum :func:`_block_spectrum` (arguments
+    checked by the caller: ``pairs`` from :func:`_pairs`, ``bounds`` in samples, ``w``
+    a checked weighting). One transform serves a caller that also needs the spectrum."""
     if w == "phat" and refine == "sinc":
+        mask = _band_mask_cached(X.shape[0], nfft, fs, None if band_hz is None else tuple(band_hz))
         tau, peak, at_bound = _phat_sinc(X, pairs, mask, nfft, bounds)
         return PairDelays(tau / fs, peak, at_bound, pairs.copy(), w)
+    freqs = np.arange(X.shape[0]) * fs / nfft
+    mask = _band_mask(freqs, band_hz, fs)
     psi = _weighted_cross_spectra(X, pairs, w, _smooth_bins(smooth_bins, nfft, n))
     psi = np.where(mask[None, :], psi, 0.0)
     if nfft % 2 == 0:

@@ -21,6 +21,7 @@ Two modes:
 from __future__ import annotations
 
 import functools
+import importlib
 import math
 from dataclasses import dataclass, field
 
@@ -30,6 +31,9 @@ from scipy import fft as sfft
 
 import dsp
 import solver
+from dsp import _kernels as _K
+
+_gcc = importlib.import_module("dsp.gcc")  # the module (dsp.gcc is also the function's name)
 
 __all__ = [
     "LocateOptions",
@@ -262,6 +266,11 @@ class BlockCore:
         self.noise_power: float | None = None  # detector's noise floor (block energy)
         self._rearm_block = 0  # absolute envelope block from which the detector is armed
         self._det_band: tuple[float, float] | None = options.band_hz
+        # continuous mode's per-block scratch and caches
+        self._stats_out = np.empty((m, 5))
+        self._band_out = np.empty(3)
+        self._avail_list = [bool(v) for v in self.available]
+        self._gcc_cache: dict = {}
 
     # feeding ---------------------------------------------------------------------------
     def reserve(self, n: int) -> NDArray | None:
@@ -408,6 +417,106 @@ class BlockCore:
         hi = float(min(idx[-1] * df, 0.98 * self.fs / 2))
         return (lo, hi) if hi > lo else (0.0, self.fs / 2)
 
+    def _auto_band_spectrum(self, X: NDArray, nfft: int) -> tuple[float, float]:
+        """:meth:`_auto_band` (continuous mode) from the block's GCC spectrum X (rfft of
+        the mean-free, Tukey-tapered block zero-padded to ``nfft``): the same rule (30 dB
+        below the peak of the summed power smoothed over nfft / 256 bins, above 20 Hz)."""
+        if self.o.band_hz is not None:
+            return self.o.band_hz
+        df = self.fs / nfft
+        out = self._band_out
+        _K.band_edges(X, max(1, nfft // 256), int(math.ceil(20.0 / df)), out)
+        if out[1] < 0:
+            return (0.0, self.fs / 2)
+        lo = float(out[1] * df)
+        hi = float(min(out[2] * df, 0.98 * self.fs / 2))
+        return (lo, hi) if hi > lo else (0.0, self.fs / 2)
+
+    def _pair_delays_spectrum(self, X: NDArray, nfft: int, n: int, use: NDArray, band) -> dsp.PairDelays:
+        """``dsp.pair_delays(y, fs, max_lag_s=self._max_lags_s(use), weighting=..., band_hz=band)``
+        from y's spectrum :func:`dsp.gcc._block_spectrum` (the same arithmetic)."""
+        _, pairs, bounds, _, w = self._gcc_args(n, use)
+        return _gcc._pair_delays_spectrum(X, nfft, n, self.fs, pairs, bounds, w, band)
+
+    def _gcc_args(self, n: int, use: NDArray):
+        """(n, pairs, lag bounds in samples, transform length, weighting) of the GCC of
+        an n-sample block on the sensors ``use`` (cached). The transform is only as long
+        as the bounded lags need (wrap-free there: n + L + 2 points, L the largest
+        bound plus one), not 2n - 1: the correlation at every lag searched is the same."""
+        key = (n, use.tobytes())
+        args = self._gcc_cache.get(key)
+        if args is None:
+            w = _gcc._check_weighting(self.o.weighting)
+            pairs = _gcc._pairs(int(use.sum()))
+            bounds = _gcc._lag_bounds(self._max_lags_s(use), len(pairs), self.fs, n)
+            bounds.flags.writeable = False
+            lag = int(math.floor(float(bounds.max()))) + 1
+            nfft = min(sfft.next_fast_len(n + lag + 2, real=True), _gcc._gcc_nfft(n))
+            args = self._gcc_cache[key] = (n, pairs, bounds, nfft, w)
+        return args
+
+    def _health_continuous(self, x: NDArray):
+        """``dsp.channel_health(x)`` (default thresholds) as Python scalars, for continuous
+        mode: (channel dicts, non-finite block, silence, sensors to use, why none)."""
+        m = x.shape[1]
+        n = x.shape[0]
+        stats = self._stats_out
+        _K.health_stats(x, 1.0 - 1e-3, stats)  # dsp.channel_health: full scale 1, clip_tol 1e-3
+        st = stats.tolist()
+        rms = [math.sqrt(r[0] / r[1]) if r[1] > 0 else math.nan for r in st]
+        fin = [v for v in rms if math.isfinite(v)]
+        if fin:
+            fin.sort()
+            h = len(fin) // 2
+            med = fin[h] if len(fin) % 2 else (fin[h - 1] + fin[h]) / 2.0
+        else:
+            med = math.nan
+        rel = med * 10.0 ** (-30.0 / 20.0)
+        avail = self._avail_list
+        four = self.o.geometry.n_sensors == 4
+        chans = []
+        ok = []
+        usable = []
+        any_bad = False
+        all_dead = True
+        for k, c in enumerate(self.sensor_channel):
+            r = rms[k]
+            clip = st[k][2] / n
+            nbad = int(st[k][3])
+            dead = not (r > 1e-6) or r < rel
+            clipped = clip > 1e-3
+            good = not dead and not clipped and nbad == 0
+            a = avail[k]
+            ok.append(good and a)
+            usable.append(not dead and nbad == 0 and a)
+            if a and nbad > 0:
+                any_bad = True
+            if a and not dead:
+                all_dead = False
+            chans.append(
+                {
+                    "sensor": solver.VERTEX_NAMES[k] if k < 4 and four else k,
+                    "channel": c if c >= 0 else None,
+                    "rms_dbfs": _num(20 * math.log10(r)) if c >= 0 and r > 0 else None,
+                    "clip_fraction": _num(clip) if c >= 0 else None,
+                    "nonfinite": nbad if c >= 0 else 0,
+                    "ok": bool(good and c >= 0),
+                    "state": "missing" if c < 0 else (
+                        "nonfinite" if nbad else "dead" if dead else
+                        "clipped" if clipped else "ok"),
+                }
+            )
+        if m != len(ok):
+            raise AssertionError("health: channel count")
+        # _choose_sensors
+        if sum(ok) >= 3:
+            use, why = np.array(ok), None
+        elif sum(usable) >= 3:
+            use, why = np.array(usable), None
+        else:
+            use, why = np.array(ok), f"only {sum(usable)} working channel(s); at least 3 are needed"
+        return chans, any_bad, all_dead, use, why
+
     def _condition(self, x: NDArray, band: tuple[float, float], *, dc: bool = True) -> NDArray:
         y = dsp.remove_dc(x) if dc else x
         lo, hi = band
@@ -545,28 +654,30 @@ class BlockCore:
         est = Estimate(time_s=(start + n / 2) / self.fs, status="ok", kind="continuous",
                        method=self.o.method, samples=(start, start + n))
         none = (est, None, None, None, None, None)
-        h, est.channels = self._health(x)
-        if np.any(h.n_nonfinite[self.available] > 0):
+        est.channels, bad, silent, use, why = self._health_continuous(x)
+        if bad:
             self.skipped_nonfinite += 1
             est.status, est.reason = "bad_block", "non-finite samples (NaN or inf): block skipped"
             return none
-        if np.all(h.dead | ~self.available):
+        if silent:
             est.status, est.reason = "no_source", "silence: no signal on any channel"
             return none
-        use, why = self._choose_sensors(h)
         if why:
             est.status, est.reason = "no_source", why
             return none
-        xu = x[:, use]
+        xu = x if use.all() else x[:, use]
         y = xu - xu.mean(axis=0, keepdims=True)  # dsp.remove_dc without its input checks
-        band = self._auto_band(y)
+        # one transform: the GCC's spectrum (Tukey taper, zero-padded) also gives the band
+        nfft = self._gcc_args(n, use)[3]
+        nfft, X = _gcc._block_spectrum(y, 0.1, nfft)
+        band = self._auto_band_spectrum(X, nfft)
         if self.o.limiter:
             y = self._condition(y, band, dc=False)
+            nfft, X = _gcc._block_spectrum(y, 0.1, nfft)
         # else no time-domain band-pass: GCC uses only the band's bins, and a filter that is
         # the same on every channel cancels in the whitened cross-spectrum
         margin = 2.0 / self.fs
-        pd = dsp.pair_delays(y, self.fs, max_lag_s=self._max_lags_s(use),
-                             weighting=self.o.weighting, band_hz=band)
+        pd = self._pair_delays_spectrum(X, nfft, n, use, band)
         bins = max(1.0, n * (band[1] - band[0]) / self.fs)
         lags = max(2.0, 2 * (self.transit_s + margin) * self.fs)
         noise_peak = math.sqrt(2.0 * math.log(lags) / bins)
