@@ -153,6 +153,9 @@ def _zero_crossings_after(x, after, stop, out):
 #: Bins between exact cos/sin evaluations when the bins are evenly spaced; the
 #: rotation recurrence in between adds at most a few ulps per bin.
 _RESEED = 32
+#: The same for the four-chain :func:`_interp_corr4` (each chain's phasor takes a
+#: quarter of the steps between reseeds; a cos and a sin cost ~30 bins' work).
+_RESEED4 = 128
 
 
 def _interp_corr(psi_re, psi_im, omega, coef, tau, step):
@@ -262,13 +265,15 @@ def _gcc_refine(psi_re, psi_im, omega, coef, tau0, lo, hi, iters, out_tau, out_v
         out_val[p] = f0
 
 
-def _interp_corr4(psi_re, psi_im, omega, coef, tau, step):
+def _interp_corr4(psi_re, psi_im, omega, coef, cw, cw2, tau, step, reseed):
     """:func:`_interp_corr` for evenly spaced bins (``step`` > 0), as four interleaved chains.
 
     Bin k0 + c + 4 t of each reseed block belongs to chain c: its phasor advances
     by four bins' rotation and it has its own sums, so the four recurrences run in
     parallel (one chain is bound by its multiply-add latency). The same sums up to
-    their order of addition (round-off).
+    their order of addition (round-off). ``cw`` = coef * omega and ``cw2`` = cw * omega
+    are precomputed (the same products as ``c * w * im`` and ``c * w * w * re``); cos
+    and sin are evaluated exactly every ``reseed`` bins.
     """
     nk = omega.shape[0]
     rc = math.cos(step * tau)
@@ -289,8 +294,8 @@ def _interp_corr4(psi_re, psi_im, omega, coef, tau, step):
     d0 = 0.0
     d1 = 0.0
     d2 = 0.0
-    for k0 in range(0, nk, _RESEED):
-        k1 = min(k0 + _RESEED, nk)
+    for k0 in range(0, nk, reseed):
+        k1 = min(k0 + reseed, nk)
         ph = omega[k0] * tau
         ca = math.cos(ph)
         sa = math.sin(ph)
@@ -302,47 +307,37 @@ def _interp_corr4(psi_re, psi_im, omega, coef, tau, step):
         sd = sb * r2c + cb * r2s
         k = k0
         while k + 3 < k1:
-            w = omega[k]
             re = psi_re[k] * ca - psi_im[k] * sa
             im = psi_re[k] * sa + psi_im[k] * ca
-            c = coef[k]
-            a0 += c * re
-            a1 -= c * w * im
-            a2 -= c * w * w * re
-            w = omega[k + 1]
+            a0 += coef[k] * re
+            a1 -= cw[k] * im
+            a2 -= cw2[k] * re
             re = psi_re[k + 1] * cb - psi_im[k + 1] * sb
             im = psi_re[k + 1] * sb + psi_im[k + 1] * cb
-            c = coef[k + 1]
-            b0 += c * re
-            b1 -= c * w * im
-            b2 -= c * w * w * re
-            w = omega[k + 2]
+            b0 += coef[k + 1] * re
+            b1 -= cw[k + 1] * im
+            b2 -= cw2[k + 1] * re
             re = psi_re[k + 2] * cc - psi_im[k + 2] * sc
             im = psi_re[k + 2] * sc + psi_im[k + 2] * cc
-            c = coef[k + 2]
-            c0 += c * re
-            c1 -= c * w * im
-            c2 -= c * w * w * re
-            w = omega[k + 3]
+            c0 += coef[k + 2] * re
+            c1 -= cw[k + 2] * im
+            c2 -= cw2[k + 2] * re
             re = psi_re[k + 3] * cd - psi_im[k + 3] * sd
             im = psi_re[k + 3] * sd + psi_im[k + 3] * cd
-            c = coef[k + 3]
-            d0 += c * re
-            d1 -= c * w * im
-            d2 -= c * w * w * re
+            d0 += coef[k + 3] * re
+            d1 -= cw[k + 3] * im
+            d2 -= cw2[k + 3] * re
             ca, sa = ca * qc - sa * qs, sa * qc + ca * qs
             cb, sb = cb * qc - sb * qs, sb * qc + cb * qs
             cc, sc = cc * qc - sc * qs, sc * qc + cc * qs
             cd, sd = cd * qc - sd * qs, sd * qc + cd * qs
             k += 4
         while k < k1:  # the block's last bins (fewer than four): chain a, one bin at a time
-            w = omega[k]
             re = psi_re[k] * ca - psi_im[k] * sa
             im = psi_re[k] * sa + psi_im[k] * ca
-            c = coef[k]
-            a0 += c * re
-            a1 -= c * w * im
-            a2 -= c * w * w * re
+            a0 += coef[k] * re
+            a1 -= cw[k] * im
+            a2 -= cw2[k] * re
             ca, sa = ca * rc - sa * rs, sa * rc + ca * rs
             k += 1
     return (a0 + b0) + (c0 + d0), (a1 + b1) + (c1 + d1), (a2 + b2) + (c2 + d2)
@@ -364,6 +359,8 @@ def _gcc_refine_fast(psi_re, psi_im, omega, coef, tau0, start, lo, hi, iters, to
     if not dw > 0.0:
         gcc_refine(psi_re, psi_im, omega, coef, tau0, lo, hi, iters, out_tau, out_val)
         return
+    cw = coef * omega
+    cw2 = cw * omega
     for p in range(psi_re.shape[0]):
         a = tau0[p] - 1.0
         b = tau0[p] + 1.0
@@ -379,7 +376,7 @@ def _gcc_refine_fast(psi_re, psi_im, omega, coef, tau0, start, lo, hi, iters, to
         val = np.nan
         done = False
         for _ in range(iters):
-            f0, f1, f2 = _interp_corr4(psi_re[p], psi_im[p], omega, coef, tau, dw)
+            f0, f1, f2 = _interp_corr4(psi_re[p], psi_im[p], omega, coef, cw, cw2, tau, dw, _RESEED4)
             if f2 < 0.0:
                 step = -f1 / f2
             else:
@@ -400,7 +397,7 @@ def _gcc_refine_fast(psi_re, psi_im, omega, coef, tau0, start, lo, hi, iters, to
                 val = f0 + h * (f1 + 0.5 * h * f2)
                 break
         if not done:
-            f0, f1, f2 = _interp_corr4(psi_re[p], psi_im[p], omega, coef, tau, dw)
+            f0, f1, f2 = _interp_corr4(psi_re[p], psi_im[p], omega, coef, cw, cw2, tau, dw, _RESEED4)
             val = f0
         out_tau[p] = tau
         out_val[p] = val
@@ -489,6 +486,22 @@ def _lag_peaks(r, bounds, out, start):
         elif d < -0.5:
             d = -0.5
         start[p] = arg + d
+
+
+def _demean_taper(x, cols, taper, y, yt):
+    """Columns ``cols`` of x (N, M) without their means into y (N, C), and times the
+    window ``taper`` (N,) into yt (N, C). The mean is the sequential sum / N."""
+    n = x.shape[0]
+    for c in range(cols.shape[0]):
+        k = cols[c]
+        s = 0.0
+        for i in range(n):
+            s += x[i, k]
+        mu = s / n
+        for i in range(n):
+            v = x[i, k] - mu
+            y[i, c] = v
+            yt[i, c] = v * taper[i]
 
 
 def _band_edges(X, w, cut, out):
@@ -812,6 +825,7 @@ gcc_refine_fast = _compile(_gcc_refine_fast)
 phat_spectra = _compile(_phat_spectra)
 lag_peaks = _compile(_lag_peaks)
 band_edges = _compile(_band_edges)
+demean_taper = _compile(_demean_taper)
 cycle_search = _compile(_cycle_search)
 block_energy = _compile(_block_energy)
 detect_blocks = _compile(_detect_blocks)

@@ -276,10 +276,16 @@ def _taper_cached(taper, n):
     return t
 
 
-def _phat_sinc(X, pairs, mask, nfft, bounds):
+def _phat_sinc(X, pairs, mask, nfft, bounds, half_search=False):
     """PHAT weighting and sinc refinement in two kernels: :func:`_weighted_cross_spectra`
     and :func:`_delays_from_spectra` for ``weighting="phat"``, ``refine="sinc"`` (same
-    arithmetic up to round-off), without their temporaries over all bins and pairs."""
+    arithmetic up to round-off), without their temporaries over all bins and pairs.
+
+    ``half_search`` (even nfft): the integer peak is searched on the inverse transform
+    of every other bin (nfft / 2 points: r[l] + r[l + nfft / 2], the correlation plus
+    its value half a transform away, at the far end of the lags: noise level for a
+    whitened GCC), half the inverse transform's work. The sinc refinement still uses
+    every bin, so the delay is the same maximum unless the integer peak changes."""
     idx = np.flatnonzero(mask)
     nk = X.shape[0]
     npair = pairs.shape[0]
@@ -296,7 +302,10 @@ def _phat_sinc(X, pairs, mask, nfft, bounds):
     norm = np.empty(npair)
     K.phat_spectra(np.ascontiguousarray(X), pairs[:, 0], pairs[:, 1], k_lo, k_hi, nfft % 2 == 0,
                    _WHITEN_REG, psi, ps_re, ps_im, norm)
-    r = sfft.irfft(psi, nfft, axis=1)
+    if half_search and nfft % 2 == 0:
+        r = sfft.irfft(psi[:, ::2], nfft // 2, axis=1)
+    else:
+        r = sfft.irfft(psi, nfft, axis=1)
     tau0 = np.empty(npair)
     start = np.empty(npair)
     K.lag_peaks(r, bounds, tau0, start)
@@ -412,10 +421,9 @@ def _block_spectrum(x, taper=0.1, nfft=None):
     """(nfft, rfft of the tapered channels zero-padded to nfft): what :func:`pair_delays`
     transforms (nfft >= 2n - 1 by default); x (n, M) float64, checked by the caller.
 
-    A caller that needs only lags ``|l| <= L`` may pass any ``nfft >= n + L + 2``: the
-    circular correlation of the zero-padded block equals the linear one at every lag
-    the search reads (the bounded lags and their neighbours), about half the work of
-    the default length for a short lag range."""
+    A shorter ``nfft >= n + L + 2`` keeps the lags ``|l| <= L`` wrap-free (the search
+    reads the bounded lags and their neighbours) at about half the work, but PHAT on its
+    coarser grid gave ~7 % larger delay errors than 2n - 1 points (measured)."""
     n = x.shape[0]
     if nfft is None:
         nfft = _gcc_nfft(n)
@@ -427,13 +435,15 @@ def _gcc_nfft(n):
     return sfft.next_fast_len(2 * n - 1, real=True)
 
 
-def _pair_delays_spectrum(X, nfft, n, fs, pairs, bounds, w, band_hz, refine="sinc", smooth_bins=None):
+def _pair_delays_spectrum(X, nfft, n, fs, pairs, bounds, w, band_hz, refine="sinc", smooth_bins=None,
+                          half_search=False):
     """:func:`pair_delays` from the block's spectrum :func:`_block_spectrum` (arguments
     checked by the caller: ``pairs`` from :func:`_pairs`, ``bounds`` in samples, ``w``
-    a checked weighting). One transform serves a caller that also needs the spectrum."""
+    a checked weighting). One transform serves a caller that also needs the spectrum.
+    ``half_search``: see :func:`_phat_sinc` (PHAT + sinc only)."""
     if w == "phat" and refine == "sinc":
         mask = _band_mask_cached(X.shape[0], nfft, fs, None if band_hz is None else tuple(band_hz))
-        tau, peak, at_bound = _phat_sinc(X, pairs, mask, nfft, bounds)
+        tau, peak, at_bound = _phat_sinc(X, pairs, mask, nfft, bounds, half_search)
         return PairDelays(tau / fs, peak, at_bound, pairs.copy(), w)
     freqs = np.arange(X.shape[0]) * fs / nfft
     mask = _band_mask(freqs, band_hz, fs)

@@ -434,15 +434,14 @@ class BlockCore:
 
     def _pair_delays_spectrum(self, X: NDArray, nfft: int, n: int, use: NDArray, band) -> dsp.PairDelays:
         """``dsp.pair_delays(y, fs, max_lag_s=self._max_lags_s(use), weighting=..., band_hz=band)``
-        from y's spectrum :func:`dsp.gcc._block_spectrum` (the same arithmetic)."""
-        _, pairs, bounds, _, w = self._gcc_args(n, use)
-        return _gcc._pair_delays_spectrum(X, nfft, n, self.fs, pairs, bounds, w, band)
+        from y's spectrum :func:`dsp.gcc._block_spectrum` (the same arithmetic, but the
+        integer peak searched on half the inverse transform: ``half_search``)."""
+        _, pairs, bounds, _, w, _ = self._gcc_args(n, use)
+        return _gcc._pair_delays_spectrum(X, nfft, n, self.fs, pairs, bounds, w, band, half_search=True)
 
     def _gcc_args(self, n: int, use: NDArray):
-        """(n, pairs, lag bounds in samples, transform length, weighting) of the GCC of
-        an n-sample block on the sensors ``use`` (cached). The transform is only as long
-        as the bounded lags need (wrap-free there: n + L + 2 points, L the largest
-        bound plus one), not 2n - 1: the correlation at every lag searched is the same."""
+        """(n, pairs, lag bounds in samples, transform length, weighting, sensor columns)
+        of the GCC of an n-sample block on the sensors ``use`` (cached)."""
         key = (n, use.tobytes())
         args = self._gcc_cache.get(key)
         if args is None:
@@ -450,9 +449,12 @@ class BlockCore:
             pairs = _gcc._pairs(int(use.sum()))
             bounds = _gcc._lag_bounds(self._max_lags_s(use), len(pairs), self.fs, n)
             bounds.flags.writeable = False
-            lag = int(math.floor(float(bounds.max()))) + 1
-            nfft = min(sfft.next_fast_len(n + lag + 2, real=True), _gcc._gcc_nfft(n))
-            args = self._gcc_cache[key] = (n, pairs, bounds, nfft, w)
+            # the default 2n - 1 points: a transform only as long as the bounded lags need
+            # (n + L + 2, wrap-free there) halves the work but its coarser PHAT grid costs
+            # ~7 % in direction error (measured), so it is not used
+            nfft = _gcc._gcc_nfft(n)
+            cols = np.flatnonzero(use)
+            args = self._gcc_cache[key] = (n, pairs, bounds, nfft, w, cols)
         return args
 
     def _health_continuous(self, x: NDArray):
@@ -665,11 +667,14 @@ class BlockCore:
         if why:
             est.status, est.reason = "no_source", why
             return none
-        xu = x if use.all() else x[:, use]
-        y = xu - xu.mean(axis=0, keepdims=True)  # dsp.remove_dc without its input checks
+        # the sensors' samples without their means (dsp.remove_dc without its input
+        # checks) and times the GCC's Tukey taper, in one pass
+        _, _, _, nfft, _, cols = self._gcc_args(n, use)
+        y = np.empty((n, cols.shape[0]))
+        yt = np.empty((n, cols.shape[0]))
+        _K.demean_taper(x, cols, _gcc._taper_cached(0.1, n), y, yt)
         # one transform: the GCC's spectrum (Tukey taper, zero-padded) also gives the band
-        nfft = self._gcc_args(n, use)[3]
-        nfft, X = _gcc._block_spectrum(y, 0.1, nfft)
+        X = sfft.rfft(yt, nfft, axis=0)
         band = self._auto_band_spectrum(X, nfft)
         if self.o.limiter:
             y = self._condition(y, band, dc=False)
