@@ -492,16 +492,19 @@ def _demean_taper(x, cols, taper, y, yt):
     """Columns ``cols`` of x (N, M) without their means into y (N, C), and times the
     window ``taper`` (N,) into yt (N, C). The mean is the sequential sum / N."""
     n = x.shape[0]
-    for c in range(cols.shape[0]):
-        k = cols[c]
-        s = 0.0
-        for i in range(n):
-            s += x[i, k]
-        mu = s / n
-        for i in range(n):
-            v = x[i, k] - mu
+    nc = cols.shape[0]
+    mu = np.zeros(nc)
+    for i in range(n):  # row by row (x is C-ordered): each channel's sum in the same order
+        for c in range(nc):
+            mu[c] += x[i, cols[c]]
+    for c in range(nc):
+        mu[c] = mu[c] / n
+    for i in range(n):
+        t = taper[i]
+        for c in range(nc):
+            v = x[i, cols[c]] - mu[c]
             y[i, c] = v
-            yt[i, c] = v * taper[i]
+            yt[i, c] = v * t
 
 
 def _band_edges(X, w, cut, out):

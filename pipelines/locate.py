@@ -34,6 +34,7 @@ import solver
 from dsp import _kernels as _K
 
 _gcc = importlib.import_module("dsp.gcc")  # the module (dsp.gcc is also the function's name)
+_fusion = importlib.import_module("dsp.fusion")
 
 __all__ = [
     "LocateOptions",
@@ -691,9 +692,20 @@ class BlockCore:
             est.status = "no_source"
             est.reason = f"no coherent source (mean GCC peak {peak:.3f}, noise level {noise_peak:.3f})"
             return none
-        fused = dsp.fuse_pair_delays(pd.delays_s)
-        sigma = _gcc_channel_sigma_s(pd.peak, n, band, self.fs, float(fused.residual_rms_s))
-        return est, use, fused.delays_s, sigma, peak, pd.at_bound
+        d = pd.delays_s
+        if np.isfinite(d).all():
+            # dsp.fuse_pair_delays's complete-pairs fit (the same arithmetic) without its
+            # input checks and the loop closures, which are not used here
+            a, pinv = _fusion._complete_design(int(use.sum()))[:2]
+            delays = pinv @ d
+            delays -= delays.mean()
+            res = d - a @ delays
+            residual = float(np.sqrt(np.mean(res**2)))
+        else:
+            fused = dsp.fuse_pair_delays(d)
+            delays, residual = fused.delays_s, float(fused.residual_rms_s)
+        sigma = _gcc_channel_sigma_s(pd.peak, n, band, self.fs, residual)
+        return est, use, delays, sigma, peak, pd.at_bound
 
     # ping mode -------------------------------------------------------------------------
     def _ping_frame(self, frame_start: int) -> list[Estimate]:
