@@ -402,14 +402,15 @@ def _gcc_refine_fast(psi_re, psi_im, omega, coef, tau0, start, lo, hi, iters, to
         out_tau[p] = tau
         out_val[p] = val
 
-def _phat_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, norm):
+def _phat_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, norm, step=1):
     """PHAT-weighted cross-spectra of the pairs (pi[p], pj[p]) on the bins k_lo..k_hi.
 
     X : (K, M) complex rfft of the channels. Writes psi (P, K) (zero outside the
     bins, and at the last bin when ``zero_last``), its bins k_lo..k_hi into
     ps_re / ps_im (P, k_hi - k_lo + 1), and norm[p] = sum of coef * |psi| (coef 1
     at DC, 2 inside, 0 at a zeroed last bin). The whitening regulariser is
-    ``reg`` times the mean |X_i conj(X_j)| over all K bins.
+    ``reg`` times the mean |X_i conj(X_j)| over all K bins. With ``step`` > 1, psi
+    has every step-th bin only: psi[p, q] is bin q * step, shape (P, ceil(K / step)).
     """
     nk = X.shape[0]
     npair = pi.shape[0]
@@ -439,8 +440,8 @@ def _phat_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, norm
         if m < tiny:
             m = tiny
         eps = reg * m
-        for k in range(nk):
-            psi[p, k] = 0.0
+        for q in range(psi.shape[1]):
+            psi[p, q] = 0.0
         acc = 0.0
         top = k_hi
         if zero_last and k_hi == nk - 1:
@@ -451,7 +452,10 @@ def _phat_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, norm
             u = 1.0 / (mag[k] + eps)
             vr = gr[k] * u
             vi = gi[k] * u
-            psi[p, k] = complex(vr, vi)
+            if step == 1:
+                psi[p, k] = complex(vr, vi)
+            elif k % step == 0:
+                psi[p, k // step] = complex(vr, vi)
             ps_re[p, k - k_lo] = vr
             ps_im[p, k - k_lo] = vi
             acc += 2.0 * (mag[k] * u)  # |psi_k| = |G_k| / (|G_k| + eps)

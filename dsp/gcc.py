@@ -296,16 +296,14 @@ def _phat_sinc(X, pairs, mask, nfft, bounds, half_search=False):
             psi[:, -1] = 0.0
         return _delays_from_spectra(psi, nfft, bounds, "sinc")
     k_lo, k_hi = int(idx[0]), int(idx[-1])
-    psi = np.empty((npair, nk), dtype=np.complex128)
+    step = 2 if half_search and nfft % 2 == 0 else 1
+    psi = np.empty((npair, (nk + step - 1) // step), dtype=np.complex128)
     ps_re = np.empty((npair, k_hi - k_lo + 1))
     ps_im = np.empty((npair, k_hi - k_lo + 1))
     norm = np.empty(npair)
     K.phat_spectra(np.ascontiguousarray(X), pairs[:, 0], pairs[:, 1], k_lo, k_hi, nfft % 2 == 0,
-                   _WHITEN_REG, psi, ps_re, ps_im, norm)
-    if half_search and nfft % 2 == 0:
-        r = sfft.irfft(psi[:, ::2], nfft // 2, axis=1)
-    else:
-        r = sfft.irfft(psi, nfft, axis=1)
+                   _WHITEN_REG, psi, ps_re, ps_im, norm, step)
+    r = sfft.irfft(psi, nfft // step, axis=1, overwrite_x=True)
     tau0 = np.empty(npair)
     start = np.empty(npair)
     K.lag_peaks(r, bounds, tau0, start)
