@@ -146,3 +146,24 @@ def test_fuse_complete_matches_lstsq():
     np.testing.assert_allclose(fast.residual_rms_s, slow.residual_rms_s, rtol=1e-9, atol=1e-20)
     np.testing.assert_allclose(fast.loop_closure_s, slow.loop_closure_s, rtol=0, atol=0)
     np.testing.assert_array_equal(fast.n_pairs_used, slow.n_pairs_used)
+
+
+def test_continuous_gcc_matches_pair_delays():
+    """BlockCore's continuous GCC (one transform for band and GCC, integer peak searched on
+    half the inverse transform) gives dsp.pair_delays's delays and peaks (round-off), and
+    its band (Tukey spectrum) is the Hann auto band's to a smoothing width."""
+    g, x = _capture(duration_s=0.3)
+    core = BlockCore(LocateOptions(g, 343.0, mode="continuous"), 48_000.0, 4, "continuous")
+    use = np.ones(4, dtype=bool)
+    for a in range(0, x.shape[0] - 4800 + 1, 4800):
+        y = x[a:a + 4800] - x[a:a + 4800].mean(axis=0)
+        nfft, X = gcc_mod._block_spectrum(y)
+        band = core._auto_band_spectrum(X, nfft)
+        pd = core._pair_delays_spectrum(X, nfft, y.shape[0], use, band)
+        ref = dsp.pair_delays(y, 48_000.0, max_lag_s=core._max_lags_s(use), band_hz=band)
+        np.testing.assert_allclose(pd.delays_s, ref.delays_s, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(pd.peak, ref.peak, rtol=1e-12)
+        assert np.array_equal(pd.at_bound, ref.at_bound)
+        hann = core._auto_band(y)
+        width = 48_000.0 / 256
+        assert abs(band[0] - hann[0]) <= width and abs(band[1] - hann[1]) <= width
