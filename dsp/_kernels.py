@@ -417,10 +417,14 @@ def _phat_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, norm
     tiny = np.finfo(np.float64).tiny
     xr = np.empty((X.shape[1], nk))
     xi = np.empty((X.shape[1], nk))
+    am = np.empty((X.shape[1], nk))
     for k in range(nk):
         for c in range(X.shape[1]):
-            xr[c, k] = X[k, c].real
-            xi[c, k] = X[k, c].imag
+            a = X[k, c].real
+            b = X[k, c].imag
+            xr[c, k] = a
+            xi[c, k] = b
+            am[c, k] = math.sqrt(a * a + b * b)
     gr = np.empty(nk)
     gi = np.empty(nk)
     mag = np.empty(nk)
@@ -429,11 +433,9 @@ def _phat_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, norm
         j = pj[p]
         s = 0.0
         for k in range(nk):
-            a = xr[i, k] * xr[j, k] + xi[i, k] * xi[j, k]
-            b = xi[i, k] * xr[j, k] - xr[i, k] * xi[j, k]
-            gr[k] = a
-            gi[k] = b
-            m = math.sqrt(a * a + b * b)
+            gr[k] = xr[i, k] * xr[j, k] + xi[i, k] * xi[j, k]
+            gi[k] = xi[i, k] * xr[j, k] - xr[i, k] * xi[j, k]
+            m = am[i, k] * am[j, k]  # |X_i conj(X_j)| = |X_i| |X_j|: one sqrt per channel, not per pair
             mag[k] = m
             s += m
         m = s / nk
