@@ -28,7 +28,27 @@ def _health_stats(x, clip_level, out):
     ``|x|`` over the finite samples.
     """
     n, m = x.shape
+    # fast path, row by row (the array's memory order) and branch-free: valid when every
+    # sample is finite, which a finite sum of squares shows; otherwise the careful loop
+    s2v = np.zeros(m)
+    ncv = np.zeros(m)
+    pkv = np.zeros(m)
+    for i in range(n):
+        for k in range(m):
+            v = x[i, k]
+            a = abs(v)
+            s2v[k] += v * v
+            ncv[k] += 1.0 if a >= clip_level else 0.0
+            pkv[k] = max(pkv[k], a)
     for k in range(m):
+        fin = s2v[k] - s2v[k] == 0.0
+        if fin:
+            out[k, 0] = s2v[k]
+            out[k, 1] = float(n)
+            out[k, 2] = ncv[k]
+            out[k, 3] = 0.0
+            out[k, 4] = pkv[k]
+            continue
         s2 = 0.0
         nf = 0.0
         nc = 0.0
