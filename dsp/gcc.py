@@ -59,8 +59,10 @@ Refine = Literal["sinc", "parabolic", "none"]
 #: Newton iterations of the sinc refinement (converges in 3-5).
 _REFINE_ITERS = 20
 #: Step (samples) below which the fast refinement stops: the lag is then within about
-#: its square of the maximum (quadratic convergence).
-_REFINE_TOL = 1e-5
+#: its square (1e-6 sample) of the maximum (quadratic convergence) -- far below the delay
+#: noise at any SNR (0.003 sample at 20 dB) and the 2e-3 bias tolerance of the tests; the
+#: estimates move by ~1e-11 deg against 1e-5, one Newton evaluation per pair less.
+_REFINE_TOL = 1e-3
 #: Whitening regulariser, relative to the mean spectral level (PHAT, SCOT, Roth, HT).
 _WHITEN_REG = 1e-2
 #: Largest squared coherence used by the HT weighting (avoids 1 / 0).
