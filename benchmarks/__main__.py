@@ -59,15 +59,9 @@ def machine(core: int) -> dict:
     import numpy as np
     import scipy
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    from benchmarks.pipeline_rtf import cpu_name
+
+    cpu = cpu_name()
     try:
         import pyroomacoustics as pra
         pra_v = pra.__version__

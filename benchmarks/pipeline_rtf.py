@@ -157,21 +157,26 @@ def _tetraloc() -> list[str]:
     return [exe] if exe else [sys.executable, "-m", "pipelines"]
 
 
+def cpu_name() -> str:
+    """The processor's model name (from /proc/cpuinfo where there is one)."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return cpu
+
+
 def _machine() -> str:
     import numba
     import numpy as np
     import scipy
     import soundfile as sf
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    cpu = cpu_name()
     return (f"machine: {cpu}, {os.cpu_count()} cores (measured on core {CORE} only), python "
             f"{platform.python_version()}, numba {numba.__version__}, numpy {np.__version__}, scipy "
             f"{scipy.__version__}, libsndfile {sf.__libsndfile_version__}\n"
