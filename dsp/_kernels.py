@@ -85,36 +85,13 @@ def _detect_onsets(env, ratio, low_ratio, noise0, alpha, holdoff, period, guard,
     ``period > 0`` (re-armed just before the next expected pulse), else until
     ``j + holdoff``. Writes onsets into ``out`` and returns how many.
     """
-    n = env.shape[0]
-    noise = noise0
-    count = 0
-    rearm = 0
-    for i in range(n):
-        if i < rearm:
-            continue
-        e = env[i]
-        if e > ratio * noise:
-            low = low_ratio * noise
-            j = i
-            lim = i - max_back
-            if lim < rearm:
-                lim = rearm
-            if lim < 0:
-                lim = 0
-            while j > lim and env[j - 1] > low:
-                j -= 1
-            if count < out.shape[0]:
-                out[count] = j
-                count += 1
-            if period > 0:
-                rearm = j + period - guard
-            else:
-                rearm = j + holdoff
-            if rearm <= i:
-                rearm = i + 1
-        else:
-            noise += alpha * (e - noise)
-    return count
+    # the one-shot case of the block detector: the envelope fires it and is traced
+    # back, from the first sample, with a fresh state
+    state = np.empty(2)
+    state[0] = noise0
+    state[1] = 0.0
+    return detect_blocks(env, env, 0, ratio, low_ratio, alpha, holdoff, period, guard, max_back,
+                         state, out)
 
 
 def _first_crossings(env, level, start, stop, out):
