@@ -45,7 +45,7 @@ A broadband block, end to end::
     import dsp
     x = dsp.bandpass(dsp.remove_dc(block), fs_hz, 300.0, 12_000.0)
     pd = dsp.pair_delays(x, fs_hz, max_lag_s=dsp.pair_max_lags_s(pos_m, c, margin_s=2 / fs_hz),
-                         weighting="phat", band_hz=(300.0, 12_000.0))
+                         weighting="scot", band_hz=(300.0, 12_000.0))
     fused = dsp.fuse_pair_delays(pd.delays_s)   # fused.delays_s -> solver.solve_delays
 
 Call :func:`warmup` once before a live stream opens so that no numba

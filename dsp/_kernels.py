@@ -399,29 +399,38 @@ def _gcc_refine_fast(psi_re, psi_im, omega, coef, tau0, start, lo, hi, iters, to
         out_tau[p] = tau
         out_val[p] = val
 
-def _phat_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, norm, step=1):
-    """PHAT-weighted cross-spectra of the pairs (pi[p], pj[p]) on the bins k_lo..k_hi.
+def _whitened_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, norm, step=1, smooth=0):
+    """PHAT- or SCOT-weighted cross-spectra of the pairs (pi[p], pj[p]) on the bins k_lo..k_hi.
 
     X : (K, M) complex rfft of the channels. Writes psi (P, K) (zero outside the
     bins, and at the last bin when ``zero_last``), its bins k_lo..k_hi into
     ps_re / ps_im (P, k_hi - k_lo + 1), and norm[p] = sum of coef * |psi| (coef 1
-    at DC, 2 inside, 0 at a zeroed last bin). The whitening regulariser is
-    ``reg`` times the mean |X_i conj(X_j)| over all K bins. With ``step`` > 1, psi
-    has every step-th bin only: psi[p, q] is bin q * step, shape (P, ceil(K / step)).
+    at DC, 2 inside, 0 at a zeroed last bin). With ``step`` > 1, psi has every
+    step-th bin only: psi[p, q] is bin q * step, shape (P, ceil(K / step)).
+
+    ``smooth`` = 0: PHAT, psi = G / (|G| + eps), G = X_i conj(X_j), eps = ``reg``
+    times the mean |G| over all K bins. ``smooth`` = w >= 1: SCOT,
+    psi = G / sqrt((A_i + e_i) (A_j + e_j)), A_c the power |X_c|^2 averaged over
+    w bins about each bin (k - w // 2 .. k + (w - 1) // 2, edges repeated:
+    scipy's uniform_filter1d with mode="nearest"), e_c = ``reg`` times the mean
+    of |X_c|^2 over all K bins.
     """
     nk = X.shape[0]
+    nc = X.shape[1]
     npair = pi.shape[0]
     tiny = np.finfo(np.float64).tiny
-    xr = np.empty((X.shape[1], nk))
-    xi = np.empty((X.shape[1], nk))
-    am = np.empty((X.shape[1], nk))
+    xr = np.empty((nc, nk))
+    xi = np.empty((nc, nk))
+    am = np.empty((nc, nk))
     for k in range(nk):
-        for c in range(X.shape[1]):
+        for c in range(nc):
             a = X[k, c].real
             b = X[k, c].imag
             xr[c, k] = a
             xi[c, k] = b
             am[c, k] = math.sqrt(a * a + b * b)
+    scot = smooth >= 1
+    dm = _scot_levels(am, smooth, reg, k_lo, k_hi) if scot else am  # per-channel denominators
     gr = np.empty(nk)
     gi = np.empty(nk)
     mag = np.empty(nk)
@@ -438,7 +447,7 @@ def _phat_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, norm
         m = s / nk
         if m < tiny:
             m = tiny
-        eps = reg * m
+        eps = 0.0 if scot else reg * m  # SCOT's regulariser is in dm
         for q in range(psi.shape[1]):
             psi[p, q] = 0.0
         acc = 0.0
@@ -448,7 +457,7 @@ def _phat_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, norm
             ps_re[p, k_hi - k_lo] = 0.0
             ps_im[p, k_hi - k_lo] = 0.0
         for k in range(k_lo, top + 1):
-            u = 1.0 / (mag[k] + eps)
+            u = 1.0 / (dm[i, k] * dm[j, k] + eps)
             vr = gr[k] * u
             vi = gi[k] * u
             if step == 1:
@@ -457,10 +466,37 @@ def _phat_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, norm
                 psi[p, k // step] = complex(vr, vi)
             ps_re[p, k - k_lo] = vr
             ps_im[p, k - k_lo] = vi
-            acc += 2.0 * (mag[k] * u)  # |psi_k| = |G_k| / (|G_k| + eps)
+            acc += 2.0 * (mag[k] * u)  # |psi_k|
         if k_lo == 0 and top >= 0:
-            acc -= mag[0] / (mag[0] + eps)
+            acc -= mag[0] / (dm[i, 0] * dm[j, 0] + eps)
         norm[p] = acc if acc > 0.0 else 1.0
+
+
+def _scot_levels(am, smooth, reg, k_lo, k_hi):
+    """sqrt(A_c + e_c) on the bins k_lo..k_hi (see :func:`_whitened_spectra`) from am = |X_c|, (M, K)."""
+    nc, nk = am.shape
+    tiny = np.finfo(np.float64).tiny
+    out = np.empty((nc, nk))
+    h = smooth // 2  # the window is k - h .. k + r (scipy's for even widths too)
+    r = smooth - 1 - h
+    pw = np.empty(nk)
+    inv = 1.0 / smooth
+    for c in range(nc):
+        tot = 0.0
+        for k in range(nk):
+            v = am[c, k] * am[c, k]
+            pw[k] = v
+            tot += v
+        e = reg * tot / nk
+        if e < tiny:
+            e = tiny
+        s = 0.0  # running sum over the clamped window k - h .. k + r
+        for d in range(k_lo - h, k_lo + r + 1):
+            s += pw[min(max(d, 0), nk - 1)]
+        for k in range(k_lo, k_hi + 1):
+            out[c, k] = math.sqrt(s * inv + e)
+            s += pw[min(k + r + 1, nk - 1)] - pw[max(k - h, 0)]
+    return out
 
 
 def _lag_peaks(r, bounds, out, start):
@@ -821,6 +857,7 @@ def _compile(fn):
 _interp_corr = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_corr)
 _even_step = njit(fastmath=FASTMATH, cache=CACHE)(_even_step)
 _interp_corr4 = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_corr4)
+_scot_levels = njit(fastmath=FASTMATH, cache=CACHE)(_scot_levels)
 
 health_stats = _compile(_health_stats)
 detect_onsets = _compile(_detect_onsets)
@@ -828,7 +865,7 @@ first_crossings = _compile(_first_crossings)
 zero_crossings_after = _compile(_zero_crossings_after)
 gcc_refine = _compile(_gcc_refine)
 gcc_refine_fast = _compile(_gcc_refine_fast)
-phat_spectra = _compile(_phat_spectra)
+whitened_spectra = _compile(_whitened_spectra)
 lag_peaks = _compile(_lag_peaks)
 band_edges = _compile(_band_edges)
 demean_taper = _compile(_demean_taper)

@@ -181,9 +181,9 @@ def _weighted_cross_spectra(X, pairs, weighting, smooth_bins):
         eps = _WHITEN_REG * np.maximum(mag.mean(axis=0), tiny)
         return (G / (mag + eps)).T
     auto = np.abs(X) ** 2
+    eps = _WHITEN_REG * np.maximum(auto.mean(axis=0), tiny)
     if smooth_bins > 1:
         auto = uniform_filter1d(auto, smooth_bins, axis=0, mode="nearest")
-    eps = _WHITEN_REG * np.maximum(auto.mean(axis=0), tiny)
     if weighting == "scot":
         return (G / np.sqrt((auto[:, i] + eps[i]) * (auto[:, j] + eps[j]))).T
     if weighting == "roth":
@@ -196,7 +196,9 @@ def _weighted_cross_spectra(X, pairs, weighting, smooth_bins):
         )
     coh2 = np.abs(Gs) ** 2 / ((auto[:, i] + eps[i]) * (auto[:, j] + eps[j]))
     coh2 = np.clip(coh2, 0.0, _HT_MAX_COH2)
-    mag = np.abs(G)
+    # the weighting's |G| is the cross-spectrum's level (smoothed), not this block's
+    # bin-to-bin magnitude: dividing by that would whiten like PHAT (1.5x the bound)
+    mag = np.abs(Gs)
     return (G * coh2 / ((1.0 - coh2) * (mag + _WHITEN_REG * np.maximum(mag.mean(axis=0), tiny)))).T
 
 
@@ -278,10 +280,11 @@ def _taper_cached(taper, n):
     return t
 
 
-def _phat_sinc(X, pairs, mask, nfft, bounds, half_search=False):
-    """PHAT weighting and sinc refinement in two kernels: :func:`_weighted_cross_spectra`
-    and :func:`_delays_from_spectra` for ``weighting="phat"``, ``refine="sinc"`` (same
-    arithmetic up to round-off), without their temporaries over all bins and pairs.
+def _whitened_sinc(X, pairs, mask, nfft, bounds, half_search=False, weighting="phat", smooth=1):
+    """PHAT or SCOT weighting and sinc refinement in two kernels: :func:`_weighted_cross_spectra`
+    and :func:`_delays_from_spectra` for ``weighting="phat"`` or ``"scot"`` (``smooth``: the
+    SCOT smoothing width in bins, odd), ``refine="sinc"`` (same arithmetic up to round-off),
+    without their temporaries over all bins and pairs.
 
     ``half_search`` (even nfft): the integer peak is searched on the inverse transform
     of every other bin (nfft / 2 points: r[l] + r[l + nfft / 2], the correlation plus
@@ -292,7 +295,7 @@ def _phat_sinc(X, pairs, mask, nfft, bounds, half_search=False):
     nk = X.shape[0]
     npair = pairs.shape[0]
     if idx.size == 0 or idx[-1] - idx[0] + 1 != idx.size:  # not one run of bins: general path
-        psi = _weighted_cross_spectra(X, pairs, "phat", 1)
+        psi = _weighted_cross_spectra(X, pairs, weighting, smooth)
         psi = np.where(mask[None, :], psi, 0.0)
         if nfft % 2 == 0:
             psi[:, -1] = 0.0
@@ -303,8 +306,8 @@ def _phat_sinc(X, pairs, mask, nfft, bounds, half_search=False):
     ps_re = np.empty((npair, k_hi - k_lo + 1))
     ps_im = np.empty((npair, k_hi - k_lo + 1))
     norm = np.empty(npair)
-    K.phat_spectra(np.ascontiguousarray(X), pairs[:, 0], pairs[:, 1], k_lo, k_hi, nfft % 2 == 0,
-                   _WHITEN_REG, psi, ps_re, ps_im, norm, step)
+    K.whitened_spectra(np.ascontiguousarray(X), pairs[:, 0], pairs[:, 1], k_lo, k_hi, nfft % 2 == 0,
+                       _WHITEN_REG, psi, ps_re, ps_im, norm, step, smooth if weighting == "scot" else 0)
     r = sfft.irfft(psi, nfft // step, axis=1, overwrite_x=True)
     tau0 = np.empty(npair)
     start = np.empty(npair)
@@ -353,7 +356,7 @@ def pair_delays(
     fs_hz: float,
     *,
     max_lag_s: float | ArrayLike | None = None,
-    weighting: Weighting = "phat",
+    weighting: Weighting = "scot",
     band_hz: tuple[float, float] | None = None,
     refine: Refine = "sinc",
     smooth_bins: int | None = None,
@@ -371,11 +374,17 @@ def pair_delays(
         Largest admissible ``|tau_ij|`` in seconds per pair, normally
         :func:`pair_max_lags_s` (geometry bound ``|s_i - s_j| / c`` plus a
         margin). Default: no bound beyond the block length.
-    weighting : {"phat", "scot", "roth", "ht", "none"}
+    weighting : {"scot", "phat", "roth", "ht", "none"}
         GCC weighting of the cross-spectrum ("cc" is accepted for "none").
-        PHAT suits broadband sources and reverberation; SCOT and HT weight by
-        coherence (spectra smoothed over ``smooth_bins``); Roth divides by the
-        auto-spectrum of channel j.
+        SCOT (default) divides by the geometric mean of the two auto-spectra
+        smoothed over ``smooth_bins``: it whitens the spectrum's envelope but
+        keeps the block's own bin-to-bin power, so strong bins count more --
+        within 2 % of the delay CRLB for a broadband source in white noise.
+        PHAT divides every bin by its own magnitude (phase only); on a single
+        block of a random source that gives weak bins as much weight as strong
+        ones and costs 1.5-1.6x in delay error (measured: ``python -m
+        benchmarks``). HT weights by the smoothed coherence; Roth divides by
+        the auto-spectrum of channel j.
     band_hz : (low_hz, high_hz), optional
         Use only the bins of this band (recommended with PHAT: bins without
         signal otherwise count as much as bins with it).
@@ -440,10 +449,11 @@ def _pair_delays_spectrum(X, nfft, n, fs, pairs, bounds, w, band_hz, refine="sin
     """:func:`pair_delays` from the block's spectrum :func:`_block_spectrum` (arguments
     checked by the caller: ``pairs`` from :func:`_pairs`, ``bounds`` in samples, ``w``
     a checked weighting). One transform serves a caller that also needs the spectrum.
-    ``half_search``: see :func:`_phat_sinc` (PHAT + sinc only)."""
-    if w == "phat" and refine == "sinc":
+    ``half_search``: see :func:`_whitened_sinc` (PHAT or SCOT with sinc only)."""
+    if w in ("phat", "scot") and refine == "sinc":
         mask = _band_mask_cached(X.shape[0], nfft, fs, None if band_hz is None else tuple(band_hz))
-        tau, peak, at_bound = _phat_sinc(X, pairs, mask, nfft, bounds, half_search)
+        tau, peak, at_bound = _whitened_sinc(X, pairs, mask, nfft, bounds, half_search, w,
+                                             _smooth_bins(smooth_bins, nfft, n))
         return PairDelays(tau / fs, peak, at_bound, pairs.copy(), w)
     freqs = np.arange(X.shape[0]) * fs / nfft
     mask = _band_mask(freqs, band_hz, fs)
@@ -461,7 +471,7 @@ def gcc_delay(
     fs_hz: float,
     *,
     max_lag_s: float | None = None,
-    weighting: Weighting = "phat",
+    weighting: Weighting = "scot",
     band_hz: tuple[float, float] | None = None,
     refine: Refine = "sinc",
     taper: float = 0.1,
@@ -486,7 +496,7 @@ def gcc(
     y: ArrayLike,
     fs_hz: float,
     *,
-    weighting: Weighting = "phat",
+    weighting: Weighting = "scot",
     band_hz: tuple[float, float] | None = None,
     max_lag_s: float | None = None,
     upsample: int = 1,

@@ -51,8 +51,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
                         "exact (near field, gives range where observable)")
     p.add_argument("--block-s", type=float, default=0.1,
                    help="continuous mode: analysis block length in seconds (default 0.1)")
-    p.add_argument("--weighting", default="phat", choices=("phat", "scot", "roth", "ht", "none"),
-                   help="GCC weighting (default phat)")
+    p.add_argument("--weighting", default="scot", choices=("scot", "phat", "roth", "ht", "none"),
+                   help="GCC weighting (default scot: near the delay bound in free field; phat whitens "
+                        "every bin alike)")
     p.add_argument("--limiter", choices=("hard", "soft"),
                    help="limit each channel first (impulsive noise, a strong AM interferer)")
     p.add_argument("--period-s", type=float,

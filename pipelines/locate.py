@@ -70,7 +70,12 @@ class LocateOptions:
     block_s : float > 0
         Continuous mode: analysis block length, seconds.
     weighting : str
-        GCC weighting ("phat", "scot", "roth", "ht", "none").
+        GCC weighting ("scot", default; "phat", "roth", "ht", "none"). SCOT
+        whitens by the smoothed auto-spectra, so the bins where this block's
+        signal is strong count more: within 2 % of the delay CRLB for a
+        broadband source in white noise, where PHAT (every bin alike) is
+        1.5-1.6x the bound, and as good or better in the reverberant-room
+        benchmarks (``python -m benchmarks``).
     limiter : {None, "hard", "soft"}
         Limit each channel before the delay estimation (impulsive noise,
         strong amplitude-modulated interference: FM capture).
@@ -105,7 +110,7 @@ class LocateOptions:
     band_hz: tuple[float, float] | None = None
     method: str = "farfield"
     block_s: float = 0.1
-    weighting: str = "phat"
+    weighting: str = "scot"
     limiter: str | None = None
     period_s: float | None = None
     carrier_hz: float | None = None
@@ -195,6 +200,17 @@ def _num(x) -> float | None:
 #: Continuous mode: least mean GCC peak (PHAT: phase coherence) for a located source,
 #: as a multiple of the peak that noise alone reaches over the band's bins.
 PEAK_OVER_NOISE = 4.0
+
+
+def _noise_peak_scale(weighting: str) -> float:
+    """Noise-only GCC peak of a weighting relative to PHAT's.
+
+    The normalised peak is a weighted mean of the bins' cosines. PHAT weights
+    every bin alike; the others weight by |X_i| |X_j| over a smooth level, which
+    for noise (|X|^2 exponential) has E[w^2] / E[w]^2 = 16 / pi^2: the mean's
+    standard deviation is 4 / pi times PHAT's.
+    """
+    return 1.0 if weighting == "phat" else 4.0 / math.pi
 #: Ping mode: detection threshold of the energy detector, dB over the noise floor.
 PING_THRESHOLD_DB = 12.0
 #: Ping detector: envelope block length (s), longest trace-back from the detection to
@@ -686,7 +702,7 @@ class BlockCore:
         pd = self._pair_delays_spectrum(X, nfft, n, use, band)
         bins = max(1.0, n * (band[1] - band[0]) / self.fs)
         lags = max(2.0, 2 * (self.transit_s + margin) * self.fs)
-        noise_peak = math.sqrt(2.0 * math.log(lags) / bins)
+        noise_peak = math.sqrt(2.0 * math.log(lags) / bins) * _noise_peak_scale(self.o.weighting)
         peak = float(np.mean(pd.peak))
         if not peak > PEAK_OVER_NOISE * noise_peak:
             est.status = "no_source"

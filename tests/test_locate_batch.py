@@ -98,8 +98,9 @@ def _block(n=4800, delays=(0.0, 3.3, 7.1, 11.7), seed=0):
     return x + 0.05 * rng.standard_normal(x.shape)
 
 
+@pytest.mark.parametrize("weighting,smooth", [("phat", 1), ("scot", 17), ("scot", 1), ("scot", 4)])
 @pytest.mark.parametrize("band", [None, (100.0, 20_000.0), (0.0, 24_000.0)])
-def test_phat_fast_path_matches_general_path(band):
+def test_whitened_fast_path_matches_general_path(band, weighting, smooth):
     x = _block()
     fs = 48_000.0
     n = x.shape[0]
@@ -108,8 +109,8 @@ def test_phat_fast_path_matches_general_path(band):
     nfft = gcc_mod.sfft.next_fast_len(2 * n - 1, real=True)
     X = gcc_mod.sfft.rfft(x * gcc_mod._taper(0.1, n)[:, None], nfft, axis=0)
     mask = gcc_mod._band_mask(np.arange(X.shape[0]) * fs / nfft, band, fs)
-    fast = gcc_mod._phat_sinc(X, pairs, mask, nfft, bounds)
-    psi = np.where(mask[None, :], gcc_mod._weighted_cross_spectra(X, pairs, "phat", 1), 0.0)
+    fast = gcc_mod._whitened_sinc(X, pairs, mask, nfft, bounds, weighting=weighting, smooth=smooth)
+    psi = np.where(mask[None, :], gcc_mod._weighted_cross_spectra(X, pairs, weighting, smooth), 0.0)
     psi[:, -1] = 0.0
     ref = gcc_mod._delays_from_spectra(psi, nfft, bounds, "sinc")
     np.testing.assert_allclose(fast[0], ref[0], rtol=0, atol=1e-8)  # samples
@@ -160,7 +161,7 @@ def test_continuous_gcc_matches_pair_delays():
         nfft, X = gcc_mod._block_spectrum(y)
         band = core._auto_band_spectrum(X, nfft)
         pd = core._pair_delays_spectrum(X, nfft, y.shape[0], use, band)
-        ref = dsp.pair_delays(y, 48_000.0, max_lag_s=core._max_lags_s(use), band_hz=band)
+        ref = dsp.pair_delays(y, 48_000.0, max_lag_s=core._max_lags_s(use), band_hz=band, weighting=core.o.weighting)
         np.testing.assert_allclose(pd.delays_s, ref.delays_s, rtol=0, atol=1e-12)
         np.testing.assert_allclose(pd.peak, ref.peak, rtol=1e-12)
         assert np.array_equal(pd.at_bound, ref.at_bound)
