@@ -419,64 +419,76 @@ def _whitened_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, 
     nc = X.shape[1]
     npair = pi.shape[0]
     tiny = np.finfo(np.float64).tiny
-    xr = np.empty((nc, nk))
-    xi = np.empty((nc, nk))
-    am = np.empty((nc, nk))
-    for k in range(nk):
-        for c in range(nc):
-            a = X[k, c].real
-            b = X[k, c].imag
-            xr[c, k] = a
-            xi[c, k] = b
-            am[c, k] = math.sqrt(a * a + b * b)
     scot = smooth >= 1
-    dm = _scot_levels(am, smooth, reg, k_lo, k_hi) if scot else am  # per-channel denominators
+    top = k_hi - 1 if zero_last and k_hi == nk - 1 else k_hi  # the last bin used
+    nb = k_hi - k_lo + 1
+    if scot:
+        # SCOT divides per channel: Y_c = X_c / sqrt(A_c + e_c) once, psi = Y_i conj(Y_j)
+        yr = np.empty((nc, nb))
+        yi = np.empty((nc, nb))
+        ya = np.empty((nc, nb))
+        _scot_channels(X, smooth, reg, k_lo, k_hi, yr, yi, ya)
+        xr = xi = am = yr  # unused (one type for numba)
+    else:
+        xr = np.empty((nc, nk))
+        xi = np.empty((nc, nk))
+        am = np.empty((nc, nk))
+        for k in range(nk):
+            for c in range(nc):
+                a = X[k, c].real
+                b = X[k, c].imag
+                xr[c, k] = a
+                xi[c, k] = b
+                am[c, k] = math.sqrt(a * a + b * b)
+        yr = yi = ya = am  # unused
     gr = np.empty(nk)
     gi = np.empty(nk)
     mag = np.empty(nk)
     for p in range(npair):
         i = pi[p]
         j = pj[p]
-        s = 0.0
-        for k in range(nk):
-            gr[k] = xr[i, k] * xr[j, k] + xi[i, k] * xi[j, k]
-            gi[k] = xi[i, k] * xr[j, k] - xr[i, k] * xi[j, k]
-            m = am[i, k] * am[j, k]  # |X_i conj(X_j)| = |X_i| |X_j|: one sqrt per channel, not per pair
-            mag[k] = m
-            s += m
-        m = s / nk
-        if m < tiny:
-            m = tiny
-        eps = 0.0 if scot else reg * m  # SCOT's regulariser is in dm
-        for q in range(psi.shape[1]):
-            psi[p, q] = 0.0
         acc = 0.0
-        top = k_hi
-        if zero_last and k_hi == nk - 1:
-            top = k_hi - 1
+        if scot:
+            for q in range(top - k_lo + 1):
+                ps_re[p, q] = yr[i, q] * yr[j, q] + yi[i, q] * yi[j, q]
+                ps_im[p, q] = yi[i, q] * yr[j, q] - yr[i, q] * yi[j, q]
+                acc += 2.0 * (ya[i, q] * ya[j, q])  # |psi_k|
+            psi0 = ya[i, 0] * ya[j, 0]
+        else:
+            s = 0.0
+            for k in range(nk):
+                gr[k] = xr[i, k] * xr[j, k] + xi[i, k] * xi[j, k]
+                gi[k] = xi[i, k] * xr[j, k] - xr[i, k] * xi[j, k]
+                m = am[i, k] * am[j, k]  # |X_i conj(X_j)| = |X_i| |X_j|: one sqrt per channel, not per pair
+                mag[k] = m
+                s += m
+            m = s / nk
+            if m < tiny:
+                m = tiny
+            eps = reg * m
+            for k in range(k_lo, top + 1):
+                u = 1.0 / (mag[k] + eps)
+                ps_re[p, k - k_lo] = gr[k] * u
+                ps_im[p, k - k_lo] = gi[k] * u
+                acc += 2.0 * (mag[k] * u)  # |psi_k| = |G_k| / (|G_k| + eps)
+            psi0 = mag[k_lo] / (mag[k_lo] + eps)
+        if top < k_hi:
             ps_re[p, k_hi - k_lo] = 0.0
             ps_im[p, k_hi - k_lo] = 0.0
-        for k in range(k_lo, top + 1):
-            u = 1.0 / (dm[i, k] * dm[j, k] + eps)
-            vr = gr[k] * u
-            vi = gi[k] * u
-            if step == 1:
-                psi[p, k] = complex(vr, vi)
-            elif k % step == 0:
-                psi[p, k // step] = complex(vr, vi)
-            ps_re[p, k - k_lo] = vr
-            ps_im[p, k - k_lo] = vi
-            acc += 2.0 * (mag[k] * u)  # |psi_k|
         if k_lo == 0 and top >= 0:
-            acc -= mag[0] / (dm[i, 0] * dm[j, 0] + eps)
+            acc -= psi0
         norm[p] = acc if acc > 0.0 else 1.0
+        for q in range(psi.shape[1]):
+            psi[p, q] = 0.0
+        for k in range(((k_lo + step - 1) // step) * step, top + 1, step):  # the bins that are multiples of step
+            psi[p, k // step] = complex(ps_re[p, k - k_lo], ps_im[p, k - k_lo])
 
 
-def _scot_levels(am, smooth, reg, k_lo, k_hi):
-    """sqrt(A_c + e_c) on the bins k_lo..k_hi (see :func:`_whitened_spectra`) from am = |X_c|, (M, K)."""
-    nc, nk = am.shape
+def _scot_channels(X, smooth, reg, k_lo, k_hi, yr, yi, ya):
+    """SCOT's whitened channels on the bins k_lo..k_hi (see :func:`_whitened_spectra`):
+    Y_c = X_c / sqrt(A_c + e_c) into yr / yi (real, imaginary) and |Y_c| into ya, (M, nb)."""
+    nk, nc = X.shape
     tiny = np.finfo(np.float64).tiny
-    out = np.empty((nc, nk))
     h = smooth // 2  # the window is k - h .. k + r (scipy's for even widths too)
     r = smooth - 1 - h
     pw = np.empty(nk)
@@ -484,7 +496,7 @@ def _scot_levels(am, smooth, reg, k_lo, k_hi):
     for c in range(nc):
         tot = 0.0
         for k in range(nk):
-            v = am[c, k] * am[c, k]
+            v = X[k, c].real * X[k, c].real + X[k, c].imag * X[k, c].imag
             pw[k] = v
             tot += v
         e = reg * tot / nk
@@ -494,9 +506,11 @@ def _scot_levels(am, smooth, reg, k_lo, k_hi):
         for d in range(k_lo - h, k_lo + r + 1):
             s += pw[min(max(d, 0), nk - 1)]
         for k in range(k_lo, k_hi + 1):
-            out[c, k] = math.sqrt(s * inv + e)
+            u = 1.0 / math.sqrt(s * inv + e)
+            yr[c, k - k_lo] = X[k, c].real * u
+            yi[c, k - k_lo] = X[k, c].imag * u
+            ya[c, k - k_lo] = math.sqrt(pw[k]) * u
             s += pw[min(k + r + 1, nk - 1)] - pw[max(k - h, 0)]
-    return out
 
 
 def _lag_peaks(r, bounds, out, start):
@@ -596,6 +610,58 @@ def _band_edges(X, w, cut, out):
         if sm[k] >= thr:
             out[2] = k
             break
+
+
+def _coherent_band(X, w, cut, level, out):
+    """First and last bin where neighbouring channels are coherent: the mean over the pairs
+    (c, c + 1) of |sum G|^2 / (sum A_c sum A_c+1), sums over the w bins from k (the window
+    clipped at the top end), is at least ``level``; bins below ``cut`` excluded. X (K, M)
+    rfft of the channels, M >= 2. Writes (first bin, last bin) into out, -1 when none
+    (the last bin is the window's centre: k + w // 2).
+    """
+    nk, m = X.shape
+    npair = m - 1
+    out[0] = -1.0
+    out[1] = -1.0
+    if nk < w or w < 1:
+        return
+    gr = np.zeros(npair)
+    gi = np.zeros(npair)
+    aa = np.zeros(m)
+
+    def add(k, sgn):
+        for c in range(m):
+            v = X[k, c]
+            aa[c] += sgn * (v.real * v.real + v.imag * v.imag)
+        for p in range(npair):
+            u = X[k, p]
+            v = X[k, p + 1]
+            gr[p] += sgn * (u.real * v.real + u.imag * v.imag)
+            gi[p] += sgn * (u.imag * v.real - u.real * v.imag)
+
+    for k in range(w):
+        add(k, 1.0)
+    h = w // 2
+    first = -1
+    last = -1
+    for k0 in range(nk - w + 1):  # window k0 .. k0 + w - 1, centre k0 + h
+        if k0 > 0:
+            add(k0 - 1, -1.0)
+            add(k0 + w - 1, 1.0)
+        c = k0 + h
+        if c < cut:
+            continue
+        coh = 0.0
+        for p in range(npair):
+            d = aa[p] * aa[p + 1]
+            if d > 0.0:
+                coh += (gr[p] * gr[p] + gi[p] * gi[p]) / d
+        if coh >= level * npair:
+            if first < 0:
+                first = c
+            last = c
+    out[0] = first
+    out[1] = last
 
 
 def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax, out_n, out_stats):
@@ -857,7 +923,7 @@ def _compile(fn):
 _interp_corr = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_corr)
 _even_step = njit(fastmath=FASTMATH, cache=CACHE)(_even_step)
 _interp_corr4 = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_corr4)
-_scot_levels = njit(fastmath=FASTMATH, cache=CACHE)(_scot_levels)
+_scot_channels = njit(fastmath=FASTMATH, cache=CACHE)(_scot_channels)
 
 health_stats = _compile(_health_stats)
 detect_onsets = _compile(_detect_onsets)
@@ -868,6 +934,7 @@ gcc_refine_fast = _compile(_gcc_refine_fast)
 whitened_spectra = _compile(_whitened_spectra)
 lag_peaks = _compile(_lag_peaks)
 band_edges = _compile(_band_edges)
+coherent_band = _compile(_coherent_band)
 demean_taper = _compile(_demean_taper)
 cycle_search = _compile(_cycle_search)
 block_energy = _compile(_block_energy)

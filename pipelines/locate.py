@@ -211,6 +211,11 @@ def _noise_peak_scale(weighting: str) -> float:
     standard deviation is 4 / pi times PHAT's.
     """
     return 1.0 if weighting == "phat" else 4.0 / math.pi
+#: Continuous mode's auto band: least squared coherence of neighbouring channels (mean
+#: over the pairs, over a window of bins) for a bin to count as signal -- a per-bin SNR
+#: of about 0 dB -- and the least window (noise alone reaches ~1 / window).
+_COH_LEVEL = 0.5
+_COH_MIN_BINS = 8
 #: Ping mode: detection threshold of the energy detector, dB over the noise floor.
 PING_THRESHOLD_DB = 12.0
 #: Ping detector: envelope block length (s), longest trace-back from the detection to
@@ -286,6 +291,7 @@ class BlockCore:
         # continuous mode's per-block scratch and caches
         self._stats_out = np.empty((m, 5))
         self._band_out = np.empty(3)
+        self._coh_out = np.empty(2)
         self._avail_list = [bool(v) for v in self.available]
         self._gcc_cache: dict = {}
 
@@ -414,39 +420,44 @@ class BlockCore:
         return h, chans
 
     def _auto_band(self, x: NDArray) -> tuple[float, float]:
+        """The band of a segment x (n, M) (ping mode): :meth:`_auto_band_spectrum` of its
+        Hann-windowed spectrum, the 30 dB rule only (the segment's reverberation is
+        coherent mostly at low frequencies: measured in the room tests, the coherence rule
+        narrowed the band to them and cost degrees)."""
         if self.o.band_hz is not None:
             return self.o.band_hz
-        # the band where the summed power spectrum is within 30 dB of its peak
         n = x.shape[0]
         nfft = sfft.next_fast_len(n, real=True)  # the raw length may have a large prime factor
-        X = sfft.rfft(x * _hann(n)[:, None], nfft, axis=0)
-        spec = np.sum(X.real**2 + X.imag**2, axis=1)
-        df = self.fs / nfft
-        w, lo_i, hi_i = _moving_average_index(spec.shape[0], nfft)
-        c = np.concatenate([[0.0], np.cumsum(spec)])  # moving average of w bins, centred
-        sm = (c[hi_i] - c[lo_i]) / w
-        sm[: int(math.ceil(20.0 / df))] = 0.0
-        top = sm.max()
-        if not top > 0:
-            return (0.0, self.fs / 2)
-        idx = np.nonzero(sm >= top * 1e-3)[0]
-        lo = float(idx[0] * df)
-        hi = float(min(idx[-1] * df, 0.98 * self.fs / 2))
-        return (lo, hi) if hi > lo else (0.0, self.fs / 2)
+        return self._auto_band_spectrum(sfft.rfft(x * _hann(n)[:, None], nfft, axis=0), nfft, coherent=False)
 
-    def _auto_band_spectrum(self, X: NDArray, nfft: int) -> tuple[float, float]:
-        """:meth:`_auto_band` (continuous mode) from the block's GCC spectrum X (rfft of
-        the mean-free, Tukey-tapered block zero-padded to ``nfft``): the same rule (30 dB
-        below the peak of the summed power smoothed over nfft / 256 bins, above 20 Hz)."""
+    def _auto_band_spectrum(self, X: NDArray, nfft: int, coherent: bool = True) -> tuple[float, float]:
+        """Auto band from a block's spectrum X (K, M) (continuous mode: the GCC's, the rfft
+        of the mean-free, Tukey-tapered block zero-padded to ``nfft``).
+
+        The bins where the channels' summed power, smoothed over nfft / 256 bins, is
+        within 30 dB of its peak (above 20 Hz); within those, from the first to the last
+        bin where neighbouring channels are coherent (:data:`_COH_LEVEL`), so that
+        noise-only bins within 30 dB of the peak do not get a whitening weighting's full
+        weight. The coherence window keeps a pair delay's phase turn across it below
+        ~1 rad; when that leaves fewer than :data:`_COH_MIN_BINS` bins, or no bin is
+        coherent, or ``coherent`` is False, the 30 dB rule alone decides."""
         if self.o.band_hz is not None:
             return self.o.band_hz
         df = self.fs / nfft
         out = self._band_out
-        _K.band_edges(X, max(1, nfft // 256), int(math.ceil(20.0 / df)), out)
+        cut = int(math.ceil(20.0 / df))
+        _K.band_edges(X, max(1, nfft // 256), cut, out)
         if out[1] < 0:
             return (0.0, self.fs / 2)
-        lo = float(out[1] * df)
-        hi = float(min(out[2] * df, 0.98 * self.fs / 2))
+        k_lo, k_hi = out[1], out[2]
+        wc = min(nfft // 256, int(nfft / (2.0 * math.pi * max(1.0, self.transit_s * self.fs))))
+        if coherent and wc >= _COH_MIN_BINS and X.shape[1] >= 2:
+            coh = self._coh_out
+            _K.coherent_band(X, wc, cut, _COH_LEVEL, coh)
+            if coh[0] >= 0 and coh[1] > coh[0]:
+                k_lo, k_hi = max(k_lo, coh[0]), min(k_hi, coh[1])
+        lo = float(k_lo * df)
+        hi = float(min(k_hi * df, 0.98 * self.fs / 2))
         return (lo, hi) if hi > lo else (0.0, self.fs / 2)
 
     def _pair_delays_spectrum(self, X: NDArray, nfft: int, n: int, use: NDArray, band) -> dsp.PairDelays:

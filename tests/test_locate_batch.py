@@ -152,7 +152,7 @@ def test_fuse_complete_matches_lstsq():
 def test_continuous_gcc_matches_pair_delays():
     """BlockCore's continuous GCC (one transform for band and GCC, integer peak searched on
     half the inverse transform) gives dsp.pair_delays's delays and peaks (round-off), and
-    its band (Tukey spectrum) is the Hann auto band's to a smoothing width."""
+    its band (Tukey spectrum) is the Hann spectrum's to a smoothing width."""
     g, x = _capture(duration_s=0.3)
     core = BlockCore(LocateOptions(g, 343.0, mode="continuous"), 48_000.0, 4, "continuous")
     use = np.ones(4, dtype=bool)
@@ -165,6 +165,11 @@ def test_continuous_gcc_matches_pair_delays():
         np.testing.assert_allclose(pd.delays_s, ref.delays_s, rtol=0, atol=1e-12)
         np.testing.assert_allclose(pd.peak, ref.peak, rtol=1e-12)
         assert np.array_equal(pd.at_bound, ref.at_bound)
-        hann = core._auto_band(y)
+        nh = gcc_mod.sfft.next_fast_len(y.shape[0], real=True)
+        hann = core._auto_band_spectrum(gcc_mod.sfft.rfft(y * np.hanning(y.shape[0])[:, None], nh, axis=0), nh)
         width = 48_000.0 / 256
         assert abs(band[0] - hann[0]) <= width and abs(band[1] - hann[1]) <= width
+        # the source is 100 Hz - 20 kHz, white noise 20 dB below it fills the rest up to 24 kHz:
+        # the coherence rule finds the source's band (the 30 dB rule alone reaches 23.5 kHz)
+        assert abs(band[0] - 100.0) <= width and abs(band[1] - 20_000.0) <= width, band
+        assert core._auto_band(y)[1] > 23_000.0  # ping mode's segment band: the 30 dB rule only
