@@ -613,53 +613,62 @@ def _band_edges(X, w, cut, out):
 
 
 def _coherent_band(X, w, cut, level, out):
-    """First and last bin where neighbouring channels are coherent: the mean over the pairs
-    (c, c + 1) of |sum G|^2 / (sum A_c sum A_c+1), sums over the w bins from k (the window
-    clipped at the top end), is at least ``level``; bins below ``cut`` excluded. X (K, M)
-    rfft of the channels, M >= 2. Writes (first bin, last bin) into out, -1 when none
-    (the last bin is the window's centre: k + w // 2).
+    """First and last bin where neighbouring channels are coherent.
+
+    The bins are summed in cells of ``b = max(1, w // 4)``; a window is ``q = ceil(w / b)``
+    consecutive cells. A window is coherent when the mean over the pairs (c, c + 1) of
+    |sum G|^2 / (sum A_c sum A_c+1) over its bins is at least ``level`` (G = X_c conj(X_c+1),
+    A_c = |X_c|^2). X (K, M) rfft of the channels, M >= 2. Writes (first bin, last bin),
+    the centres of the first and last coherent windows at or above ``cut``, into out; -1
+    when there is none.
     """
     nk, m = X.shape
     npair = m - 1
     out[0] = -1.0
     out[1] = -1.0
-    if nk < w or w < 1:
+    b = max(1, w // 4)
+    q = (w + b - 1) // b
+    ncell = nk // b
+    if ncell < q or w < 1:
         return
-    gr = np.zeros(npair)
-    gi = np.zeros(npair)
-    aa = np.zeros(m)
-
-    def add(k, sgn):
-        for c in range(m):
-            v = X[k, c]
-            aa[c] += sgn * (v.real * v.real + v.imag * v.imag)
-        for p in range(npair):
-            u = X[k, p]
-            v = X[k, p + 1]
-            gr[p] += sgn * (u.real * v.real + u.imag * v.imag)
-            gi[p] += sgn * (u.imag * v.real - u.real * v.imag)
-
-    for k in range(w):
-        add(k, 1.0)
-    h = w // 2
+    aa = np.zeros((ncell, m))
+    gr = np.zeros((ncell, npair))
+    gi = np.zeros((ncell, npair))
+    for j in range(ncell):
+        for k in range(j * b, j * b + b):
+            for c in range(m):
+                v = X[k, c]
+                aa[j, c] += v.real * v.real + v.imag * v.imag
+            for p in range(npair):
+                u = X[k, p]
+                v = X[k, p + 1]
+                gr[j, p] += u.real * v.real + u.imag * v.imag
+                gi[j, p] += u.imag * v.real - u.real * v.imag
+    half = (q * b) // 2
     first = -1
     last = -1
-    for k0 in range(nk - w + 1):  # window k0 .. k0 + w - 1, centre k0 + h
-        if k0 > 0:
-            add(k0 - 1, -1.0)
-            add(k0 + w - 1, 1.0)
-        c = k0 + h
-        if c < cut:
+    for j0 in range(ncell - q + 1):  # window: cells j0 .. j0 + q - 1
+        centre = j0 * b + half
+        if centre < cut:
             continue
         coh = 0.0
         for p in range(npair):
-            d = aa[p] * aa[p + 1]
+            sa = 0.0
+            sb = 0.0
+            sr = 0.0
+            si = 0.0
+            for j in range(j0, j0 + q):
+                sa += aa[j, p]
+                sb += aa[j, p + 1]
+                sr += gr[j, p]
+                si += gi[j, p]
+            d = sa * sb
             if d > 0.0:
-                coh += (gr[p] * gr[p] + gi[p] * gi[p]) / d
+                coh += (sr * sr + si * si) / d
         if coh >= level * npair:
             if first < 0:
-                first = c
-            last = c
+                first = centre
+            last = centre
     out[0] = first
     out[1] = last
 
