@@ -227,7 +227,7 @@ def tables(res: dict) -> dict[str, str]:
         lines = ["| signal | threshold SNR (dB) | max ratio above threshold | lowest SNR within 1.5x (dB) | "
                  "max ratio above it | SNRs above it over 1.5x | RMS at 30 dB (deg) | bound at 30 dB (deg) |",
                  "|---|---|---|---|---|---|---|---|"]
-        for k in ("broadband", "pinger"):
+        for k in _pipeline_cases(p):
             r30 = p[k]["rows"][-1]
             over = ", ".join(f"{s:g}" for s in p[k]["snr_db_over_floor"]) or "none"
             lines.append(f"| {k} | {_f(p[k]['threshold_snr_db'], '{:g}')} | {_f(p[k]['ratio_above_threshold'])} | "
@@ -302,9 +302,12 @@ def write_report(res: dict, out: str) -> None:
                "sigma_tau^2 = 1 / (M 8 pi^2 T int f^2 s^2/(1 + M s) df), the M-channel form of Carter 1987; "
                "pinger: sigma_tau^2 = 1 / ((2 pi f0)^2 2E/N0)) propagated through `solver.angular_rms_bound` "
                "with sigma_r = c sigma_tau. Threshold: the lowest SNR from which on RMS / bound <= 1.5 at every "
-               "higher SNR (points with fewer than half the estimates located count as off the bound).", "",
+               "higher SNR (points with fewer than half the estimates located count as off the bound). "
+               "Cases: `broadband` (band given, the default SCOT weighting), `broadband_auto` (no band: the "
+               "pipeline's band finder, as `tetraloc locate` does by default), `broadband_phat` (band given, "
+               "GCC-PHAT), `pinger` (ping mode, carrier phase).", "",
                t["pipeline"], "", "![pipeline vs CRLB](pipeline.png)", ""]
-        for k in ("broadband", "pinger"):
+        for k in _pipeline_cases(res["pipeline"]):
             md += [f"{k}:", "", "| SNR dB | located | RMS deg | median deg | bound deg | ratio |",
                    "|---|---|---|---|---|---|"]
             for r in res["pipeline"][k]["rows"]:
@@ -333,6 +336,12 @@ def write_report(res: dict, out: str) -> None:
         fh.write("\n".join(perf))
 
 
+def _pipeline_cases(p: dict) -> list[str]:
+    from benchmarks.pipeline_bound import CASES
+
+    return [k for k in CASES if k in p]
+
+
 def findings(res: dict) -> list[str]:
     import numpy as np
 
@@ -350,7 +359,7 @@ def findings(res: dict) -> list[str]:
                  f"({b['exact']['5m']['max_ratio_to_near_field_bound']:.2f}x at 5 m).")
     p = res.get("pipeline")
     if p:
-        for k in ("broadband", "pinger"):
+        for k in _pipeline_cases(p):
             if p[k]["threshold_snr_db"] is not None:
                 f.append(f"Pipeline, {k}: threshold SNR {p[k]['threshold_snr_db']:g} dB; above it RMS / bound "
                          f"<= {_f(p[k]['ratio_above_threshold'])} (floor 1.5).")

@@ -6,6 +6,12 @@ white-noise variance per channel):
 
 - ``broadband``: Gaussian noise flat over [F1, F2] = [300, 12000] Hz in air
   (c = 343 m/s), 48 kHz, tetra:0.1, continuous mode, 0.1 s blocks, band given;
+- ``broadband_auto``: the same captures located without the band: the
+  pipeline's own band finder, as ``tetraloc locate`` does by default (the
+  bound is the same: the source's band);
+- ``broadband_phat``: the band given, GCC-PHAT instead of the default SCOT
+  weighting (PHAT gives every bin of the block the same weight, so for a
+  random source the weak bins count as much as the strong ones);
 - ``pinger``: 37.5 kHz tone bursts of 4 ms every 50 ms in water (c = 1482 m/s),
   192 kHz, tetra:0.05, ping mode.
 
@@ -61,6 +67,12 @@ MIN_LOCATED = 0.5
 CASES = {
     "broadband": dict(array="tetra:0.1", c=343.0, fs=48_000.0, lo=300.0, hi=12_000.0, block_s=0.1,
                       duration_s=1.0),
+    # the same captures without --band: the pipeline's own band finder (what `tetraloc locate` does by default)
+    "broadband_auto": dict(array="tetra:0.1", c=343.0, fs=48_000.0, lo=300.0, hi=12_000.0, block_s=0.1,
+                           duration_s=1.0, auto_band=True),
+    # the same captures with the band given and PHAT weighting (the default before SCOT)
+    "broadband_phat": dict(array="tetra:0.1", c=343.0, fs=48_000.0, lo=300.0, hi=12_000.0, block_s=0.1,
+                           duration_s=1.0, weighting="phat"),
     "pinger": dict(array="tetra:0.05", c=1482.0, fs=192_000.0, f0=37_500.0, pulse_s=0.004,
                    period_s=0.05, duration_s=1.0),
 }
@@ -70,7 +82,7 @@ def delay_sigma_s(case: str, snr_db: float) -> float:
     """Per-channel delay standard deviation bound, seconds (module docstring)."""
     p = CASES[case]
     snr = 10.0 ** (snr_db / 10.0)
-    if case == "broadband":
+    if case.startswith("broadband"):
         s = snr * (p["fs"] / 2.0) / (p["hi"] - p["lo"])
         integral = s * s / (1.0 + M * s) * (p["hi"] ** 3 - p["lo"] ** 3) / 3.0
         return 1.0 / math.sqrt(M * 8.0 * math.pi**2 * p["block_s"] * integral)
@@ -86,15 +98,17 @@ def bound_deg(case: str, snr_db: float) -> float:
 
 def _signal(case: str):
     p = CASES[case]
-    if case == "broadband":
+    if case.startswith("broadband"):
         return BandNoise(lo_hz=p["lo"], hi_hz=p["hi"])
     return Ping(f0_hz=p["f0"], pulse_s=p["pulse_s"], period_s=p["period_s"])
 
 
 def _options(case: str, g) -> LocateOptions:
     p = CASES[case]
-    if case == "broadband":
-        return LocateOptions(g, p["c"], mode="continuous", band_hz=(p["lo"], p["hi"]), block_s=p["block_s"])
+    if case.startswith("broadband"):
+        band = None if p.get("auto_band") else (p["lo"], p["hi"])
+        return LocateOptions(g, p["c"], mode="continuous", band_hz=band, block_s=p["block_s"],
+                             weighting=p.get("weighting", "scot"))
     return LocateOptions(g, p["c"], mode="ping", period_s=p["period_s"], carrier_hz=p["f0"])
 
 
@@ -107,7 +121,7 @@ def errors(case: str, snr_db: float, seed: int) -> tuple[list[float], int]:
     el = math.asin(rng.uniform(-0.9, 0.9))
     cap = simulate_capture(g, p["c"], _signal(case), azimuth=az, elevation=el, fs_hz=p["fs"],
                            duration_s=p["duration_s"], snr_db=snr_db, seed=seed)
-    core = BlockCore(_options(case, g), p["fs"], 4, "continuous" if case == "broadband" else "ping")
+    core = BlockCore(_options(case, g), p["fs"], 4, "continuous" if case.startswith("broadband") else "ping")
     est = core.feed(cap.samples) + core.flush()
     u = solver.direction_vector(az, el)
     out = []
@@ -116,7 +130,7 @@ def errors(case: str, snr_db: float, seed: int) -> tuple[list[float], int]:
             continue
         v = solver.direction_vector(math.radians(e.azimuth_deg), math.radians(e.elevation_deg))
         out.append(math.degrees(2.0 * math.asin(min(1.0, 0.5 * float(np.linalg.norm(u - v))))))
-    if case == "broadband":
+    if case.startswith("broadband"):
         expected = int(p["duration_s"] / p["block_s"])
     else:
         expected = int(p["duration_s"] / p["period_s"])
@@ -180,8 +194,9 @@ def plot(res: dict, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
-    for a, case in zip(ax, ("broadband", "pinger"), strict=False):
+    cases = [c for c in CASES if c in res]
+    fig, ax = plt.subplots(1, len(cases), figsize=(5.5 * len(cases), 4.2))
+    for a, case in zip(ax, cases, strict=True):
         rows = res[case]["rows"]
         s = [r["snr_db"] for r in rows]
         a.semilogy(s, [r["bound_deg"] for r in rows], "k-", label="CRLB (delay CRLB through geometry)")
