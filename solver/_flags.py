@@ -7,7 +7,7 @@ import numpy as np
 INVALID = 1  #: the row had NaN or inf: nothing was solved
 DEGENERATE = 2  #: the delays give no direction (all equal, or a zero vector)
 CLIPPED = 4  #: a reading exceeded its physical limit (|r'_k| > R) and was clipped
-FARFIELD_FALLBACK = 8  #: exact solver: no source at a positive range fits; far-field direction
+FARFIELD_FALLBACK = 8  #: exact solver: no near source fits better than the noise explains; far-field direction
 AMBIGUOUS = 16  #: two solutions fit the delays (near-field pair, or degraded-mode mirrors)
 DEGRADED = 32  #: three-sensor solve (SPEC 3.4)
 INCONSISTENT = 64  #: far-field consistency ratio far from 1 (multipath, noise, wrong c or order)

@@ -32,9 +32,18 @@ from ._flags import (
 TWO_PI = 2.0 * math.pi
 EPS = 2.220446049250313e-16  # float64 machine epsilon
 #: A range is reported when the inverse range exceeds this many of its standard
-#: deviations; below, the source is taken as far (a false range 1 time in 3.5 million
-#: for Gaussian noise: a false range also tilts the direction by many standard errors).
+#: deviations; below, only the direction is (a false range 1 time in 3.5 million for
+#: Gaussian noise). A near solution that fits better than the far field by this
+#: squared (in sigma^2, whitened) is always taken for the direction.
 KAPPA_SIGNIFICANCE = 5.0
+#: With sigma given, a near solution replaces the far-field direction where the chance
+#: that a far source fits a near solution that much better, times the squared angle
+#: between the two, stays below this fraction of the far-field direction variance
+#: (see _near_wins): the far field then loses at most about 2 % of mean squared error.
+FAR_FIELD_EXCESS = 0.02
+#: ... and only where it fits better by at least this, in sigma^2 (Akaike's penalty
+#: for the one parameter more, kappa).
+NEAR_LR_MIN = 2.0
 _TAN_PI_8 = 0.41421356237309503
 _PI_4 = math.pi / 4.0
 _PI_2 = math.pi / 2.0
@@ -270,9 +279,13 @@ def _exact_model_step(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, out):
     The model of d_k = |p - s_k| - |p - s_0| for p = u / kappa is written without
     cancellation,  d_k = (kappa (|s_k|^2 - |s_0|^2) - 2 u . (s_k - s_0))
     / (|u - kappa s_k| + |u - kappa s_0|),  which stays well conditioned down to
-    kappa = 0 (a source at infinity). Writes into ``out[4:10]`` the residual
+    kappa = 0 (a source at infinity). Writes into ``out[4:12]`` the residual
     sum of squares at (u, kappa), the variance factor of kappa
-    (``[(J^T J)^-1]_kk``) and the Gauss-Newton step (du_x, du_y, du_z, dkappa).
+    (``[(J^T J)^-1]_kk``, inf with kappa fixed), the Gauss-Newton step (du_x, du_y,
+    du_z, dkappa), the relative increase of the direction variance that
+    estimating kappa costs at this point (0 where direction and range decouple)
+    and the variance factor of the direction with kappa fixed (trace, rad^2 per
+    sigma^2).
     """
     # tangent basis t1, t2 at u
     if abs(uz) < 0.9:
@@ -357,20 +370,19 @@ def _exact_model_step(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, out):
     b2 -= sj2 * sf / m
     rss -= sf * sf / m
     s2 = 0.0
-    var_k = np.inf
+    # 3x3 symmetric inverse by cofactors
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
     if fix_kappa:
-        det = a00 * a11 - a01 * a01
-        s0 = -(a11 * b0 - a01 * b1) / det
-        s1 = -(a00 * b1 - a01 * b0) / det
+        s0 = -(a11 * b0 - a01 * b1) / c22
+        s1 = -(a00 * b1 - a01 * b0) / c22
+        var_k = np.inf
     else:
-        # 3x3 symmetric solve by cofactors
-        c00 = a11 * a22 - a12 * a12
-        c01 = a02 * a12 - a01 * a22
-        c02 = a01 * a12 - a02 * a11
-        c11 = a00 * a22 - a02 * a02
-        c12 = a01 * a02 - a00 * a12
-        c22 = a00 * a11 - a01 * a01
-        det = a00 * c00 + a01 * c01 + a02 * c02
         s0 = -(c00 * b0 + c01 * b1 + c02 * b2) / det
         s1 = -(c01 * b0 + c11 * b1 + c12 * b2) / det
         s2 = -(c02 * b0 + c12 * b1 + c22 * b2) / det
@@ -381,6 +393,11 @@ def _exact_model_step(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, out):
     out[7] = s0 * t1y + s1 * t2y
     out[8] = s0 * t1z + s1 * t2z
     out[9] = s2
+    # relative increase of the direction variance when kappa is estimated too:
+    # trace of the direction block of the 3x3 inverse over that of the 2x2 one, minus 1
+    out[10] = (c00 + c11) * c22 / (det * (a00 + a11)) - 1.0
+    # variance factor of the direction with kappa fixed: trace of the 2x2 inverse
+    out[11] = (a00 + a11) / c22
 
 
 def _exact_rss(rc, pos, sq, m, ux, uy, uz, kappa):
@@ -462,10 +479,14 @@ def _exact_rows(
 
     pos : (M, 3) positions about the centroid.  ainv : (3, M-1) pseudo-inverse of
     the rows 2 (s_k - s_0).  sq : (M,) |s_k|^2.  sigma : (N,) range-difference
-    noise in metres (0: round-off only), which decides whether the inverse range
-    differs from zero by more than KAPPA_SIGNIFICANCE standard deviations.  kmax : largest
-    admissible inverse range (1 / the caller's minimum range).  out_alt,
-    out_alt_range : the other solution where two fit (flag AMBIGUOUS), else NaN.
+    noise in metres (0: round-off only). The near solution is taken for the
+    direction where it fits better than the far field (kappa = 0) by more than
+    the noise explains: with sigma given by the test of _near_wins, without it
+    by KAPPA_SIGNIFICANCE^2 sigma^2 of round-off; its range is reported where
+    the inverse range also exceeds KAPPA_SIGNIFICANCE standard deviations.
+    kmax : largest admissible inverse range (1 / the caller's minimum range).
+    out_alt, out_alt_range : the other solution where two fit within 25 sigma^2
+    (flag AMBIGUOUS; the far field has range inf), else NaN.
     """
     nrows, m = r.shape
     scale = 0.0
@@ -473,10 +494,11 @@ def _exact_rows(
         scale = max(scale, math.sqrt(sq[k]))
     for n in prange(nrows):
         rc = np.empty(m)
-        work = np.empty(10)
-        best = np.empty(10)
-        alt = np.empty(10)
-        cand = np.empty((3, 10))
+        work = np.empty(12)
+        best = np.empty(12)
+        alt = np.empty(12)
+        far = np.empty(12)
+        cand = np.empty((3, 12))
         for i in range(3):
             out_alt[n, i] = np.nan
         out_alt_range[n] = np.nan
@@ -586,75 +608,88 @@ def _exact_rows(
                 ):
                     dup = True
                     if work[4] < cand[c, 4]:
-                        for i in range(10):
+                        for i in range(12):
                             cand[c, i] = work[i]
             if not dup:
-                for i in range(10):
+                for i in range(12):
                     cand[nc, i] = work[i]
                 nc += 1
-        nsol = 0
-        if nc > 0:
-            rmin = cand[0, 4]
-            for c in range(1, nc):
+        # The far-field fit (kappa = 0), the hypothesis a near solution is tested against.
+        _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 6, far)
+        # Two sources can give the same three independent differences: a property
+        # of four sensors, not of the solver. Of the near solutions (kappa > 0) that fit
+        # as well as the best one within the noise (25 sigma^2, whitened), keep the one
+        # nearer the far-field least-squares direction (the other mostly lies within a
+        # few array sizes of the centroid, or is a twin near a direction where the range
+        # is barely observable); the runner-up is the alternative.
+        rmin = np.inf
+        for c in range(nc):
+            if cand[c, 3] > 0.0:
                 rmin = min(rmin, cand[c, 4])
-            # statistically indistinguishable fits: within 25 sigma^2 (whitened) of the best
-            thr = rmin + 25.0 * sig * sig
-            # Two sources can give the same three independent differences: a property
-            # of four sensors, not of the solver. Keep the one nearer the far-field
-            # least-squares direction (the other mostly lies within a few array sizes
-            # of the centroid, or is a twin near a direction where the range is barely
-            # observable); report the runner-up as the alternative.
-            ib = -1
-            ia = -1
-            db = -2.0
-            da = -2.0
-            for c in range(nc):
-                if cand[c, 4] > thr:
-                    continue
-                dot = cand[c, 0] * fx + cand[c, 1] * fy + cand[c, 2] * fz
-                if dot > db:
-                    ia = ib
-                    da = db
-                    ib = c
-                    db = dot
-                elif dot > da:
-                    ia = c
-                    da = dot
-            for i in range(10):
+        thr = rmin + 25.0 * sig * sig
+        ib = -1
+        ia = -1
+        db = -2.0
+        da = -2.0
+        for c in range(nc):
+            if not cand[c, 3] > 0.0 or cand[c, 4] > thr:
+                continue
+            dot = cand[c, 0] * fx + cand[c, 1] * fy + cand[c, 2] * fz
+            if dot > db:
+                ia = ib
+                da = db
+                ib = c
+                db = dot
+            elif dot > da:
+                ia = c
+                da = dot
+        near = False
+        if ib >= 0:
+            # likelihood ratio of the near solution over the far field, in sigma^2
+            lr = (far[4] - cand[ib, 4]) / (sig * sig)
+            if sigma[n] > 0.0:
+                ddx = cand[ib, 0] - far[0]
+                ddy = cand[ib, 1] - far[1]
+                ddz = cand[ib, 2] - far[2]
+                near = _near_wins(lr, (ddx * ddx + ddy * ddy + ddz * ddz) / (sig * sig * far[11]))
+            else:
+                near = lr > KAPPA_SIGNIFICANCE * KAPPA_SIGNIFICANCE
+        if near:
+            for i in range(12):
                 best[i] = cand[ib, i]
-            nsol = 1
             if ia >= 0:
-                nsol = 2
                 flag |= AMBIGUOUS
-                for i in range(10):
+                for i in range(12):
                     alt[i] = cand[ia, i]
-        if nsol == 2:
+            elif far[4] <= best[4] + 25.0 * sig * sig:
+                flag |= AMBIGUOUS  # the far field fits as well
+                for i in range(12):
+                    alt[i] = far[i]
+        else:
+            # no near solution fits better than the far field by more than the noise
+            # explains: estimating the range would only add its noise to the direction
+            for i in range(12):
+                best[i] = far[i]
+            flag |= FARFIELD_FALLBACK
+            if ib >= 0 and cand[ib, 4] <= far[4] + 25.0 * sig * sig:
+                flag |= AMBIGUOUS
+                for i in range(12):
+                    alt[i] = cand[ib, i]
+        if flag & AMBIGUOUS:
             for i in range(3):
                 out_alt[n, i] = alt[i]
             out_alt_range[n] = 1.0 / alt[3] if alt[3] > 0.0 else np.inf
-        else:
-            for i in range(3):
-                out_alt[n, i] = np.nan
-            out_alt_range[n] = np.nan
-        if nsol == 0:
-            _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, False, 8, best)
+        sx = best[0]
+        sy = best[1]
+        sz = best[2]
         kappa = best[3]
         kstd = sig * math.sqrt(best[5]) if best[5] > 0.0 else np.inf
-        if kappa == kappa and kappa > KAPPA_SIGNIFICANCE * kstd:
+        if near and kappa > KAPPA_SIGNIFICANCE * kstd:
             # the inverse range differs from 0 by more than KAPPA_SIGNIFICANCE standard
-            # deviations (of the given noise, or of round-off): near field, with range
-            sx = best[0]
-            sy = best[1]
-            sz = best[2]
+            # deviations (of the given noise, or of round-off): report it
             out_range[n] = 1.0 / kappa
         else:
-            # not distinguishable from a source at infinity: estimating the range
-            # would only add its noise to the direction; far field (kappa = 0)
-            flag |= FARFIELD_FALLBACK | NO_RANGE
-            _exact_refine(rc, pos, sq, m, best[0], best[1], best[2], 0.0, True, 6, work)
-            sx = work[0]
-            sy = work[1]
-            sz = work[2]
+            flag |= NO_RANGE
             out_range[n] = np.nan
         if not (sx == sx):
             _invalidate(n, DEGENERATE, out_dir, out_az, out_el, out_q, out_flags)
@@ -666,6 +701,31 @@ def _exact_rows(
         if abs(q - 1.0) > tol and flag & FARFIELD_FALLBACK:
             flag |= INCONSISTENT
         out_flags[n] = flag
+
+
+def _near_wins(lr, cost):
+    """Whether a near solution replaces the far-field one (sigma given).
+
+    lr : likelihood ratio of the near fit over the far field (kappa = 0), the drop
+    of the whitened residual sum of squares in units of sigma^2.  cost : squared
+    angle between the two directions over the far-field direction variance: what
+    taking the near solution costs if the source is in fact far.
+
+    For a far source the far-field residual is chi-squared with one degree of
+    freedom, so a near solution fits better by lr or more with probability
+    erfc(sqrt(lr / 2)) at most. The near solution is taken when that probability
+    times its cost stays below FAR_FIELD_EXCESS (so that, summed over the outcomes,
+    far sources lose about that fraction of mean squared direction error) and
+    the fit is better by more than NEAR_LR_MIN. A near solution whose direction
+    is close to the far field's is nearly free and is taken at a small likelihood
+    ratio; one far from it (a twin, or a direction strongly coupled to the range)
+    only when the data leave little doubt. From KAPPA_SIGNIFICANCE^2 on it always wins.
+    """
+    if not lr > NEAR_LR_MIN:
+        return False
+    if lr >= KAPPA_SIGNIFICANCE * KAPPA_SIGNIFICANCE:
+        return True
+    return math.erfc(math.sqrt(0.5 * lr)) * cost < FAR_FIELD_EXCESS
 
 
 def _admissible(x, rc, m):
@@ -743,6 +803,7 @@ _invalidate = _inline(_invalidate)
 _quad = _inline(_quad)
 _consistency = _inline(_consistency)
 _admissible = _inline(_admissible)
+_near_wins = _inline(_near_wins)
 _exact_model_step = _inline(_exact_model_step)
 _exact_rss = _inline(_exact_rss)
 _exact_refine = _inline(_exact_refine)

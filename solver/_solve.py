@@ -320,10 +320,12 @@ def solve(
         (c times the delay noise). When given, ``azimuth_std``,
         ``elevation_std`` (and ``range_std_m`` for ``exact``) are propagated
         through the solver to first order. For ``exact`` give it with measured
-        data: the range is reported (and the near-field direction kept) only
-        where the inverse range exceeds 5 of its standard deviations, and
-        without ``sigma_m`` only round-off is assumed, so noise-made near
-        solutions are kept (for far sources with 0.3 mm noise on the 0.5 m
+        data: the near-field direction is kept only where the near solution fits
+        better than the far field by more than a far source would plausibly
+        produce, weighed by how far apart the two directions are, and the range is
+        reported only where the inverse range also exceeds 5 of its standard
+        deviations. Without ``sigma_m`` only round-off is assumed, so noise-made
+        near solutions are kept (for far sources with 0.3 mm noise on the 0.5 m
         array: RMS error 37x the bound without it, 0.99x with it).
     min_range_m : float >= 0
         ``exact``: sources nearer than this to the centroid are not considered.
