@@ -612,20 +612,22 @@ def _band_edges(X, w, cut, out):
             break
 
 
-def _coherent_band(X, w, cut, level, out):
+def _coherent_band(X, w, cut, rel, floor, out):
     """First and last bin where neighbouring channels are coherent.
 
     The bins are summed in cells of ``b = max(1, w // 4)``; a window is ``q = ceil(w / b)``
-    consecutive cells. A window is coherent when the mean over the pairs (c, c + 1) of
-    |sum G|^2 / (sum A_c sum A_c+1) over its bins is at least ``level`` (G = X_c conj(X_c+1),
-    A_c = |X_c|^2). X (K, M) rfft of the channels, M >= 2. Writes (first bin, last bin),
-    the centres of the first and last coherent windows at or above ``cut``, into out; -1
-    when there is none.
+    consecutive cells. A window's coherence is the mean over the pairs (c, c + 1) of
+    |sum G|^2 / (sum A_c sum A_c+1) over its bins (G = X_c conj(X_c+1), A_c = |X_c|^2);
+    it is coherent when that is at least ``max(rel * largest, floor)``, the largest over
+    the windows at or above bin ``cut``. X (K, M) rfft of the channels, M >= 2. Writes
+    (first bin, last bin, largest coherence) into out, the bins being the centres of the
+    first and last coherent windows; -1 when there is none.
     """
     nk, m = X.shape
     npair = m - 1
     out[0] = -1.0
     out[1] = -1.0
+    out[2] = 0.0
     b = max(1, w // 4)
     q = (w + b - 1) // b
     ncell = nk // b
@@ -645,13 +647,13 @@ def _coherent_band(X, w, cut, level, out):
                 gr[j, p] += u.real * v.real + u.imag * v.imag
                 gi[j, p] += u.imag * v.real - u.real * v.imag
     half = (q * b) // 2
-    first = -1
-    last = -1
-    for j0 in range(ncell - q + 1):  # window: cells j0 .. j0 + q - 1
-        centre = j0 * b + half
-        if centre < cut:
+    nwin = ncell - q + 1
+    coh = np.zeros(nwin)
+    top = 0.0
+    for j0 in range(nwin):  # window: cells j0 .. j0 + q - 1
+        if j0 * b + half < cut:
             continue
-        coh = 0.0
+        acc = 0.0
         for p in range(npair):
             sa = 0.0
             sb = 0.0
@@ -664,13 +666,17 @@ def _coherent_band(X, w, cut, level, out):
                 si += gi[j, p]
             d = sa * sb
             if d > 0.0:
-                coh += (sr * sr + si * si) / d
-        if coh >= level * npair:
-            if first < 0:
-                first = centre
-            last = centre
-    out[0] = first
-    out[1] = last
+                acc += (sr * sr + si * si) / d
+        coh[j0] = acc / npair
+        if coh[j0] > top:
+            top = coh[j0]
+    out[2] = top
+    level = max(rel * top, floor)
+    for j0 in range(nwin):
+        if coh[j0] >= level and j0 * b + half >= cut:
+            if out[0] < 0:
+                out[0] = j0 * b + half
+            out[1] = j0 * b + half
 
 
 def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax, out_n, out_stats):

@@ -211,10 +211,14 @@ def _noise_peak_scale(weighting: str) -> float:
     standard deviation is 4 / pi times PHAT's.
     """
     return 1.0 if weighting == "phat" else 4.0 / math.pi
-#: Continuous mode's auto band: least squared coherence of neighbouring channels (mean
-#: over the pairs, over a window of bins) for a bin to count as signal -- a per-bin SNR
-#: of about 0 dB -- and the least window (noise alone reaches ~1 / window).
-_COH_LEVEL = 0.5
+#: Continuous mode's auto band: a window of bins is signal when the squared coherence
+#: of neighbouring channels (mean over the pairs) is at least this fraction of the
+#: block's largest -- for a strong source, a per-bin SNR of about 0 dB -- and at
+#: least a multiple of the ~1 / window that noise alone reaches (its largest over a
+#: block's windows stays below ~4.5 / window for the window sums used); the window
+#: has at least _COH_MIN_BINS bins.
+_COH_RELATIVE = 0.5
+_COH_NOISE_MULTIPLE = 4.5
 _COH_MIN_BINS = 8
 #: Ping mode: detection threshold of the energy detector, dB over the noise floor.
 PING_THRESHOLD_DB = 12.0
@@ -291,7 +295,7 @@ class BlockCore:
         # continuous mode's per-block scratch and caches
         self._stats_out = np.empty((m, 5))
         self._band_out = np.empty(3)
-        self._coh_out = np.empty(2)
+        self._coh_out = np.empty(3)
         self._avail_list = [bool(v) for v in self.available]
         self._gcc_cache: dict = {}
 
@@ -436,7 +440,7 @@ class BlockCore:
 
         The bins where the channels' summed power, smoothed over nfft / 256 bins, is
         within 30 dB of its peak (above 20 Hz); within those, from the first to the last
-        bin where neighbouring channels are coherent (:data:`_COH_LEVEL`), so that
+        bin where neighbouring channels are coherent (:data:`_COH_RELATIVE`), so that
         noise-only bins within 30 dB of the peak do not get a whitening weighting's full
         weight. The coherence window keeps a pair delay's phase turn across it below
         ~1 rad; when that leaves fewer than :data:`_COH_MIN_BINS` bins, or no bin is
@@ -453,7 +457,7 @@ class BlockCore:
         wc = min(nfft // 256, int(nfft / (2.0 * math.pi * max(1.0, self.transit_s * self.fs))))
         if coherent and wc >= _COH_MIN_BINS and X.shape[1] >= 2:
             coh = self._coh_out
-            _K.coherent_band(X, wc, cut, _COH_LEVEL, coh)
+            _K.coherent_band(X, wc, cut, _COH_RELATIVE, _COH_NOISE_MULTIPLE / wc, coh)
             if coh[0] >= 0 and coh[1] > coh[0]:
                 k_lo, k_hi = max(k_lo, coh[0]), min(k_hi, coh[1])
         lo = float(k_lo * df)
