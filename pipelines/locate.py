@@ -735,7 +735,7 @@ class BlockCore:
         else:
             fused = dsp.fuse_pair_delays(d)
             delays, residual = fused.delays_s, float(fused.residual_rms_s)
-        sigma = _gcc_channel_sigma_s(pd.peak, n, band, self.fs, residual)
+        sigma = _gcc_channel_sigma_s(pd.peak, n, band, self.fs, residual, self.o.weighting)
         return est, use, delays, sigma, peak, pd.at_bound
 
     # ping mode -------------------------------------------------------------------------
@@ -857,7 +857,7 @@ class BlockCore:
         if _ALIGN_BROADBAND:
             pd, fused, n_win = _aligned_pass(y, gt, fused.delays_s, fs, bb_window, pos, c,
                                              self.o.weighting, band)
-        sigma = _gcc_channel_sigma_s(pd.peak, n_win, band, fs, float(fused.residual_rms_s))
+        sigma = _gcc_channel_sigma_s(pd.peak, n_win, band, fs, float(fused.residual_rms_s), self.o.weighting)
         est = self._solve(fused.delays_s, use, sigma, est)
         if est.status == "ok":
             est.quality = min(1.0, float(np.mean(pd.peak))) * _consistency_factor(est)
@@ -943,33 +943,38 @@ def _aligned_pass(y, gt, coarse_s, fs, window_s, pos, c, weighting, band):
     return pd, dsp.fuse_pair_delays(total), n_win
 
 
-#: Scale of the coherence-based GCC delay noise, measured: over 50 blocks each of
-#: broadband captures (tetra:0.1 and 0.05, 48 kHz, SNR 0 and 20 dB) the errors over
-#: the unscaled figure had an RMS of 0.56-0.71 (tests/test_locate_accuracy.py checks it).
-_GCC_SIGMA_CAL = 0.65
+#: Scale of the coherence-based GCC delay noise of PHAT, measured: over 120 blocks each of
+#: broadband captures (tetra:0.1, 48 kHz, -4 to 30 dB) PHAT's errors over the unscaled
+#: figure had an RMS of 0.56-0.69. SCOT (and the other weightings, which also weight a bin
+#: by its power) need no scale: 0.81-1.01 in azimuth, 0.69-0.85 in elevation.
+_GCC_SIGMA_CAL_PHAT = 0.65
 
 
 def _gcc_channel_sigma_s(peak: NDArray, n: int, band: tuple[float, float], fs: float,
-                         residual_s: float) -> float:
-    """Per-channel delay noise of GCC-PHAT delays, seconds, from the pairs' phase coherence.
+                         residual_s: float, weighting: str) -> float:
+    """Per-channel delay noise of GCC delays, seconds, from the pairs' peaks (coherence).
 
-    The PHAT peak is the mean over the band of ``cos(theta_k)``, theta_k the
-    residual cross-spectral phase of bin k at the delay found: ``1 - peak``
-    is about ``var(theta) / 2``. Linearising the refinement, a pair's delay
-    error is ``sum w_k theta_k / (peak sum w_k^2)`` over the block's
-    independent frequencies (``n * B / fs`` of them, ``w_k`` in rad/sample),
-    so ``var = var(theta) / (peak^2 sum w_k^2)``. Each pair's error is the
-    difference of two channels' errors: a channel has half the pair variance.
-    The fusion residual is a floor (it sees what is not a per-channel error).
-    Bins without signal (the auto band reaches as far as the noise) lower the
-    peak more than they disturb the delay: :data:`_GCC_SIGMA_CAL` scales the
-    result to the errors measured over simulated captures.
+    The normalised peak ``rho`` estimates the coherence of the pair's channels
+    over the band (PHAT: the mean over the band of ``cos(theta_k)``, theta_k
+    the residual cross-spectral phase of bin k at the delay found; SCOT: the
+    same mean weighted by the bins' power). Carter's bound for a pair's delay,
+    ``1 / (2 T int w^2 g^2 / (1 - g^2))`` with coherence ``g`` flat over the
+    band, is ``var = (1 - rho^2) / (rho^2 sum w_k^2)`` over the block's
+    independent frequencies (``n * B / fs`` of them, ``w_k`` in rad/sample);
+    at high SNR it is the linearised refinement's ``var(theta) / sum w_k^2``
+    with ``1 - rho = var(theta) / 2``. Each pair's error is the difference of
+    two channels' errors: a channel has half the pair variance. The fusion
+    residual is a floor (it sees what is not a per-channel error). PHAT's
+    ``1 - rho`` is dominated by the weak bins, which it weights as much as
+    the strong ones: :data:`_GCC_SIGMA_CAL_PHAT` scales its figure to the
+    errors measured over simulated captures.
     """
     rho = float(np.clip(np.mean(peak), 1e-3, 1.0 - 1e-6))
     lo, hi = band[0] / fs, band[1] / fs
     sum_w2 = max(n * (2.0 * math.pi) ** 2 * (hi**3 - lo**3) / 3.0, 1e-12)
-    var_pair = 2.0 * (1.0 - rho) / (rho * rho * sum_w2)  # samples^2
-    return max(_GCC_SIGMA_CAL * math.sqrt(var_pair / 2.0) / fs, residual_s, 1e-6 / fs)
+    var_pair = (1.0 - rho * rho) / (rho * rho * sum_w2)  # samples^2
+    cal = _GCC_SIGMA_CAL_PHAT if weighting == "phat" else 1.0
+    return max(cal * math.sqrt(var_pair / 2.0) / fs, residual_s, 1e-6 / fs)
 
 
 #: Pinger baseband bandwidth (two-sided) as a fraction of the carrier.
