@@ -39,8 +39,12 @@ KAPPA_SIGNIFICANCE = 5.0
 #: With sigma given, a near solution replaces the far-field direction where the chance
 #: that a far source fits a near solution that much better, times the squared angle
 #: between the two, stays below this fraction of the far-field direction variance
-#: (see _near_wins): the far field then loses at most about 2 % of mean squared error.
-FAR_FIELD_EXCESS = 0.02
+#: (see _near_wins): far sources then lose about 0.2 % of mean squared error. The
+#: loss comes in rare gross errors (a far source taken for a near twin 20 standard
+#: deviations away, once in 10^5 rows), which dominate an RMS over a few thousand
+#: rows: at 0.005 one such row in 4000 already put a far point of benchmarks/crlb.py
+#: at 1.07 x the bound, while each doubling gains near sources only ~10 %.
+FAR_FIELD_EXCESS = 0.002
 #: ... and only where it fits better by at least this, in sigma^2 (Akaike's penalty
 #: for the one parameter more, kappa).
 NEAR_LR_MIN = 2.0
