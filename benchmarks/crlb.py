@@ -42,20 +42,27 @@ def _angle(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 def near_field_bound(g, az, el, range_m, sigma=SIGMA_R_M):
     """CRLB on the angular RMS error of a source at finite range, radians.
 
-    Parameters (azimuth, elevation, range) and an unknown common offset of the
-    range differences; Fisher matrix H^T H / sigma^2 from the numerical Jacobian
-    H of the exact range differences. Angular RMS = sqrt(cos^2(el) var(az) + var(el)).
+    Unknowns: the direction (two angles in the tangent plane at the true
+    direction, so the bound also holds at the poles, where azimuth is undefined),
+    the range and a common offset of the range differences; Fisher matrix
+    H^T H / sigma^2 from the numerical Jacobian H of the exact range differences.
+    Angular RMS = sqrt of the trace of the tangent-angle covariance.
     """
-    def model(t):
-        u = solver.direction_vector(t[0], t[1])
-        return solver.range_differences(g.centroid_m + t[2] * u, g)
+    u = solver.direction_vector(az, el)
+    a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    t1 = np.cross(u, a)
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(u, t1)
 
-    t0 = np.array([az, el, range_m])
+    def model(x):
+        v = u + x[0] * t1 + x[1] * t2
+        return solver.range_differences(g.centroid_m + (range_m + x[2]) * v / np.linalg.norm(v), g)
+
     h = np.array([1e-6, 1e-6, 1e-6 * range_m])
-    cols = [(model(t0 + np.eye(3)[i] * h[i]) - model(t0 - np.eye(3)[i] * h[i])) / (2 * h[i]) for i in range(3)]
-    H = np.column_stack(cols + [np.ones(4)])
-    C = sigma**2 * np.linalg.pinv(H.T @ H)
-    return float(math.sqrt(math.cos(el) ** 2 * C[0, 0] + C[1, 1]))
+    cols = [(model(np.eye(3)[i] * h[i]) - model(-np.eye(3)[i] * h[i])) / (2 * h[i]) for i in range(3)]
+    H = np.column_stack(cols + [np.ones(g.n_sensors)])
+    C = sigma**2 * np.linalg.inv(H.T @ H)
+    return float(math.sqrt(C[0, 0] + C[1, 1]))
 
 
 def ratio_point(g, az, el, range_m, n, rng, sigma=SIGMA_R_M):

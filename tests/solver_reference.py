@@ -292,3 +292,31 @@ def exact_jacobian_norm(p: np.ndarray, positions: np.ndarray) -> float:
     v = np.asarray(p, dtype=np.float64) - s
     n = v / np.linalg.norm(v, axis=1)[:, None]
     return float(np.linalg.norm(np.linalg.inv(n[1:] - n[0]), 2))
+
+
+# -- Cramer-Rao bounds -------------------------------------------------------------
+def near_field_crlb(p: np.ndarray, positions: np.ndarray, sigma_m: float) -> float:
+    """Cramer-Rao bound on the angular RMS error of a source at p (array frame), radians.
+
+    Unknowns: the source position (two tangent angles and the range) and a common
+    offset of the range differences; independent Gaussian noise of ``sigma_m`` on
+    each range difference. The Fisher matrix is H^T H / sigma^2 with H the
+    Jacobian of the exact range differences (central differences) in a tangent
+    basis at the direction, so the bound holds at the poles too.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    c = positions.mean(axis=0)
+    rho = float(np.linalg.norm(p - c))
+    u = (p - c) / rho
+    a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    t1 = unit(np.cross(u, a))
+    t2 = np.cross(u, t1)
+
+    def model(x):
+        return spherical(c + (rho + x[2]) * unit(u + x[0] * t1 + x[1] * t2), positions)
+
+    h = np.array([1e-6, 1e-6, 1e-6 * rho])
+    cols = [(model(h[i] * np.eye(3)[i]) - model(-h[i] * np.eye(3)[i])) / (2 * h[i]) for i in range(3)]
+    H = np.column_stack(cols + [np.ones(len(positions))])
+    C = sigma_m**2 * np.linalg.inv(H.T @ H)
+    return float(math.sqrt(C[0, 0] + C[1, 1]))
