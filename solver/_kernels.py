@@ -574,6 +574,7 @@ def _exact_rows(
         # within the noise; several distinct ones mean the delays do not decide.
         nc = 0
         flag = 0
+        have_far = False
         for start in range(3):
             if start < 2:
                 x = x1 if start == 0 else x2
@@ -595,6 +596,9 @@ def _exact_rows(
                     vk = work[5]
                     _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 6, work)
                     work[3] = 0.0
+                    for i in range(12):
+                        far[i] = work[i]
+                    have_far = True
                     work[5] = vk
             if not (work[0] == work[0]) or not (work[3] == work[3]) or work[3] < 0.0:
                 continue
@@ -618,8 +622,10 @@ def _exact_rows(
                 for i in range(12):
                     cand[nc, i] = work[i]
                 nc += 1
-        # The far-field fit (kappa = 0), the hypothesis a near solution is tested against.
-        _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 6, far)
+        # The far-field fit (kappa = 0), the hypothesis a near solution is tested against
+        # (already made above when the far-field start ran into kappa = 0).
+        if not have_far:
+            _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 6, far)
         # Two sources can give the same three independent differences: a property
         # of four sensors, not of the solver. Of the near solutions (kappa > 0) that fit
         # as well as the best one within the noise (25 sigma^2, whitened), keep the one
