@@ -679,7 +679,7 @@ def _coherent_band(X, w, cut, rel, floor, out):
             out[1] = j0 * b + half
 
 
-def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax, out_n, out_stats):
+def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax, out_n, out_stats, qref=1.0):
     """Whole-cycle choice for carrier-phase delays (one channel is the reference).
 
     fine : (M,) per-channel phase delays in seconds, known modulo ``period``.
@@ -690,9 +690,10 @@ def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax,
 
     For every integer vector n (n_0 = 0, |n_k| <= kmax_k) whose delays
     ``fine_k - fine_0 + n_k period`` respect all pair bounds, the cost is
-    ``w_coarse * sum (tau'_k - coarse'_k)^2 + w_q * (q - 1)^2`` (primes: mean
+    ``w_coarse * sum (tau'_k - coarse'_k)^2 + w_q * (q - qref)^2`` (primes: mean
     removed; q = speed * |pinv tau'|, the far-field consistency, 1 for a plane
-    wave). Writes the best n into ``out_n`` and (best cost, runner-up cost, q of
+    wave at the given speed; ``qref`` what is expected, e.g. learnt from earlier
+    pings). Writes the best n into ``out_n`` and (best cost, runner-up cost, q of
     the best, number of admissible vectors) into ``out_stats``.
     """
     m = fine.shape[0]
@@ -735,7 +736,7 @@ def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax,
                     g += pinv[r, k] * (tau[k] - tm)
                 g2 += g * g
             q = speed * math.sqrt(g2)
-            cost = w_coarse * chi + w_q * (q - 1.0) * (q - 1.0)
+            cost = w_coarse * chi + w_q * (q - qref) * (q - qref)
             if cost < best:
                 second = best
                 best = cost

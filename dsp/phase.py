@@ -287,6 +287,7 @@ def resolve_cycles(
     coarse_sigma_s: float | None = None,
     consistency_sigma: float = 0.05,
     margin_s: float | None = None,
+    consistency_ref: float = 1.0,
 ) -> CycleResolution:
     """Choose the whole cycles of per-channel carrier-phase delays.
 
@@ -310,6 +311,12 @@ def resolve_cycles(
         errors, near field).
     margin_s : float >= 0, optional
         Slack on the geometric pair bounds, seconds (default a tenth of a period).
+    consistency_ref : float > 0
+        The consistency expected of the right cycles (1 for a plane wave at
+        ``speed_m_s``). A speed or array-scale error moves every ping's
+        consistency alike: a caller that has learnt it from earlier,
+        unambiguous pings (as ``tetraloc locate`` does) can pass it with a
+        tighter ``consistency_sigma``.
 
     Returns
     -------
@@ -335,6 +342,7 @@ def resolve_cycles(
         coarse_sigma_s, "coarse_sigma_s", "s"
     )
     sig_q = check_positive(consistency_sigma, "consistency_sigma", "(dimensionless)")
+    q_ref = check_positive(consistency_ref, "consistency_ref", "(dimensionless)")
     mg = period / 10.0 if margin_s is None else check_positive(margin_s, "margin_s", "s", allow_zero=True)
     m = fine.shape[0]
     if m > 8:
@@ -346,7 +354,7 @@ def resolve_cycles(
     n_out = np.zeros(m, dtype=np.int64)
     stats = np.empty(4)
     K.cycle_search(fine, coarse, period, pinv, bound, c, 1.0 / sig_c**2, 1.0 / sig_q**2, kmax,
-                   n_out, stats)
+                   n_out, stats, q_ref)
     tau = fine - fine[0] + n_out * period
     tau -= tau.mean()
     return CycleResolution(tau, n_out, float(stats[0]), float(stats[1]), float(stats[2]),
@@ -410,6 +418,7 @@ def pinger_delays(
     refine_carrier: bool = True,
     coarse_sigma_s: float | None = None,
     consistency_sigma: float = 0.05,
+    consistency_ref: float = 1.0,
 ) -> PingerDelays:
     """Per-channel delays of a narrowband ping from carrier phase on its leading edge.
 
@@ -453,7 +462,7 @@ def pinger_delays(
         Where to look for the first arrival.
     refine_carrier : bool
         Estimate the actual carrier from the phase advance in the gate.
-    coarse_sigma_s, consistency_sigma
+    coarse_sigma_s, consistency_sigma, consistency_ref
         As for :func:`resolve_cycles`.
 
     Returns
@@ -500,7 +509,7 @@ def pinger_delays(
     fused = _consistent_channel_phases(wrapped, x.shape[1], period)
     edges = leading_edge_times(bb, start=gs, stop=ge, plateau_from=plateau_from) / fs
     res = resolve_cycles(fused.delays_s, edges, f, p, c, coarse_sigma_s=coarse_sigma_s,
-                         consistency_sigma=consistency_sigma)
+                         consistency_sigma=consistency_sigma, consistency_ref=consistency_ref)
     pr = channel_pairs(x.shape[1])
     coarse = edges - np.nanmean(edges)
     return PingerDelays(

@@ -296,6 +296,8 @@ class BlockCore:
         self._stats_out = np.empty((m, 5))
         self._band_out = np.empty(3)
         self._coh_out = np.empty(3)
+        # pinger: the far-field consistency of unambiguous pings, per sensor set (_cycle_prior)
+        self._q_hist: dict[bytes, list[float]] = {}
         self._avail_list = [bool(v) for v in self.available]
         self._gcc_cache: dict = {}
 
@@ -869,10 +871,12 @@ class BlockCore:
         pos = self.pos[use]
         c = self.o.speed_m_s
         bw = _PINGER_BW_FRACTION * carrier
+        q_ref, q_sigma = self._cycle_prior(use)
         try:
             pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window_s=self.o.edge_window_s,
                                     margin_s=_PINGER_MARGIN_S, pre_s=_PINGER_PRE_S,
-                                    threshold_db=PING_THRESHOLD_DB)
+                                    threshold_db=PING_THRESHOLD_DB, consistency_ref=q_ref,
+                                    consistency_sigma=q_sigma)
             bb = dsp.baseband(x, fs, carrier, bw)
             p_noise, s0 = _baseband_noise(bb, pdl.start, fs, bw)
             start, stop = pdl.start, pdl.stop
@@ -881,7 +885,8 @@ class BlockCore:
                 open_end = int(math.ceil(first + (self.transit_s + _PINGER_MARGIN_S) * fs)) + 1
                 stop = _echo_free_stop(bb, start, min(open_end, bb.shape[0]), s0,
                                        max(4, int(round(fs / bw))))
-                pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window=(start, stop))
+                pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window=(start, stop),
+                                        consistency_ref=q_ref, consistency_sigma=q_sigma)
         except ValueError as exc:
             est.status, est.reason = "no_source", f"ping not usable: {exc}"
             return est
@@ -901,8 +906,31 @@ class BlockCore:
             if math.isfinite(margin) and margin < 4.0:
                 est.flags = [*est.flags, "cycle_ambiguous"]
                 q *= max(0.0, margin / 4.0)
+            elif math.isfinite(r.consistency):
+                hist = self._q_hist.setdefault(use.tobytes(), [])
+                hist.append(r.consistency)
+                del hist[:-_CYCLE_PRIOR_PINGS]
             est.quality = max(0.0, min(1.0, q))
         return est
+
+    def _cycle_prior(self, use: NDArray) -> tuple[float, float]:
+        """(expected consistency, its tolerance) for the whole-cycle choice of the next ping.
+
+        Until :data:`_CYCLE_PRIOR_MIN` unambiguous pings have been seen with these
+        sensors: 1 and dsp's loose default (0.05: speed, array-scale and position
+        errors unknown). Then the median consistency of the last
+        :data:`_CYCLE_PRIOR_PINGS` of them -- a speed of sound 2 % off moves every
+        ping's consistency by 2 % -- and 4 robust standard deviations of their spread,
+        at least :data:`_CYCLE_PRIOR_SIGMA_MIN`: wrong cycles that the envelope timing
+        favours at low SNR are then held to what this array and water really give.
+        """
+        hist = self._q_hist.get(use.tobytes())
+        if hist is None or len(hist) < _CYCLE_PRIOR_MIN:
+            return 1.0, _CYCLE_PRIOR_SIGMA_MAX
+        q = np.asarray(hist)
+        ref = float(np.median(q))
+        spread = 1.4826 * float(np.median(np.abs(q - ref)))
+        return ref, min(_CYCLE_PRIOR_SIGMA_MAX, max(_CYCLE_PRIOR_SIGMA_MIN, 4.0 * spread))
 
 
 _ALIGN_BROADBAND = True
@@ -977,6 +1005,12 @@ def _gcc_channel_sigma_s(peak: NDArray, n: int, band: tuple[float, float], fs: f
     return max(cal * math.sqrt(var_pair / 2.0) / fs, residual_s, 1e-6 / fs)
 
 
+#: Pinger whole-cycle prior (BlockCore._cycle_prior): unambiguous pings needed, pings
+#: kept, and the tolerance on the far-field consistency (loosest: dsp's default).
+_CYCLE_PRIOR_MIN = 5
+_CYCLE_PRIOR_PINGS = 32
+_CYCLE_PRIOR_SIGMA_MIN = 0.01
+_CYCLE_PRIOR_SIGMA_MAX = 0.05
 #: Pinger baseband bandwidth (two-sided) as a fraction of the carrier.
 _PINGER_BW_FRACTION = 0.4
 #: Pinger gate: time before the first arrival and extra open time after the transit, seconds.
