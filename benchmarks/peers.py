@@ -91,6 +91,10 @@ def run(quick: bool = False, log=print) -> dict:
                "scenes": 0, "missed": 0}
            for k in ("tetraloc", "tetraloc_continuous", *PEERS)}
     scenes = []
+    # compile (or load from numba's cache) tetraloc's kernels before anything is timed
+    x, g, _, _ = room_scene(0, rt60_s=RT60_S[0], snr_db=SNR_DB[0])
+    locate_scene(x, g)
+    locate_continuous(x, g, FS)
     for i in range(n_scenes):
         rt60 = RT60_S[i % len(RT60_S)]
         snr = SNR_DB[(i // len(RT60_S)) % len(SNR_DB)]
