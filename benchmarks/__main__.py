@@ -211,16 +211,19 @@ def _f(x, fmt="{:.3g}") -> str:
 
 
 def tables(res: dict) -> dict[str, str]:
+    import numpy as np
+
     t = {}
     c = res.get("crlb")
     if c:
-        lines = ["| method | far field: max | mean | 5 m: max | 1.5 m: max | 1.5 m: max vs near-field CRLB |",
-                 "|---|---|---|---|---|---|"]
+        lines = ["| method | far field: max | far field: mean | 5 m: max | 5 m: median | 1.5 m: max | 1.5 m: median "
+                 "| 1.5 m: max vs the far-field bound |",
+                 "|---|---|---|---|---|---|---|---|"]
         for m in ("farfield", "simplex", "exact"):
-            b = c[m]["by_range"]
+            r5, r15 = _nf_ratios(c, m, "5m"), _nf_ratios(c, m, "1.5m")
             lines.append(f"| {m} | {_f(c[m]['max_ratio'])} | {_f(c[m]['mean_ratio'])} | "
-                         f"{_f(b['5m']['max_ratio'])} | {_f(b['1.5m']['max_ratio'])} | "
-                         f"{_f(b['1.5m']['max_ratio_to_near_field_bound'])} |")
+                         f"{_f(float(np.max(r5)))} | {_f(float(np.median(r5)))} | {_f(float(np.max(r15)))} | "
+                         f"{_f(float(np.median(r15)))} | {_f(c[m]['by_range']['1.5m']['max_ratio'])} |")
         t["crlb"] = "\n".join(lines)
     p = res.get("pipeline")
     if p:
@@ -284,7 +287,9 @@ def write_report(res: dict, out: str) -> None:
     head = (f"Measured {mc['date']} on {mc['cpu']} ({mc['cores']} cores; every figure on core "
             f"{mc['measured_on_core']} only), Python {mc['python']}, numpy {mc['numpy']}, numba {mc['numba']}, "
             f"pyroomacoustics {mc['pyroomacoustics']}, commit {mc['commit']}; "
-            f"`python -m benchmarks{' --quick' if res['quick'] else ''}` took {res['runtime_s']:.0f} s.")
+            f"`python -m benchmarks{' --quick' if res['quick'] else ''}` took {res['runtime_s']:.0f} s."
+            + (f" Text and tables rendered from that run's latest.json by commit {res['rendered_by']} "
+               "(`--render`)." if res.get("rendered_by") else ""))
     md = ["# tetraloc benchmarks", "", head, ""]
     if "crlb" in t:
         c = res["crlb"]
@@ -292,8 +297,10 @@ def write_report(res: dict, out: str) -> None:
                f"0.5 m tetrahedron, exact range differences plus Gaussian noise sigma_r = {c['sigma_r_m'] * 1e3:g} mm "
                f"per sensor, {c['trials']} trials per direction; RMS angular error divided by the far-field bound "
                f"sqrt(3/2) sigma_r / R = {c['bound_deg']:.4f} deg (SPEC 3.2). Sweeps: elevation at bearing 30 deg and "
-               "bearing at elevation 20 deg; plane wave and sources 5 m and 1.5 m away. The last column divides by "
-               "the near-field CRLB (azimuth, elevation, range and the common offset unknown).", "",
+               "bearing at elevation 20 deg; plane wave and sources 5 m and 1.5 m away. The 5 m and 1.5 m columns "
+               "divide by the near-field CRLB instead (azimuth, elevation, range and the common offset unknown; "
+               "max and median over the sweep points), the last by the far-field bound (what a plane-wave "
+               "model's curvature bias costs).", "",
                t["crlb"], "", "![solvers vs CRLB](crlb.png)", ""]
     if "pipeline" in t:
         md += ["## 2. Whole pipeline against the bound", "",
@@ -336,6 +343,17 @@ def write_report(res: dict, out: str) -> None:
         fh.write("\n".join(perf))
 
 
+def _nf_ratios(c: dict, method: str, key: str, median: bool = False):
+    """RMS (or median-based) error of ``method`` over the near-field CRLB at every sweep point of range ``key``."""
+    import numpy as np
+
+    sw = c["sweeps"][key]
+    name = method + ("_median" if median else "")
+    v = np.array(sw["vs_elevation"][name] + sw["vs_bearing"][name], dtype=float)
+    nf = np.array(sw["vs_elevation"]["nf_bound_over_ff"] + sw["vs_bearing"]["nf_bound_over_ff"], dtype=float)
+    return v / nf
+
+
 def _pipeline_cases(p: dict) -> list[str]:
     from benchmarks.pipeline_bound import CASES
 
@@ -348,15 +366,28 @@ def findings(res: dict) -> list[str]:
     f = []
     c = res.get("crlb")
     if c:
-        b = {m: c[m]["by_range"] for m in ("farfield", "simplex", "exact")}
-        f.append(f"Far field: farfield is at the bound (max ratio {c['farfield']['max_ratio']:.2f}), simplex "
-                 f"within {100 * (c['simplex']['max_ratio'] - 1):.0f}% (max {c['simplex']['max_ratio']:.2f}); exact "
-                 f"reaches {c['exact']['max_ratio']:.1f}x at some directions (mean {c['exact']['mean_ratio']:.2f}): "
-                 "it fits the noise with a finite range instead of falling back to the far field there.")
-        f.append(f"Near field: farfield and simplex carry the plane-wave bias (1.5 m: up to "
-                 f"{b['farfield']['1.5m']['max_ratio']:.0f}x the far-field bound), exact stays within "
-                 f"{b['exact']['1.5m']['max_ratio_to_near_field_bound']:.2f}x of the near-field CRLB at 1.5 m "
-                 f"({b['exact']['5m']['max_ratio_to_near_field_bound']:.2f}x at 5 m).")
+        ff, sx, ex = c["farfield"], c["simplex"], c["exact"]
+        f.append(f"Far field: farfield is at the bound (RMS / bound max {ff['max_ratio']:.2f}, mean "
+                 f"{ff['mean_ratio']:.2f}); exact the same (max {ex['max_ratio']:.2f}, mean {ex['mean_ratio']:.2f}: "
+                 f"it keeps the far-field fit unless a finite range is clearly better); simplex (the paper's direct "
+                 f"method) up to {100 * (sx['max_ratio'] / ff['max_ratio'] - 1):.0f}% above "
+                 f"farfield (max {sx['max_ratio']:.2f}, mean {sx['mean_ratio']:.2f}).")
+        for key, label in (("5m", "5 m"), ("1.5m", "1.5 m")):
+            rf, rs, re_ = (_nf_ratios(c, m, key) for m in ("farfield", "simplex", "exact"))
+            better = int(np.sum(re_ < rf))
+            gain = np.median(rf / re_)
+            med = _nf_ratios(c, "exact", key, median=True)
+            f.append(f"Source {label} away (near-field CRLB: azimuth, elevation, range and the offset unknown): "
+                     f"farfield and simplex carry the plane wave's curvature bias, RMS up to {np.max(rf):.1f}x and "
+                     f"{np.max(rs):.1f}x the near-field CRLB; exact has a median of {np.median(re_):.2f}x over the "
+                     f"sweep points and a worst of {np.max(re_):.2f}x, better than farfield at {better} of "
+                     f"{re_.size} points (median factor {gain:.1f}). "
+                     + (f"Its worst point is a few gross errors, not a wide core (median error there "
+                        f"{med[int(np.argmax(re_))]:.2f}x what the bound implies): a direction where noise lets a "
+                        "far source fit as well as the near one, which no threshold separates without giving up "
+                        "far-field accuracy." if med[int(np.argmax(re_))] < 2.0 else
+                        f"At its worst point the whole error distribution is wide (median error "
+                        f"{med[int(np.argmax(re_))]:.2f}x what the bound implies)."))
     p = res.get("pipeline")
     if p:
         for k in _pipeline_cases(p):
@@ -425,7 +456,21 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=os.path.join(HERE, "results"), help="output folder")
     ap.add_argument("--core", type=int, default=1, help="the one CPU core everything runs on (default 1)")
     ap.add_argument("--parts", default="1,2,3,4", help="comma-separated subset of 1,2,3,4")
+    ap.add_argument("--render", action="store_true",
+                    help="measure nothing: rewrite the findings, report.md and README_performance.md from the "
+                         "latest.json in --out (after a change to the report's text)")
     args = ap.parse_args(argv)
+    if args.render:
+        path = os.path.join(args.out, "latest.json")
+        with open(path) as fh:
+            res = json.load(fh)
+        res["rendered_by"] = machine(args.core)["commit"]
+        res["findings"] = findings(res)
+        with open(path, "w") as fh:
+            json.dump(_clean(res), fh, indent=1, allow_nan=False)
+        write_report(res, args.out)
+        print(f"rendered {args.out}/report.md and README_performance.md from {path}")
+        return 0
     parts = {int(x) for x in args.parts.split(",") if x.strip()}
     os.makedirs(args.out, exist_ok=True)
     t0 = time.perf_counter()
