@@ -1027,18 +1027,6 @@ _ECHO_BACKOFF_CHUNKS = 2
 
 
 @functools.lru_cache(maxsize=16)
-def _moving_average_index(nk: int, nfft: int) -> tuple[int, NDArray, NDArray]:
-    """Width (bins) and the cumulative-sum indices of the auto band's centred moving average."""
-    w = max(1, nfft // 256)
-    k = np.arange(nk)
-    lo_i = np.clip(k - (w - 1) // 2, 0, nk)
-    hi_i = np.clip(k + w // 2 + 1, 0, nk)
-    lo_i.flags.writeable = False
-    hi_i.flags.writeable = False
-    return w, lo_i, hi_i
-
-
-@functools.lru_cache(maxsize=16)
 def _hann(n: int) -> NDArray:
     w = np.hanning(n)
     w.flags.writeable = False
