@@ -197,8 +197,9 @@ def _num(x) -> float | None:
 
 
 # -- the block core ----------------------------------------------------------------------
-#: Continuous mode: least mean GCC peak (PHAT: phase coherence) for a located source,
-#: as a multiple of the peak that noise alone reaches over the band's bins.
+#: Continuous mode: least mean GCC peak (about the channels' coherence) for a located
+#: source, as a multiple of the peak that noise alone reaches over the band's bins
+#: (:func:`_noise_peak_scale`).
 PEAK_OVER_NOISE = 4.0
 
 
@@ -211,6 +212,8 @@ def _noise_peak_scale(weighting: str) -> float:
     standard deviation is 4 / pi times PHAT's.
     """
     return 1.0 if weighting == "phat" else 4.0 / math.pi
+
+
 #: Continuous mode's auto band: a window of bins is signal when the squared coherence
 #: of neighbouring channels (mean over the pairs) is at least this fraction of the
 #: block's largest -- for a strong source, a per-bin SNR of about 0 dB -- and at
