@@ -283,7 +283,7 @@ def _taper_cached(taper, n):
 def _whitened_sinc(X, pairs, mask, nfft, bounds, half_search=False, weighting="phat", smooth=1):
     """PHAT or SCOT weighting and sinc refinement in two kernels: :func:`_weighted_cross_spectra`
     and :func:`_delays_from_spectra` for ``weighting="phat"`` or ``"scot"`` (``smooth``: the
-    SCOT smoothing width in bins, odd), ``refine="sinc"`` (same arithmetic up to round-off),
+    SCOT smoothing width in bins), ``refine="sinc"`` (same arithmetic up to round-off),
     without their temporaries over all bins and pairs.
 
     ``half_search`` (even nfft): the integer peak is searched on the inverse transform
@@ -386,8 +386,9 @@ def pair_delays(
         benchmarks``). HT weights by the smoothed coherence; Roth divides by
         the auto-spectrum of channel j.
     band_hz : (low_hz, high_hz), optional
-        Use only the bins of this band (recommended with PHAT: bins without
-        signal otherwise count as much as bins with it).
+        Use only the bins of this band (recommended with the whitening
+        weightings: bins without signal otherwise count about as much as
+        bins with it).
     refine : {"sinc", "parabolic", "none"}
         Sub-sample refinement: maximum of the band-limited interpolated GCC
         (unbiased, default), three-point parabola (biased, for comparison), or
