@@ -386,8 +386,11 @@ def findings(res: dict) -> list[str]:
                         f"{med[int(np.argmax(re_))]:.2f}x what the bound implies): a direction where noise lets a "
                         "far source fit as well as the near one, which no threshold separates without giving up "
                         "far-field accuracy." if med[int(np.argmax(re_))] < 2.0 else
-                        f"At its worst point the whole error distribution is wide (median error "
-                        f"{med[int(np.argmax(re_))]:.2f}x what the bound implies)."))
+                        f"At its worst point the error is a bias, not noise (median error "
+                        f"{med[int(np.argmax(re_))]:.2f}x what the bound implies): there the near solution fits "
+                        "the range differences better than a plane wave only by about what noise gives a far "
+                        "source, so the solver keeps the far-field fit and its curvature bias (with noise-free "
+                        "delays too); the CRLB is that of an estimator told that the source is near."))
     p = res.get("pipeline")
     if p:
         for k in _pipeline_cases(p):
