@@ -475,7 +475,7 @@ def _exact_refine(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, iters, out):
 
 
 def _exact_rows(
-    r, pos, ainv, sq, pinv, gram, sigma, kmax, tol, out_dir, out_az, out_el, out_q, out_flags,
+    r, pos, ainv, sq, pinv, gram, sigma, kmax, kmin, tol, out_dir, out_az, out_el, out_q, out_flags,
     out_range, out_alt, out_alt_range,
 ):
     """Near-field solve, SPEC 3.3: closed form for a start, then Gauss-Newton in
@@ -488,7 +488,10 @@ def _exact_rows(
     the noise explains: with sigma given by the test of _near_wins, without it
     by KAPPA_SIGNIFICANCE^2 sigma^2 of round-off; its range is reported where
     the inverse range also exceeds KAPPA_SIGNIFICANCE standard deviations.
-    kmax : largest admissible inverse range (1 / the caller's minimum range).
+    kmax : largest admissible inverse range (1 / the caller's minimum range).  kmin :
+    smallest (1 / the caller's maximum range; 0: none). With kmin > 0 the far field is
+    ruled out by the caller: the best admissible near solution is taken whatever its
+    likelihood ratio, and the far-field fit only when there is none (FARFIELD_FALLBACK).
     out_alt, out_alt_range : the other solution where two fit within 25 sigma^2
     (flag AMBIGUOUS; the far field has range inf), else NaN.
     """
@@ -602,8 +605,8 @@ def _exact_rows(
                     work[5] = vk
             if not (work[0] == work[0]) or not (work[3] == work[3]) or work[3] < 0.0:
                 continue
-            if work[3] > kmax:
-                continue  # nearer than the caller's minimum range
+            if work[3] > kmax or work[3] < kmin:
+                continue  # nearer than the caller's minimum range, or beyond its maximum
             if work[4] > 1e4 * m * sig * sig:
                 continue  # did not converge to a solution of the equations
             dup = False
@@ -654,7 +657,9 @@ def _exact_rows(
                 ia = c
                 da = dot
         near = False
-        if ib >= 0:
+        if ib >= 0 and kmin > 0.0:
+            near = True  # the caller rules out the far field
+        elif ib >= 0:
             # likelihood ratio of the near solution over the far field, in sigma^2
             lr = (far[4] - cand[ib, 4]) / (sig * sig)
             if sigma[n] > 0.0:
@@ -671,7 +676,7 @@ def _exact_rows(
                 flag |= AMBIGUOUS
                 for i in range(12):
                     alt[i] = cand[ia, i]
-            elif far[4] <= best[4] + 25.0 * sig * sig:
+            elif kmin == 0.0 and far[4] <= best[4] + 25.0 * sig * sig:
                 flag |= AMBIGUOUS  # the far field fits as well
                 for i in range(12):
                     alt[i] = far[i]

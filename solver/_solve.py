@@ -218,6 +218,7 @@ def _run(
     parallel: bool | None,
     sigma: NDArray[np.float64] | None = None,
     min_range_m: float = 0.0,
+    max_range_m: float = math.inf,
 ) -> dict[str, NDArray]:
     n, m = r.shape
     prep = _prepared(geometry)
@@ -260,7 +261,7 @@ def _run(
         sig = np.zeros(n) if sigma is None else np.ascontiguousarray(sigma, dtype=np.float64)
         _pick(K.exact, n, parallel)(
             r, prep.centred, ainv, sq, prep.pinv, prep.gram, sig,
-            1.0 / min_range_m if min_range_m > 0 else np.inf, tol, out["direction"],
+            1.0 / min_range_m if min_range_m > 0 else np.inf, 1.0 / max_range_m, tol, out["direction"],
             out["azimuth"], out["elevation"], out["consistency"], out["flags"], out["range_m"],
             out["alt_direction"], out["alt_range_m"],
         )
@@ -294,6 +295,7 @@ def solve(
     up_vertex: int | Literal["best"] = "best",
     sigma_m: ArrayLike | None = None,
     min_range_m: float = 0.0,
+    max_range_m: float = math.inf,
     consistency_tol: float = CONSISTENCY_TOL,
     parallel: bool | None = None,
 ) -> Solution:
@@ -332,6 +334,14 @@ def solve(
         With four sensors, a second source position often fits the same delays
         (mostly within a few array sizes of the centroid; flag ``AMBIGUOUS``);
         a known minimum range removes it.
+    max_range_m : float > min_range_m, or inf
+        ``exact``: the source is known to be within this distance of the
+        centroid (a room, a test tank). The far field is then ruled out: the best
+        near solution within the range limits is taken even where a plane wave
+        fits almost as well -- the directions where, without this, the solver
+        keeps the far-field fit and its curvature bias (``python -m
+        benchmarks``, part 1). ``FARFIELD_FALLBACK`` only when no near solution
+        lies within the limits.
     consistency_tol : float >= 0
         Rows whose far-field consistency ratio differs from 1 by more get the
         ``INCONSISTENT`` flag (for ``exact``, only when it fell back to far field).
@@ -364,6 +374,11 @@ def solve(
     mr = float(min_range_m)
     if not (math.isfinite(mr) and mr >= 0):
         raise ValueError(f"min_range_m must be a finite distance >= 0 in metres; got {min_range_m!r}")
+    xr = float(max_range_m)
+    if not (xr > mr):
+        raise ValueError(
+            f"max_range_m must be a distance in metres above min_range_m ({mr:g}), or inf; got {max_range_m!r}"
+        )
     r, single = _check_rows(range_diffs_m, geometry.n_sensors, "range_diffs_m", "metres")
     n = r.shape[0]
     sig = None
@@ -373,10 +388,10 @@ def solve(
         )
         if np.any(~(np.isfinite(sig) & (sig >= 0))):
             raise ValueError(f"sigma_m must be finite and >= 0 metres; got {sigma_m!r}")
-    out = _run(r, geometry, method, up, tol, parallel, sig, mr)
+    out = _run(r, geometry, method, up, tol, parallel, sig, mr, xr)
     az_std = el_std = rng_std = _constant(np.nan, (n,))
     if sig is not None and n:
-        az_std, el_std, rng_std = _propagate(r, geometry, method, up, out, sig, parallel, mr)
+        az_std, el_std, rng_std = _propagate(r, geometry, method, up, out, sig, parallel, mr, xr)
     sol = Solution(
         method=method,
         direction=out["direction"],
@@ -406,7 +421,7 @@ def _check_up(up_vertex) -> int:
     return int(up_vertex)
 
 
-def _propagate(r, geometry, method, up, out, sig, parallel, min_range_m):
+def _propagate(r, geometry, method, up, out, sig, parallel, min_range_m, max_range_m=math.inf):
     """First-order covariance of the direction: analytic for ``farfield``, else by central
     differences of the kernel (2 M + 1 kernel calls).
 
@@ -438,8 +453,8 @@ def _propagate(r, geometry, method, up, out, sig, parallel, min_range_m):
         rm = r.copy()
         rp[:, k] += h
         rm[:, k] -= h
-        op = _run(rp, geometry, method, up, math.inf, parallel, sig, min_range_m)
-        om = _run(rm, geometry, method, up, math.inf, parallel, sig, min_range_m)
+        op = _run(rp, geometry, method, up, math.inf, parallel, sig, min_range_m, max_range_m)
+        om = _run(rm, geometry, method, up, math.inf, parallel, sig, min_range_m, max_range_m)
         jac[:, :, k] = (op["direction"] - om["direction"]) / (2 * h)
         jr[:, k] = (op["range_m"] - om["range_m"]) / (2 * h)
     az, el = out["azimuth"], out["elevation"]

@@ -18,6 +18,7 @@ import pytest
 import solver_reference as ref
 
 from solver import angular_rms_bound, regular_tetrahedron, solve
+from solver.flags import FARFIELD_FALLBACK
 
 G = regular_tetrahedron(0.5)
 P = G.positions_m
@@ -79,3 +80,37 @@ def test_near_field_crlb_reference_against_the_far_field_bound():
     assert ref.near_field_crlb(1.5 * u, P, SIGMA_M) != pytest.approx(far, rel=1e-3)
     assert ref.near_field_crlb(1e4 * u, P, SIGMA_M) >= far * (1 - 1e-6)
 
+
+
+def _rms_max_range(p, max_range_m, seed=62, trials=TRIALS):
+    rng = np.random.default_rng(seed)
+    r = ref.spherical(p, P)[None, :] + rng.normal(scale=SIGMA_M, size=(trials, 4))
+    sol = solve(r, G, "exact", sigma_m=SIGMA_M, min_range_m=MIN_RANGE_M, max_range_m=max_range_m)
+    return float(np.sqrt(np.mean(ref.angle_between(sol.direction, ref.unit(p)) ** 2))), sol
+
+
+@pytest.mark.parametrize("range_m,az_deg,el_deg,without_min,with_max",
+                         [(1.5, 90.0, 20.0, 10.0, 2.5), (5.0, 190.0, 20.0, 3.0, 1.3)])
+def test_max_range_rules_out_the_far_field(range_m, az_deg, el_deg, without_min, with_max):
+    """Where a near source fits barely better than a plane wave (benchmark part 1's worst
+    points), the solver keeps the far-field fit and its curvature bias; a known maximum
+    range rules the far field out and brings the error near the bound."""
+    p = range_m * ref.direction(math.radians(az_deg), math.radians(el_deg))
+    bound = ref.near_field_crlb(p, P, SIGMA_M)
+    free, _ = _rms_max_range(p, math.inf)
+    held, sol = _rms_max_range(p, 10.0)
+    print(f"{range_m} m az {az_deg} el {el_deg}: RMS / CRLB {free / bound:.2f} without max_range_m, "
+          f"{held / bound:.2f} with 10 m")
+    assert free > without_min * bound  # the bias is there without the prior ...
+    assert held < with_max * bound  # ... and gone with it
+    assert np.mean(np.asarray(sol.flags) & FARFIELD_FALLBACK > 0) < 0.01
+
+
+def test_max_range_keeps_far_sources_flagged_and_checks_its_argument():
+    u = ref.direction(0.3, 0.2)
+    sol = solve(ref.plane_wave(u, P), G, "exact", sigma_m=SIGMA_M, max_range_m=10.0)
+    assert sol.flags & FARFIELD_FALLBACK and not np.isfinite(sol.range_m)  # nothing within 10 m fits
+    with pytest.raises(ValueError, match="max_range_m must be a distance in metres above min_range_m"):
+        solve(ref.plane_wave(u, P), G, "exact", min_range_m=2.0, max_range_m=1.0)
+    with pytest.raises(ValueError, match="max_range_m"):
+        solve(ref.plane_wave(u, P), G, "exact", max_range_m=float("nan"))
