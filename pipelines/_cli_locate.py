@@ -67,6 +67,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-range-m", type=float, default=0.0,
                    help="exact method: ignore solutions nearer than this many metres (removes the "
                         "second solution four sensors often allow near the array)")
+    p.add_argument("--max-range-m", type=float, default=math.inf,
+                   help="exact method: the source is within this many metres (a room, a tank): the far "
+                        "field is ruled out, so a near source is never taken for a plane wave (default: no limit)")
     p.add_argument("--height-sign", type=int, choices=(-1, 1),
                    help="degraded (3-channel) mode: +1 if the source is above the array, -1 below; "
                         "picks one of the two mirror solutions")
@@ -88,6 +91,7 @@ def options_from_args(args) -> LocateOptions:
         carrier_hz=args.carrier_hz,
         edge_window_s=args.edge_window_s,
         min_range_m=args.min_range_m,
+        max_range_m=args.max_range_m,
         height_sign=args.height_sign,
     )
 

@@ -99,6 +99,9 @@ class LocateOptions:
         ``edge_window_s``); end it before the first reflection.
     min_range_m : float >= 0
         ``exact``: sources nearer than this are not considered.
+    max_range_m : float > min_range_m, or inf
+        ``exact``: the source is known to be within this distance (a room, a
+        tank): the far field is ruled out (``solver.solve``'s ``max_range_m``).
     height_sign : {None, +1, -1}
         Degraded (three-sensor) mode: the source is above (+1) or below (-1)
         the array; picks one of the two mirror solutions.
@@ -118,6 +121,7 @@ class LocateOptions:
     edge_adaptive: bool = True
     broadband_window_s: float | None = None
     min_range_m: float = 0.0
+    max_range_m: float = math.inf
     height_sign: int | None = None
 
     def __post_init__(self):
@@ -136,6 +140,9 @@ class LocateOptions:
             raise LocateError(f"limiter must be hard or soft; got {self.limiter!r}")
         if self.weighting not in dsp.WEIGHTINGS:
             raise LocateError(f"weighting must be one of {', '.join(dsp.WEIGHTINGS)}; got {self.weighting!r}")
+        if not (self.min_range_m >= 0 and self.max_range_m > self.min_range_m):
+            raise LocateError(f"ranges must be 0 <= --min-range-m < --max-range-m (metres); got "
+                              f"{self.min_range_m:g} and {self.max_range_m:g}")
 
 
 @dataclass
@@ -599,7 +606,8 @@ class BlockCore:
         idx = np.nonzero(use)[0]
         g = o.geometry if len(idx) == o.geometry.n_sensors else o.geometry.subset(idx)
         method = o.method if (o.method != "simplex" or g.is_regular_tetrahedron) else "farfield"
-        s = solver.solve_delays(delays_s, g, o.speed_m_s, method, sigma_s=sigma_s, min_range_m=o.min_range_m)
+        s = solver.solve_delays(delays_s, g, o.speed_m_s, method, sigma_s=sigma_s, min_range_m=o.min_range_m,
+                                max_range_m=o.max_range_m)
         return method, s
 
     @staticmethod

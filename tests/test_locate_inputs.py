@@ -212,3 +212,11 @@ def test_plot_is_written(tmp_path, capture, capsys):
     png = tmp_path / "out.png"
     assert cli.main(["locate", p, "--array", ARRAY, "--speed-m-s", str(C), "--plot", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_range_limits(tmp_path, capture):
+    p = _write(tmp_path / "ok.wav", capture)
+    code, _, err = _locate(p, "--method", "exact", "--min-range-m", "3", "--max-range-m", "2")
+    _clean_error("--min-range-m < --max-range-m", code, err)
+    code, out, err = _locate(p, "--method", "exact", "--max-range-m", "50", "--json")
+    assert code == 0, err
