@@ -390,7 +390,8 @@ def findings(res: dict) -> list[str]:
                         f"{med[int(np.argmax(re_))]:.2f}x what the bound implies): there the near solution fits "
                         "the range differences better than a plane wave only by about what noise gives a far "
                         "source, so the solver keeps the far-field fit and its curvature bias (with noise-free "
-                        "delays too); the CRLB is that of an estimator told that the source is near."))
+                        "delays too); the CRLB is that of an estimator told that the source is near, which "
+                        "solver.solve's max_range_m (tetraloc locate --max-range-m) does."))
     p = res.get("pipeline")
     if p:
         for k in _pipeline_cases(p):
