@@ -760,6 +760,31 @@ def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax,
     out_stats[3] = count
 
 
+def _sos_init(zi0, ext, i, z):
+    """Initial states of the cascade: ``zi0`` scaled by each channel's sample ``ext[i]``."""
+    for s in range(zi0.shape[0]):
+        for k in range(z.shape[2]):
+            z[s, 0, k] = zi0[s, 0] * ext[i, k]
+            z[s, 1, k] = zi0[s, 1] * ext[i, k]
+
+
+def _sos_step(sos, z, cur):
+    """One sample of every channel (``cur``, in place) through the biquad cascade, states ``z``
+    (scipy's sosfilt, direct form II transposed)."""
+    for s in range(sos.shape[0]):
+        b0 = sos[s, 0]
+        b1 = sos[s, 1]
+        b2 = sos[s, 2]
+        a1 = sos[s, 4]
+        a2 = sos[s, 5]
+        for k in range(cur.shape[0]):
+            xc = cur[k]
+            xn = b0 * xc + z[s, 0, k]
+            z[s, 0, k] = b1 * xc - a1 * xn + z[s, 1, k]
+            z[s, 1, k] = b2 * xc - a2 * xn
+            cur[k] = xn
+
+
 def _sosfiltfilt(sos, zi0, x, padlen, ext, out):
     """Forward-backward second-order-section filter of every channel, as ``scipy.signal.sosfiltfilt``.
 
@@ -788,47 +813,19 @@ def _sosfiltfilt(sos, zi0, x, padlen, ext, out):
     z = np.empty((ns, 2, m))
     cur = np.empty(m)
     # forward, in place on ext
-    for s in range(ns):
-        for k in range(m):
-            z[s, 0, k] = zi0[s, 0] * ext[0, k]
-            z[s, 1, k] = zi0[s, 1] * ext[0, k]
+    _sos_init(zi0, ext, 0, z)
     for i in range(ne):
         for k in range(m):
             cur[k] = ext[i, k]
-        for s in range(ns):
-            b0 = sos[s, 0]
-            b1 = sos[s, 1]
-            b2 = sos[s, 2]
-            a1 = sos[s, 4]
-            a2 = sos[s, 5]
-            for k in range(m):
-                xc = cur[k]
-                xn = b0 * xc + z[s, 0, k]
-                z[s, 0, k] = b1 * xc - a1 * xn + z[s, 1, k]
-                z[s, 1, k] = b2 * xc - a2 * xn
-                cur[k] = xn
+        _sos_step(sos, z, cur)
         for k in range(m):
             ext[i, k] = cur[k]
     # backward from the end; keep the middle N samples
-    for s in range(ns):
-        for k in range(m):
-            z[s, 0, k] = zi0[s, 0] * ext[ne - 1, k]
-            z[s, 1, k] = zi0[s, 1] * ext[ne - 1, k]
+    _sos_init(zi0, ext, ne - 1, z)
     for i in range(ne - 1, padlen - 1, -1):
         for k in range(m):
             cur[k] = ext[i, k]
-        for s in range(ns):
-            b0 = sos[s, 0]
-            b1 = sos[s, 1]
-            b2 = sos[s, 2]
-            a1 = sos[s, 4]
-            a2 = sos[s, 5]
-            for k in range(m):
-                xc = cur[k]
-                xn = b0 * xc + z[s, 0, k]
-                z[s, 0, k] = b1 * xc - a1 * xn + z[s, 1, k]
-                z[s, 1, k] = b2 * xc - a2 * xn
-                cur[k] = xn
+        _sos_step(sos, z, cur)
         if i < padlen + n:
             for k in range(m):
                 out[i - padlen, k] = cur[k]
@@ -940,6 +937,8 @@ _interp_corr = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_cor
 _even_step = njit(fastmath=FASTMATH, cache=CACHE)(_even_step)
 _interp_corr4 = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_corr4)
 _scot_channels = njit(fastmath=FASTMATH, cache=CACHE)(_scot_channels)
+_sos_init = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_sos_init)
+_sos_step = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_sos_step)
 
 health_stats = _compile(_health_stats)
 detect_onsets = _compile(_detect_onsets)
