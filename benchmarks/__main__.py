@@ -484,27 +484,19 @@ def main(argv=None) -> int:
 
     res = {"quick": args.quick, "machine": machine(args.core), "timings_s": {}}
     log(f"machine: {res['machine']['cpu']}, core {args.core}")
-    if 1 in parts:
-        from benchmarks import crlb
+    from benchmarks import crlb, peers, pipeline_bound
+
+    accuracy = ((1, "crlb", crlb, "solvers vs CRLB", lambda: crlb.run(quick=args.quick)),
+                (2, "pipeline", pipeline_bound, "pipeline vs CRLB", lambda: pipeline_bound.run(quick=args.quick)),
+                (3, "peers", peers, "pyroomacoustics peers", lambda: peers.run(quick=args.quick, log=log)))
+    for part, key, module, title, run in accuracy:
+        if part not in parts:
+            continue
         t = time.perf_counter()
-        res["crlb"] = crlb.run(quick=args.quick)
-        crlb.plot(res["crlb"], os.path.join(args.out, "crlb.png"))
-        res["timings_s"]["crlb"] = time.perf_counter() - t
-        log("part 1 (solvers vs CRLB) done")
-    if 2 in parts:
-        from benchmarks import pipeline_bound
-        t = time.perf_counter()
-        res["pipeline"] = pipeline_bound.run(quick=args.quick)
-        pipeline_bound.plot(res["pipeline"], os.path.join(args.out, "pipeline.png"))
-        res["timings_s"]["pipeline"] = time.perf_counter() - t
-        log("part 2 (pipeline vs CRLB) done")
-    if 3 in parts:
-        from benchmarks import peers
-        t = time.perf_counter()
-        res["peers"] = peers.run(quick=args.quick, log=log)
-        peers.plot(res["peers"], os.path.join(args.out, "peers.png"))
-        res["timings_s"]["peers"] = time.perf_counter() - t
-        log("part 3 (pyroomacoustics peers) done")
+        res[key] = run()
+        module.plot(res[key], os.path.join(args.out, f"{key}.png"))
+        res["timings_s"][key] = time.perf_counter() - t
+        log(f"part {part} ({title}) done")
     if 4 in parts:
         t = time.perf_counter()
         res["speed"] = speed(args.quick, args.core, log)
