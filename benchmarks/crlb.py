@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-import solver
+from tetraloc import solver
 
 EDGE_M = 0.5
 #: Range-difference noise, metres (about 1 us of delay in air).

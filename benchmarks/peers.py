@@ -74,7 +74,7 @@ def _peer(name, x, g, grid_deg, fs, refine_deg=0.25):
 
 def locate_continuous(x, g, fs):
     """tetraloc without onset gating: continuous mode, 0.1 s blocks, the band given, exact solver."""
-    from pipelines.locate import BlockCore, LocateOptions
+    from tetraloc.pipelines.locate import BlockCore, LocateOptions
 
     o = LocateOptions(g, 343.0, mode="continuous", method="exact", band_hz=FREQ_RANGE, block_s=0.1)
     core = BlockCore(o, fs, x.shape[1], "continuous")

@@ -56,9 +56,9 @@ import math
 
 import numpy as np
 
-import solver
-from pipelines.locate import BlockCore, LocateOptions
-from pipelines.simulate import BandNoise, Ping, simulate_capture
+from tetraloc import solver
+from tetraloc.pipelines.locate import BlockCore, LocateOptions
+from tetraloc.pipelines.simulate import BandNoise, Ping, simulate_capture
 
 M = 4
 FLOOR = 1.5

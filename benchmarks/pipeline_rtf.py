@@ -123,9 +123,9 @@ def worker(kind: str, case: str, path: str, warm: str) -> None:
             wall = time.perf_counter() - t0
         out = {"wall_s": wall, "estimates": 0, "ok": 0, "frames": frames}
     else:
-        import solver
-        from pipelines.files import locate_file
-        from pipelines.locate import LocateOptions
+        from tetraloc import solver
+        from tetraloc.pipelines.files import locate_file
+        from tetraloc.pipelines.locate import LocateOptions
 
         opts = LocateOptions(geometry=solver.load_array(c["array"]), speed_m_s=c["speed_m_s"],
                              mode=c["mode"])
@@ -154,7 +154,7 @@ def _worker_run(kind: str, case: str, path: str, warm: str) -> dict:
 
 def _tetraloc() -> list[str]:
     exe = shutil.which("tetraloc")
-    return [exe] if exe else [sys.executable, "-m", "pipelines"]
+    return [exe] if exe else [sys.executable, "-m", "tetraloc"]
 
 
 def cpu_name() -> str:

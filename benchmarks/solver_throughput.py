@@ -24,8 +24,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-import solver  # noqa: E402
-from solver._solve import _prepared  # noqa: E402
+from tetraloc import solver  # noqa: E402
+from tetraloc.solver._solve import _prepared  # noqa: E402
 
 
 def _best_time(fn, repeat: int) -> float:

@@ -43,8 +43,8 @@ PERIOD_S = 0.05
 
 
 def _capture(n_pings: int, seed: int = 0):
-    import solver
-    from pipelines import sonar as S
+    from tetraloc import solver
+    from tetraloc.pipelines import sonar as S
 
     g = solver.regular_tetrahedron(0.5)
     pulse = S.make_pulse("chirp", FS, 0.002, 20_000.0, 60_000.0)
@@ -61,8 +61,8 @@ def _capture(n_pings: int, seed: int = 0):
 
 
 def _stages(proc, x, n_pings):
-    import dsp
-    from pipelines.sonar import solve_round_trip
+    from tetraloc import dsp
+    from tetraloc.pipelines.sonar import solve_round_trip
 
     t = {"matched filter": 0.0, "detection": 0.0, "association": 0.0, "solve": 0.0}
     n = proc.n
@@ -97,7 +97,7 @@ def main() -> None:
         pass
     import soundfile as sf
 
-    from pipelines import sonar as S
+    from tetraloc.pipelines import sonar as S
 
     g, pulse, x = _capture(args.pings)
     opts = S.SonarOptions(geometry=g, speed_m_s=C, period_s=PERIOD_S)

@@ -50,9 +50,9 @@ def main() -> int:
     import jack_rig
     import numpy as np
 
-    import solver
-    from pipelines import simulate as S
-    from pipelines.locate import LocateOptions
+    from tetraloc import solver
+    from tetraloc.pipelines import simulate as S
+    from tetraloc.pipelines.locate import LocateOptions
 
     fs = 48_000
     cap = S.simulate_capture("tetra:0.1", 343.0, S.BandNoise(300.0, 12_000.0), azimuth=math.radians(60),
@@ -67,7 +67,7 @@ def main() -> int:
                               env=srv.env(), stdout=subprocess.PIPE, text=True)
     try:
         assert feeder.stdout.readline().startswith("ready")
-        from pipelines.stream import LiveStream, warmup
+        from tetraloc.pipelines.stream import LiveStream, warmup
 
         opts = LocateOptions(solver.load_array("tetra:0.1"), 343.0, mode="continuous")
         warmup(opts, fs, 4)  # as LiveStream.start does; outside the timed part

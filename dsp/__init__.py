@@ -42,7 +42,7 @@ Fusion      :func:`fuse_pair_delays` -- six pair delays to four channel
 
 A broadband block, end to end::
 
-    import dsp
+    from tetraloc import dsp
     x = dsp.bandpass(dsp.remove_dc(block), fs_hz, 300.0, 12_000.0)
     pd = dsp.pair_delays(x, fs_hz, max_lag_s=dsp.pair_max_lags_s(pos_m, c, margin_s=2 / fs_hz),
                          weighting="scot", band_hz=(300.0, 12_000.0))

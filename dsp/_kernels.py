@@ -14,9 +14,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from .._numba import njit
 
-from solver._config import CACHE, FASTMATH
+from .._numba import CACHE, FASTMATH
 
 
 def _health_stats(x, clip_level, out):

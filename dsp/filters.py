@@ -15,8 +15,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import signal
 
+from ..errors import InputError
 from . import _kernels as K
-from ._checks import check_block, check_fs, check_positive
+from .._validate import check_block, check_fs, check_positive
 
 __all__ = ["remove_dc", "design_bandpass", "bandpass", "StreamingBandpass"]
 
@@ -42,7 +43,7 @@ def remove_dc(block: ArrayLike, *, method: Literal["mean", "median"] = "mean") -
         return x - x.mean(axis=0, keepdims=True)
     if method == "median":
         return x - np.median(x, axis=0, keepdims=True)
-    raise ValueError(f"method must be 'mean' or 'median'; got {method!r}")
+    raise InputError(f"method must be 'mean' or 'median'; got {method!r}")
 
 
 def design_bandpass(
@@ -73,18 +74,18 @@ def _checked_design(fs_hz, low_hz, high_hz, order):
     fs = check_fs(fs_hz)
     nyq = fs / 2.0
     if int(order) != order or order < 1:
-        raise ValueError(f"order must be a positive integer; got {order!r}")
+        raise InputError(f"order must be a positive integer; got {order!r}")
     lo = None if low_hz is None else check_positive(low_hz, "low_hz", "Hz")
     hi = None if high_hz is None else check_positive(high_hz, "high_hz", "Hz")
     for name, v in (("low_hz", lo), ("high_hz", hi)):
         if v is not None and v >= nyq:
-            raise ValueError(
+            raise InputError(
                 f"{name} = {v:g} Hz is not below the Nyquist frequency {nyq:g} Hz of fs_hz = {fs:g}"
             )
     if lo is None and hi is None:
-        raise ValueError("give low_hz, high_hz or both (in Hz); both are None")
+        raise InputError("give low_hz, high_hz or both (in Hz); both are None")
     if lo is not None and hi is not None and not lo < hi:
-        raise ValueError(f"low_hz must be below high_hz; got low_hz={lo:g}, high_hz={hi:g}")
+        raise InputError(f"low_hz must be below high_hz; got low_hz={lo:g}, high_hz={hi:g}")
     return _design(fs, lo, hi, int(order))
 
 
@@ -189,7 +190,7 @@ class StreamingBandpass:
     ) -> None:
         self.sos = design_bandpass(fs_hz, low_hz, high_hz, order=order)
         if int(n_channels) != n_channels or n_channels < 1:
-            raise ValueError(f"n_channels must be a positive integer; got {n_channels!r}")
+            raise InputError(f"n_channels must be a positive integer; got {n_channels!r}")
         self.n_channels = int(n_channels)
         self.reset()
 
@@ -201,7 +202,7 @@ class StreamingBandpass:
         """Filter the next block, shape (n_samples, n_channels); returns the same shape."""
         x = check_block(block)
         if x.shape[1] != self.n_channels:
-            raise ValueError(
+            raise InputError(
                 f"block has {x.shape[1]} channels; this filter was made for {self.n_channels}"
             )
         y, self._zi = signal.sosfilt(self.sos, x, axis=0, zi=self._zi)

@@ -18,7 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import check_positions, check_speed
+from ..errors import InputError
+from .._validate import check_positions, check_speed
 from .gcc import channel_pairs
 
 __all__ = ["FusedDelays", "fuse_pair_delays", "loop_closures", "far_field_consistency"]
@@ -58,7 +59,7 @@ class FusedDelays:
 def _n_channels_for(n_pairs: int) -> int:
     m = int(round((1 + np.sqrt(1 + 8 * n_pairs)) / 2))
     if m * (m - 1) // 2 != n_pairs or m < 2:
-        raise ValueError(
+        raise InputError(
             f"got {n_pairs} pair delays; expected M (M - 1) / 2 of them for M channels "
             "(6 for a tetrahedron), in channel_pairs() order"
         )
@@ -183,16 +184,16 @@ def fuse_pair_delays(
     """
     d = np.asarray(pair_delays_s, dtype=np.float64)
     if d.ndim not in (1, 2):
-        raise ValueError(f"pair_delays_s has shape {d.shape}; expected (P,) or (N, P)")
+        raise InputError(f"pair_delays_s has shape {d.shape}; expected (P,) or (N, P)")
     m = _n_channels_for(d.shape[-1])
     if np.any(np.isinf(d)):
-        raise ValueError("pair_delays_s has inf values; use NaN to mark a missing pair")
+        raise InputError("pair_delays_s has inf values; use NaN to mark a missing pair")
     if weights is None:
         w = np.ones_like(d)
     else:
         w = np.broadcast_to(np.asarray(weights, dtype=np.float64), d.shape)
         if not np.all(np.isfinite(w)) or np.any(w < 0):
-            raise ValueError(f"weights must be finite and >= 0; got {np.asarray(weights).tolist()}")
+            raise InputError(f"weights must be finite and >= 0; got {np.asarray(weights).tolist()}")
     if weights is None and np.all(np.isfinite(d)):
         return _fuse_complete(d, m)
     pairs = channel_pairs(m)
@@ -242,7 +243,7 @@ def far_field_consistency(
     p = check_positions(positions_m)
     c = check_speed(speed_m_s)
     if tau.shape[-1] != p.shape[0]:
-        raise ValueError(
+        raise InputError(
             f"delays_s has {tau.shape[-1]} channels but positions_m has {p.shape[0]} sensors"
         )
     pinv = np.linalg.pinv(p - p.mean(axis=0))

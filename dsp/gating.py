@@ -21,8 +21,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import median_filter, uniform_filter1d
 
+from ..errors import InputError
 from . import _kernels as K
-from ._checks import check_block, check_fs, check_positive, check_window
+from .._validate import check_block, check_fs, check_positive, check_window
 
 __all__ = [
     "energy_envelope",
@@ -85,7 +86,7 @@ def energy_envelope(
     if method == "median":
         size = (L,) if p.ndim == 1 else (L, 1)
         return median_filter(p, size=size, mode="nearest")
-    raise ValueError(f"method must be 'mean' or 'median'; got {method!r}")
+    raise InputError(f"method must be 'mean' or 'median'; got {method!r}")
 
 
 def block_energy(block: ArrayLike, block_len: int) -> NDArray[np.float64]:
@@ -109,7 +110,7 @@ def block_energy(block: ArrayLike, block_len: int) -> NDArray[np.float64]:
     """
     x = check_block(block, require_finite=False)
     if int(block_len) != block_len or block_len < 1:
-        raise ValueError(f"block_len must be a positive integer number of samples; got {block_len!r}")
+        raise InputError(f"block_len must be a positive integer number of samples; got {block_len!r}")
     L = int(block_len)
     out = np.empty(x.shape[0] // L)
     K.block_energy(x, L, out)
@@ -181,7 +182,7 @@ def detect_pings(
             rearm_guard_s, "rearm_guard_s", "s", allow_zero=True
         )
         if guard >= per:
-            raise ValueError(
+            raise InputError(
                 f"rearm_guard_s = {guard:g} s must be shorter than period_s = {per:g} s"
             )
         period_n = max(1, _samples(per, fs))
@@ -259,7 +260,7 @@ def first_arrivals(
     else:
         lv = np.broadcast_to(np.asarray(level, dtype=np.float64), (x.shape[1],)).copy()
         if not np.all(np.isfinite(lv)) or np.any(lv <= 0):
-            raise ValueError(f"level must be positive powers per channel; got {lv.tolist()}")
+            raise InputError(f"level must be positive powers per channel; got {lv.tolist()}")
     if peak_db is not None:
         rel = check_positive(peak_db, "peak_db", "dB")
         lv = np.maximum(lv, env[s:e].max() * 10.0 ** (-rel / 10.0))
@@ -268,7 +269,7 @@ def first_arrivals(
     if mode == "edge":
         return t
     if mode != "zero_crossing":
-        raise ValueError(f"mode must be 'edge' or 'zero_crossing'; got {mode!r}")
+        raise InputError(f"mode must be 'edge' or 'zero_crossing'; got {mode!r}")
     z = np.empty(x.shape[1])
     K.zero_crossings_after(x, t, e, z)
     return z
@@ -343,7 +344,7 @@ def gate_window(
     fs = check_fs(fs_hz)
     f = float(first_sample)
     if not np.isfinite(f):
-        raise ValueError(f"first_sample must be a finite sample index; got {first_sample!r}")
+        raise InputError(f"first_sample must be a finite sample index; got {first_sample!r}")
     tr = check_positive(max_transit_s, "max_transit_s", "s", allow_zero=True)
     mg = check_positive(margin_s, "margin_s", "s", allow_zero=True)
     wn = check_positive(window_s, "window_s", "s", allow_zero=True)

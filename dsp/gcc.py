@@ -34,8 +34,9 @@ from scipy import fft as sfft
 from scipy import signal
 from scipy.ndimage import uniform_filter1d
 
+from ..errors import InputError
 from . import _kernels as K
-from ._checks import check_block, check_fs, check_positions, check_signal, check_speed
+from .._validate import check_block, check_fs, check_positions, check_signal, check_speed
 
 __all__ = [
     "Weighting",
@@ -76,7 +77,7 @@ def channel_pairs(n_channels: int) -> NDArray[np.intp]:
     [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]
     """
     if int(n_channels) != n_channels or n_channels < 2:
-        raise ValueError(f"n_channels must be an integer >= 2; got {n_channels!r}")
+        raise InputError(f"n_channels must be an integer >= 2; got {n_channels!r}")
     i, j = np.triu_indices(int(n_channels), 1)
     return np.stack([i, j], axis=1).astype(np.intp)
 
@@ -104,7 +105,7 @@ def pair_max_lags_s(
     c = check_speed(speed_m_s)
     m = float(margin_s)
     if not np.isfinite(m) or m < 0:
-        raise ValueError(f"margin_s must be a finite time >= 0 in seconds; got {margin_s!r}")
+        raise InputError(f"margin_s must be a finite time >= 0 in seconds; got {margin_s!r}")
     pr = channel_pairs(p.shape[0])
     return np.linalg.norm(p[pr[:, 0]] - p[pr[:, 1]], axis=1) / c + m
 
@@ -139,7 +140,7 @@ class PairDelays:
 def _check_weighting(weighting: str) -> str:
     w = "none" if weighting == "cc" else weighting
     if w not in WEIGHTINGS:
-        raise ValueError(
+        raise InputError(
             f"weighting must be one of {', '.join(WEIGHTINGS)} (or 'cc' for none); got {weighting!r}"
         )
     return w
@@ -151,9 +152,9 @@ def _band_mask(freqs_hz, band_hz, fs):
     try:
         lo, hi = (float(v) for v in band_hz)
     except (TypeError, ValueError):
-        raise TypeError(f"band_hz must be (low_hz, high_hz); got {band_hz!r}") from None
+        raise InputError(f"band_hz must be (low_hz, high_hz); got {band_hz!r}") from None
     if not (0.0 <= lo < hi <= fs / 2.0):
-        raise ValueError(
+        raise InputError(
             f"band_hz must satisfy 0 <= low < high <= fs/2 = {fs / 2:g} Hz; got {band_hz!r}"
         )
     return (freqs_hz >= lo) & (freqs_hz <= hi)
@@ -209,12 +210,12 @@ def _lag_bounds(max_lag_s, n_pairs, fs, n):
     if b.ndim == 0:
         b = np.full(n_pairs, float(b))
     if b.shape != (n_pairs,):
-        raise ValueError(
+        raise InputError(
             f"max_lag_s must be a scalar or one bound per pair ({n_pairs}); got shape {b.shape} "
             "(pair_max_lags_s() gives the geometric bounds)"
         )
     if not np.all(np.isfinite(b)) or np.any(b < 0):
-        raise ValueError(f"max_lag_s must be finite times >= 0 in seconds; got {b.tolist()}")
+        raise InputError(f"max_lag_s must be finite times >= 0 in seconds; got {b.tolist()}")
     return np.minimum(b * fs, float(n - 1))
 
 
@@ -261,7 +262,7 @@ def _delays_from_spectra(psi, nfft, lag_bounds, refine):
             tau0, lo, hi, _REFINE_ITERS, tau, val,
         )
     else:
-        raise ValueError(f"refine must be 'sinc', 'parabolic' or 'none'; got {refine!r}")
+        raise InputError(f"refine must be 'sinc', 'parabolic' or 'none'; got {refine!r}")
     at_bound = np.abs(tau) >= lag_bounds - 1e-9
     return tau, val / norm, at_bound
 
@@ -337,9 +338,9 @@ def _taper(taper, n):
     try:
         a = float(taper)
     except (TypeError, ValueError):
-        raise TypeError(f"taper must be a fraction in [0, 1]; got {taper!r}") from None
+        raise InputError(f"taper must be a fraction in [0, 1]; got {taper!r}") from None
     if not 0.0 <= a <= 1.0:
-        raise ValueError(f"taper must be a fraction of the block in [0, 1]; got {taper!r}")
+        raise InputError(f"taper must be a fraction of the block in [0, 1]; got {taper!r}")
     return signal.windows.tukey(n, a) if a > 0 else np.ones(n)
 
 
@@ -347,7 +348,7 @@ def _smooth_bins(smooth_bins, nfft, n):
     if smooth_bins is None:
         return 2 * int(np.ceil(4.0 * nfft / n)) + 1  # about 8 independent cells of the block
     if int(smooth_bins) != smooth_bins or smooth_bins < 1:
-        raise ValueError(f"smooth_bins must be a positive integer; got {smooth_bins!r}")
+        raise InputError(f"smooth_bins must be a positive integer; got {smooth_bins!r}")
     return int(smooth_bins)
 
 
@@ -484,7 +485,7 @@ def gcc_delay(
     a = check_signal(x, "x", 4)
     b = check_signal(y, "y", 4)
     if a.shape != b.shape:
-        raise ValueError(f"x and y must have the same length; got {a.shape[0]} and {b.shape[0]}")
+        raise InputError(f"x and y must have the same length; got {a.shape[0]} and {b.shape[0]}")
     r = pair_delays(
         np.stack([a, b], axis=1), fs_hz, max_lag_s=max_lag_s, weighting=weighting,
         band_hz=band_hz, refine=refine, taper=taper,
@@ -528,10 +529,10 @@ def gcc(
     a = check_signal(x, "x", 4)
     b = check_signal(y, "y", 4)
     if a.shape != b.shape:
-        raise ValueError(f"x and y must have the same length; got {a.shape[0]} and {b.shape[0]}")
+        raise InputError(f"x and y must have the same length; got {a.shape[0]} and {b.shape[0]}")
     fs = check_fs(fs_hz)
     if int(upsample) != upsample or upsample < 1:
-        raise ValueError(f"upsample must be a positive integer; got {upsample!r}")
+        raise InputError(f"upsample must be a positive integer; got {upsample!r}")
     n = a.shape[0]
     nfft = sfft.next_fast_len(2 * n - 1, real=True)
     X = sfft.rfft(np.stack([a, b], axis=1) * _taper(taper, n)[:, None], nfft, axis=0)

@@ -8,8 +8,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..errors import InputError
 from . import _kernels as K
-from ._checks import check_block, check_positive
+from .._validate import check_block, check_positive
 
 __all__ = ["ChannelHealth", "channel_health"]
 
@@ -85,9 +86,9 @@ def channel_health(
     x = check_block(block, require_finite=False)
     fs = check_positive(full_scale, "full_scale", "sample units")
     if not 0.0 <= float(clip_tol) < 1.0:
-        raise ValueError(f"clip_tol must be in [0, 1); got {clip_tol!r}")
+        raise InputError(f"clip_tol must be in [0, 1); got {clip_tol!r}")
     if not 0.0 <= float(max_clip_fraction) <= 1.0:
-        raise ValueError(f"max_clip_fraction must be in [0, 1]; got {max_clip_fraction!r}")
+        raise InputError(f"max_clip_fraction must be in [0, 1]; got {max_clip_fraction!r}")
     dead_abs = check_positive(dead_rms, "dead_rms", "sample units", allow_zero=True)
     rel = check_positive(dead_rel_db, "dead_rel_db", "dB")
     stats = np.empty((x.shape[1], 5))

@@ -14,7 +14,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import check_block, check_positive
+from ..errors import InputError
+from .._validate import check_block, check_positive
 
 __all__ = ["LimiterMode", "limit", "robust_scale"]
 
@@ -74,7 +75,7 @@ def limit(
     """
     x = check_block(block, allow_complex=True)
     if mode not in ("hard", "soft"):
-        raise ValueError(f"mode must be 'hard' or 'soft'; got {mode!r}")
+        raise InputError(f"mode must be 'hard' or 'soft'; got {mode!r}")
     cplx = np.iscomplexobj(x)
     mag = np.abs(x)
     if mode == "hard":
@@ -90,7 +91,7 @@ def limit(
     else:
         s = np.broadcast_to(np.asarray(scale, dtype=np.float64), (x.shape[1],)).copy()
         if not np.all(np.isfinite(s)) or np.any(s < 0):
-            raise ValueError(f"scale must be finite amplitudes >= 0 per channel; got {s.tolist()}")
+            raise InputError(f"scale must be finite amplitudes >= 0 per channel; got {s.tolist()}")
     s = np.where(s > 0.0, s, 1.0)  # constant channel: any scale gives 0 out
     if cplx:
         out = np.zeros_like(x)

@@ -30,8 +30,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..errors import InputError
 from . import _kernels as K
-from ._checks import (
+from .._validate import (
     check_block,
     check_fs,
     check_positions,
@@ -99,9 +100,9 @@ def baseband(
     f0 = check_positive(carrier_hz, "carrier_hz", "Hz")
     bw = check_positive(bandwidth_hz, "bandwidth_hz", "Hz")
     if f0 >= fs / 2:
-        raise ValueError(f"carrier_hz = {f0:g} Hz must be below fs_hz / 2 = {fs / 2:g} Hz")
+        raise InputError(f"carrier_hz = {f0:g} Hz must be below fs_hz / 2 = {fs / 2:g} Hz")
     if bw / 2 >= min(f0, fs / 2 - f0):
-        raise ValueError(
+        raise InputError(
             f"bandwidth_hz = {bw:g} Hz is too wide for a carrier at {f0:g} Hz sampled at {fs:g} Hz; "
             f"keep it below {2 * min(f0, fs / 2 - f0):g} Hz"
         )
@@ -124,7 +125,7 @@ def baseband(
 def _check_bb(bb) -> NDArray[np.complex128]:
     b = check_block(bb, name="baseband", allow_complex=True, min_channels=2)
     if not np.iscomplexobj(b):
-        raise TypeError("baseband must be complex (the output of dsp.baseband)")
+        raise InputError("baseband must be complex (the output of dsp.baseband)")
     return b
 
 
@@ -232,7 +233,7 @@ def leading_edge_times(
     b = _check_bb(bb)
     s, e = check_window(start, stop, b.shape[0])
     if not 0.0 < float(fraction) < 1.0:
-        raise ValueError(f"fraction must be in (0, 1); got {fraction!r}")
+        raise InputError(f"fraction must be in (0, 1); got {fraction!r}")
     mag = np.abs(b)
     p0 = s if plateau_from is None else min(max(int(plateau_from), s), e - 1)
     plateau = np.percentile(mag[p0:e], 90.0, axis=0)
@@ -327,12 +328,12 @@ def resolve_cycles(
     fine = np.asarray(phase_delays_s, dtype=np.float64)
     coarse = np.asarray(coarse_delays_s, dtype=np.float64)
     if fine.ndim != 1 or coarse.shape != fine.shape:
-        raise ValueError(
+        raise InputError(
             f"phase_delays_s and coarse_delays_s must both have shape (M,); got {fine.shape} "
             f"and {coarse.shape}"
         )
     if not (np.all(np.isfinite(fine)) and np.all(np.isfinite(coarse))):
-        raise ValueError(
+        raise InputError(
             f"delays must be finite; got phase {fine.tolist()} and coarse {coarse.tolist()} "
             "(NaN coarse delays mean no leading edge was found in the gate)"
         )
@@ -346,7 +347,7 @@ def resolve_cycles(
     mg = period / 10.0 if margin_s is None else check_positive(margin_s, "margin_s", "s", allow_zero=True)
     m = fine.shape[0]
     if m > 8:
-        raise ValueError(f"resolve_cycles searches all cycle vectors; {m} channels is too many (<= 8)")
+        raise InputError(f"resolve_cycles searches all cycle vectors; {m} channels is too many (<= 8)")
     dist = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
     bound = dist / c + mg
     pinv = np.ascontiguousarray(np.linalg.pinv(p - p.mean(axis=0)))
@@ -492,7 +493,7 @@ def pinger_delays(
         t = np.empty(x.shape[1])
         K.first_crossings(np.ascontiguousarray(pw), level, s0, e0, t)
         if not np.any(np.isfinite(t)):
-            raise ValueError(
+            raise InputError(
                 f"no channel rose {thr:g} dB above its noise floor in samples [{s0}, {e0}); "
                 "lower threshold_db or check the carrier frequency and the gain"
             )

@@ -35,7 +35,8 @@ import scipy.fft as sfft
 from scipy.ndimage import maximum_filter1d
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import check_block, check_fs, check_positive, check_signal
+from ..errors import InputError
+from .._validate import check_block, check_fs, check_positive, check_signal
 
 __all__ = [
     "MatchedFilter",
@@ -58,7 +59,7 @@ CFAR_MODES: tuple[str, ...] = ("ca", "go", "so")
 def _check_pulse(pulse: ArrayLike) -> NDArray[np.float64]:
     p = check_signal(pulse, "pulse", min_samples=2)
     if not np.any(p):
-        raise ValueError("pulse is all zeros; a matched filter needs a non-silent template")
+        raise InputError("pulse is all zeros; a matched filter needs a non-silent template")
     return p
 
 
@@ -92,7 +93,7 @@ class MatchedFilter:
         p = _check_pulse(pulse)
         n = int(n_samples)
         if n < 1:
-            raise ValueError(f"n_samples must be a positive number of samples; got {n_samples!r}")
+            raise InputError(f"n_samples must be a positive number of samples; got {n_samples!r}")
         self.pulse = p
         self.n_samples = n
         self.nfft = int(sfft.next_fast_len(n + p.size - 1, real=True))
@@ -106,7 +107,7 @@ class MatchedFilter:
     def __call__(self, block: ArrayLike) -> NDArray[np.complex128]:
         x = check_block(block, name="block", min_samples=1)
         if x.shape[0] != self.n_samples:
-            raise ValueError(
+            raise InputError(
                 f"block has {x.shape[0]} samples; this matched filter was made for {self.n_samples} "
                 "(make a MatchedFilter for that length)"
             )
@@ -145,7 +146,7 @@ def compressed_width_s(pulse: ArrayLike, fs_hz: float, level_db: float = -3.0) -
     fs = check_fs(fs_hz)
     lv = float(level_db)
     if not (math.isfinite(lv) and lv < 0):
-        raise ValueError(f"level_db must be a negative number of dB; got {level_db!r}")
+        raise InputError(f"level_db must be a negative number of dB; got {level_db!r}")
     env = autocorrelation_envelope(pulse)
     target = 10.0 ** (lv / 20.0)
     below = np.flatnonzero(env < target)
@@ -175,7 +176,7 @@ def cfar_alpha(n_cells: ArrayLike, pfa: float) -> NDArray[np.float64]:
     """
     p = float(pfa)
     if not (0.0 < p < 1.0):
-        raise ValueError(f"pfa must be a probability in (0, 1); got {pfa!r}")
+        raise InputError(f"pfa must be a probability in (0, 1); got {pfa!r}")
     n = np.maximum(np.asarray(n_cells, dtype=np.float64), 1.0)
     return n * np.expm1(-math.log(p) / n)
 
@@ -273,12 +274,12 @@ def cfar_threshold(
     one = pw.ndim == 1
     pw2 = pw[:, None] if one else pw
     if pw2.ndim != 2 or not np.all(np.isfinite(pw2)) or np.any(pw2 < 0):
-        raise ValueError("power must be a finite non-negative (n,) or (n, C) envelope")
+        raise InputError("power must be a finite non-negative (n,) or (n, C) envelope")
     if mode not in CFAR_MODES:
-        raise ValueError(f"unknown CFAR mode {mode!r}; choose one of {', '.join(CFAR_MODES)}")
+        raise InputError(f"unknown CFAR mode {mode!r}; choose one of {', '.join(CFAR_MODES)}")
     nt, ng = int(n_train), int(n_guard)
     if nt < 1 or ng < 0:
-        raise ValueError(f"need n_train >= 1 and n_guard >= 0 cells; got {n_train!r}, {n_guard!r}")
+        raise InputError(f"need n_train >= 1 and n_guard >= 0 cells; got {n_train!r}, {n_guard!r}")
     cpi = check_positive(cells_per_independent, "cells_per_independent", "samples")
     cpi = max(cpi, 1.0)
     if valid is None:
@@ -287,7 +288,7 @@ def cfar_threshold(
         w = np.asarray(valid, dtype=bool).reshape(pw2.shape).astype(np.float64)
     passes = int(censor_passes)
     if passes < 0:
-        raise ValueError(f"censor_passes must be >= 0; got {censor_passes!r}")
+        raise InputError(f"censor_passes must be >= 0; got {censor_passes!r}")
     thr = _cfar_pass(pw2, w, nt, ng, mode, cpi, pfa)
     for _ in range(passes):
         hot = (pw2 > thr).astype(np.uint8)
@@ -340,12 +341,12 @@ def refine_peaks(
     idx = np.asarray(index, dtype=np.int64).reshape(-1)
     ch = np.asarray(channel, dtype=np.int64).reshape(-1)
     if idx.shape != ch.shape:
-        raise ValueError(f"index and channel must have the same length; got {idx.shape} and {ch.shape}")
+        raise InputError(f"index and channel must have the same length; got {idx.shape} and {ch.shape}")
     if idx.size == 0:
         return np.zeros(0), np.zeros(0)
     n = zz.shape[0]
     if np.any((idx < 0) | (idx >= n)) or np.any((ch < 0) | (ch >= zz.shape[1])):
-        raise ValueError("peak index or channel outside the block")
+        raise InputError("peak index or channel outside the block")
     H, os_ = int(half_taps), int(oversample)
     taps = np.arange(-H, H + 1)
     grid = np.arange(-os_, os_ + 1) / os_

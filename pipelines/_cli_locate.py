@@ -6,7 +6,7 @@ import argparse
 import math
 import sys
 
-import solver
+from tetraloc import solver
 
 from .files import locate_file
 from .locate import Estimate, LocateError, LocateOptions

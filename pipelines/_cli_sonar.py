@@ -7,7 +7,7 @@ import math
 import os
 import sys
 
-import solver
+from tetraloc import solver
 
 __all__ = ["add_pulse", "add_sonar", "format_point_row", "POINT_TABLE_HEADER"]
 
@@ -69,7 +69,7 @@ def add_pulse(sub) -> None:
 
 
 def _cmd_pulse(args) -> int:
-    import dsp
+    from tetraloc import dsp
 
     from .sonar import make_pulse, write_pulse
 
@@ -96,7 +96,7 @@ def format_point_row(rec: dict) -> str:
 
 
 def add_sonar(sub) -> None:
-    from dsp import CFAR_MODES
+    from tetraloc.dsp import CFAR_MODES
 
     p = sub.add_parser(
         "sonar",

@@ -34,6 +34,9 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from tetraloc._validate import check_number
+from tetraloc.errors import InputError
+
 __all__ = [
     "Ping",
     "Chirp",
@@ -52,17 +55,6 @@ WindowName = Literal["tukey", "hann", "rect"]
 WINDOWS: tuple[str, ...] = ("tukey", "hann", "rect")
 #: Names accepted by ``tetraloc synth --signal``.
 SIGNAL_KINDS: tuple[str, ...] = ("ping", "chirp", "noise", "wav")
-
-
-def _finite(name: str, value: float, *, positive: bool = False, nonneg: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number; got {value!r}") from None
-    if not math.isfinite(v) or (positive and v <= 0) or (nonneg and v < 0):
-        need = "a finite positive" if positive else "a finite non-negative" if nonneg else "a finite"
-        raise ValueError(f"{name} must be {need} number; got {value!r}")
-    return v
 
 
 def pulse_window(x: ArrayLike, window: str = "tukey", taper: float = 0.1) -> NDArray[np.float64]:
@@ -91,7 +83,7 @@ def pulse_window(x: ArrayLike, window: str = "tukey", taper: float = 0.1) -> NDA
         edge = np.minimum(x, 1.0 - x)
         w = np.where(edge < h, 0.5 * (1.0 - np.cos(np.pi * np.clip(edge, 0.0, h) / h)), 1.0)
         return np.where(inside, w, 0.0)
-    raise ValueError(f"unknown pulse window {window!r}; choose one of {', '.join(WINDOWS)}")
+    raise InputError(f"unknown pulse window {window!r}; choose one of {', '.join(WINDOWS)}")
 
 
 @dataclass(frozen=True)
@@ -111,22 +103,22 @@ class _PulseTrain:
     continuous = False
 
     def __post_init__(self) -> None:
-        L = _finite("pulse length pulse_s (s)", self.pulse_s, positive=True)
-        T = _finite("repetition period period_s (s)", self.period_s, positive=True)
+        L = check_number(self.pulse_s, "pulse length pulse_s (s)", positive=True)
+        T = check_number(self.period_s, "repetition period period_s (s)", positive=True)
         if L > T:
-            raise ValueError(
+            raise InputError(
                 f"pulse length {L:g} s is longer than the repetition period {T:g} s; "
                 "shorten --pulse-s or lengthen --period-s"
             )
         if self.first_s is None:
             object.__setattr__(self, "first_s", 0.1 * T)
-        _finite("first pulse time first_s (s)", self.first_s)  # type: ignore[arg-type]
+        check_number(self.first_s, "first pulse time first_s (s)")  # type: ignore[arg-type]
         if self.window not in WINDOWS:
-            raise ValueError(f"unknown pulse window {self.window!r}; choose one of {', '.join(WINDOWS)}")
-        tp = _finite("Tukey taper fraction", self.taper, nonneg=True)
+            raise InputError(f"unknown pulse window {self.window!r}; choose one of {', '.join(WINDOWS)}")
+        tp = check_number(self.taper, "Tukey taper fraction", nonneg=True)
         if tp > 1.0:
-            raise ValueError(f"Tukey taper fraction must be in [0, 1]; got {tp!r}")
-        _finite("amplitude", self.amplitude, positive=True)
+            raise InputError(f"Tukey taper fraction must be in [0, 1]; got {tp!r}")
+        check_number(self.amplitude, "amplitude", positive=True)
 
     # -- gating -----------------------------------------------------------------
     def pulse_starts(self, t_lo: float, t_hi: float) -> NDArray[np.float64]:
@@ -164,7 +156,7 @@ class _PulseTrain:
         lobe = 2.0 / self.pulse_s
         top = self.max_frequency_hz()
         if top + lobe >= nyq:
-            raise ValueError(
+            raise InputError(
                 f"{self.kind} reaches {top:g} Hz (+{lobe:g} Hz main lobe of a {self.pulse_s:g} s pulse), "
                 f"at or above the Nyquist frequency {nyq:g} Hz of --fs {fs_hz:g}; "
                 f"use --fs above {2.0 * (top + lobe):g} Hz or a lower frequency"
@@ -216,7 +208,7 @@ class Ping(_PulseTrain):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _finite("ping carrier f0_hz (Hz)", self.f0_hz, positive=True)
+        check_number(self.f0_hz, "ping carrier f0_hz (Hz)", positive=True)
 
     def max_frequency_hz(self) -> float:
         return float(self.f0_hz)
@@ -240,8 +232,8 @@ class Chirp(_PulseTrain):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _finite("chirp start frequency f0_hz (Hz)", self.f0_hz, nonneg=True)
-        _finite("chirp end frequency f1_hz (Hz)", self.f1_hz, nonneg=True)
+        check_number(self.f0_hz, "chirp start frequency f0_hz (Hz)", nonneg=True)
+        check_number(self.f1_hz, "chirp end frequency f1_hz (Hz)", nonneg=True)
 
     def max_frequency_hz(self) -> float:
         return float(max(self.f0_hz, self.f1_hz))
@@ -269,15 +261,15 @@ class BandNoise:
     continuous = True
 
     def __post_init__(self) -> None:
-        lo = _finite("noise band lower edge (Hz)", self.lo_hz, nonneg=True)
-        hi = _finite("noise band upper edge (Hz)", self.hi_hz, positive=True)
+        lo = check_number(self.lo_hz, "noise band lower edge (Hz)", nonneg=True)
+        hi = check_number(self.hi_hz, "noise band upper edge (Hz)", positive=True)
         if hi <= lo:
-            raise ValueError(f"noise band must have lo < hi; got {lo:g}..{hi:g} Hz")
-        _finite("amplitude", self.amplitude, positive=True)
+            raise InputError(f"noise band must have lo < hi; got {lo:g}..{hi:g} Hz")
+        check_number(self.amplitude, "amplitude", positive=True)
 
     def check(self, fs_hz: float) -> None:
         if self.hi_hz >= 0.5 * fs_hz:
-            raise ValueError(
+            raise InputError(
                 f"noise band upper edge {self.hi_hz:g} Hz is at or above the Nyquist frequency "
                 f"{0.5 * fs_hz:g} Hz of --fs {fs_hz:g}; use --fs above {2 * self.hi_hz:g} Hz or a lower band"
             )
@@ -290,12 +282,12 @@ class BandNoise:
 
     def render(self, t0_s: float, n: int, fs_hz: float, rng: np.random.Generator | None = None) -> NDArray[np.float64]:
         if rng is None:
-            raise ValueError("band-limited noise needs a random generator (rng)")
+            raise InputError("band-limited noise needs a random generator (rng)")
         f = np.fft.rfftfreq(n, 1.0 / fs_hz)
         band = (f >= self.lo_hz) & (f <= self.hi_hz) & (f > 0) & (2 * np.arange(f.size) != n)
         nb = int(band.sum())
         if nb == 0:
-            raise ValueError(
+            raise InputError(
                 f"noise band {self.lo_hz:g}..{self.hi_hz:g} Hz holds no frequency of a {n}-sample grid; "
                 "widen the band or lengthen the capture"
             )
@@ -329,13 +321,13 @@ class Waveform:
     def __post_init__(self) -> None:
         x = np.ascontiguousarray(self.samples, dtype=np.float64)
         if x.ndim != 1 or x.size == 0:
-            raise ValueError(f"a source waveform must be one non-empty channel; got shape {x.shape}")
+            raise InputError(f"a source waveform must be one non-empty channel; got shape {x.shape}")
         if not np.all(np.isfinite(x)):
-            raise ValueError("the source waveform holds NaN or infinite samples")
+            raise InputError("the source waveform holds NaN or infinite samples")
         if not np.any(x):
-            raise ValueError("the source waveform is all zeros")
-        _finite("waveform sampling rate (Hz)", self.fs_hz, positive=True)
-        _finite("waveform start time start_s (s)", self.start_s)
+            raise InputError("the source waveform is all zeros")
+        check_number(self.fs_hz, "waveform sampling rate (Hz)", positive=True)
+        check_number(self.start_s, "waveform start time start_s (s)")
         x.setflags(write=False)
         object.__setattr__(self, "samples", x)
 
@@ -345,7 +337,7 @@ class Waveform:
 
     def check(self, fs_hz: float) -> None:
         if abs(fs_hz - self.fs_hz) > 1e-9 * fs_hz:
-            raise ValueError(
+            raise InputError(
                 f"the source waveform is sampled at {self.fs_hz:g} Hz but the capture at {fs_hz:g} Hz; "
                 "load it with load_waveform(path, fs_hz) to resample"
             )
@@ -391,14 +383,14 @@ def load_waveform(path: str | os.PathLike, fs_hz: float, *, start_s: float = 0.0
     except (sf.LibsndfileError, RuntimeError) as exc:
         raise OSError(f"source waveform {path!r} could not be read: {exc}") from None
     if x.shape[1] != 1:
-        raise ValueError(f"source waveform {path!r} has {x.shape[1]} channels; give a mono file")
+        raise InputError(f"source waveform {path!r} has {x.shape[1]} channels; give a mono file")
     x = x[:, 0]
     if rate != fs_hz:
         g = math.gcd(int(round(fs_hz)), int(rate))
         if abs(fs_hz - round(fs_hz)) > 1e-9:
-            raise ValueError(f"resampling {path!r} needs an integer --fs; got {fs_hz!r}")
+            raise InputError(f"resampling {path!r} needs an integer --fs; got {fs_hz!r}")
         x = resample_poly(x, int(round(fs_hz)) // g, int(rate) // g)
     peak = float(np.max(np.abs(x))) if x.size else 0.0
     if peak == 0.0:
-        raise ValueError(f"source waveform {path!r} is silent (all zeros)")
+        raise InputError(f"source waveform {path!r} is silent (all zeros)")
     return Waveform(x / peak, float(fs_hz), start_s, label=path)

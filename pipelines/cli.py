@@ -13,7 +13,8 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 
-import solver
+from tetraloc import solver
+from tetraloc.errors import InputError, TetralocError
 
 from ._json import dump_json  # noqa: F401  (re-exported: the subcommands print with it)
 
@@ -22,7 +23,7 @@ __all__ = ["main", "build_parser"]
 EXIT_USAGE = 2
 
 
-class CliError(Exception):
+class CliError(InputError):
     """An error the user can fix; printed as one line."""
 
 
@@ -407,7 +408,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("tetraloc: interrupted", file=sys.stderr)
         return 130
-    except (CliError, solver.GeometryError, ValueError, OSError, RuntimeError) as exc:
+    except (TetralocError, OSError) as exc:  # bad input, a device, a file system: one line, exit 2
         print(f"tetraloc: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 

@@ -29,12 +29,13 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import fft as sfft
 
-import dsp
-import solver
-from dsp import _kernels as _K
+from tetraloc.errors import InputError
+from tetraloc import dsp
+from tetraloc import solver
+from tetraloc.dsp import _kernels as _K
 
-_gcc = importlib.import_module("dsp.gcc")  # the module (dsp.gcc is also the function's name)
-_fusion = importlib.import_module("dsp.fusion")
+_gcc = importlib.import_module("tetraloc.dsp.gcc")  # the module (dsp.gcc is also the function's name)
+_fusion = importlib.import_module("tetraloc.dsp.fusion")
 
 __all__ = [
     "LocateOptions",
@@ -48,7 +49,7 @@ __all__ = [
 ]
 
 
-class LocateError(ValueError):
+class LocateError(InputError):
     """A capture or an option that cannot be used; the message says why and how to fix it."""
 
 
@@ -330,7 +331,7 @@ class BlockCore:
         n = int(n)
         start = self._used - self.buf.shape[0]
         if not 0 <= n <= self._store.shape[0] - self._used:
-            raise ValueError(f"feed_reserved({n}): more samples than reserved")
+            raise InputError(f"feed_reserved({n}): more samples than reserved")
         self._used += n
         self.buf = self._store[start:self._used]
         self.n_fed += n

@@ -60,8 +60,9 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-import solver
-from solver import ArrayGeometry
+from tetraloc.errors import InputError
+from tetraloc import solver
+from tetraloc.solver import ArrayGeometry
 
 from ._json import json_safe
 from ._signals import (
@@ -143,12 +144,12 @@ class Plane:
     def __post_init__(self) -> None:
         n = np.asarray(self.normal, dtype=np.float64).reshape(-1)
         if n.shape != (3,) or not np.all(np.isfinite(n)) or np.linalg.norm(n) == 0.0:
-            raise ValueError(f"a plane needs a finite non-zero normal (nx, ny, nz); got {self.normal!r}")
+            raise InputError(f"a plane needs a finite non-zero normal (nx, ny, nz); got {self.normal!r}")
         n = n / np.linalg.norm(n)
         object.__setattr__(self, "normal", tuple(float(v) for v in n))
         for label, v in (("plane offset (m)", self.offset_m), ("reflection coefficient", self.coefficient)):
             if not math.isfinite(float(v)):
-                raise ValueError(f"{label} must be finite; got {v!r}")
+                raise InputError(f"{label} must be finite; got {v!r}")
         object.__setattr__(self, "offset_m", float(self.offset_m))
         object.__setattr__(self, "coefficient", float(self.coefficient))
 
@@ -236,7 +237,7 @@ def fractional_delay(x: ArrayLike, delay_samples: float | ArrayLike, *, pad: int
     x2 = x[:, None] if one else x
     d = np.broadcast_to(np.asarray(delay_samples, dtype=np.float64), (x2.shape[1],))
     if not np.all(np.isfinite(d)):
-        raise ValueError(f"delays must be finite numbers of samples; got {d}")
+        raise InputError(f"delays must be finite numbers of samples; got {d}")
     span = int(math.ceil(float(np.max(np.abs(d))))) if d.size else 0
     n = x2.shape[0]
     N = odd_fast_length(n + span + (_GUARD if pad is None else int(pad)) + span)
@@ -286,11 +287,11 @@ def _per_sensor(name: str, value: float | ArrayLike, m: int, rng: np.random.Gene
     if a.ndim == 0:
         sigma = float(a)
         if not math.isfinite(sigma) or sigma < 0:
-            raise ValueError(f"{name} standard deviation must be a finite non-negative number of {unit}; got {value!r}")
+            raise InputError(f"{name} standard deviation must be a finite non-negative number of {unit}; got {value!r}")
         draw = rng.standard_normal(m)
         return sigma * draw, sigma
     if a.shape != (m,) or not np.all(np.isfinite(a)):
-        raise ValueError(
+        raise InputError(
             f"{name}: give one standard deviation or exactly {m} finite values in {unit} (one per sensor); "
             f"got {np.asarray(value).tolist()!r}"
         )
@@ -303,12 +304,12 @@ def parse_channel_values(text: str, name: str, unit: str) -> float | list[float]
     try:
         vals = [float(p) for p in parts]
     except ValueError:
-        raise ValueError(
+        raise InputError(
             f"{name} must be one number (a standard deviation in {unit}) or comma-separated per-sensor "
             f"values in {unit}; got {text!r}"
         ) from None
     if not vals:
-        raise ValueError(f"{name} is empty; give a standard deviation in {unit} or per-sensor values")
+        raise InputError(f"{name} is empty; give a standard deviation in {unit} or per-sensor values")
     return vals[0] if len(vals) == 1 else vals
 
 
@@ -316,27 +317,27 @@ def _source_point(source_m, azimuth, elevation, range_m, centroid):
     """(position or None for a plane wave, unit direction, range or inf)."""
     if source_m is not None:
         if azimuth is not None or elevation is not None:
-            raise ValueError("give either source_m or azimuth/elevation (+ range_m), not both")
+            raise InputError("give either source_m or azimuth/elevation (+ range_m), not both")
         p = np.asarray(source_m, dtype=np.float64).reshape(-1)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise ValueError(f"source_m must be a finite (x, y, z) position in metres; got {source_m!r}")
+            raise InputError(f"source_m must be a finite (x, y, z) position in metres; got {source_m!r}")
         rel = p - centroid
         r = float(np.linalg.norm(rel))
         if r == 0.0:
-            raise ValueError("the source is at the array centroid; its direction is undefined")
+            raise InputError("the source is at the array centroid; its direction is undefined")
         return p, rel / r, r
     if azimuth is None or elevation is None:
-        raise ValueError("give the source as source_m=(x, y, z) metres or as azimuth and elevation (radians)")
+        raise InputError("give the source as source_m=(x, y, z) metres or as azimuth and elevation (radians)")
     az, el = float(azimuth), float(elevation)
     if not (math.isfinite(az) and math.isfinite(el)) or abs(el) > math.pi / 2 + 1e-12:
-        raise ValueError(
+        raise InputError(
             f"azimuth must be finite and elevation within [-90, 90] degrees; got azimuth {math.degrees(az):g} deg, "
             f"elevation {math.degrees(el):g} deg"
         )
     u = solver.direction_vector(az, el)
     r = float(range_m)
     if math.isnan(r) or r <= 0:
-        raise ValueError(f"range must be a positive number of metres (or inf for a plane wave); got {range_m!r}")
+        raise InputError(f"range must be a positive number of metres (or inf for a plane wave); got {range_m!r}")
     if math.isinf(r):
         return None, u, math.inf
     return centroid + r * u, u, r
@@ -353,7 +354,7 @@ def _path_delays(p, u, dist_c, planes, true_pos, centroid, speed):
             d_rel = pl.offset_m - float(n @ centroid)
             side = np.sign(pl.signed_distance(true_pos))
             if float(u @ n) * side[0] <= 0.0:
-                raise ValueError(
+                raise InputError(
                     f"a source infinitely far in direction {np.round(u, 6).tolist()} is on the far side of the "
                     f"{pl.name} plane (normal {list(pl.normal)}, offset {pl.offset_m:g} m); give a finite range"
                 )
@@ -367,7 +368,7 @@ def _path_delays(p, u, dist_c, planes, true_pos, centroid, speed):
         diff = q - true_pos
         L = np.linalg.norm(diff, axis=1)
         if np.any(L == 0.0):
-            raise ValueError(f"the {name} source coincides with sensor(s) {np.flatnonzero(L == 0).tolist()}")
+            raise InputError(f"the {name} source coincides with sensor(s) {np.flatnonzero(L == 0).tolist()}")
         if pl is None:
             # L - D without cancellation: (L^2 - D^2) / (L + D), L^2 - D^2 = |s - c|^2 - 2 (p - c).(s - c)
             xs = true_pos - centroid
@@ -387,14 +388,14 @@ def _check_planes(planes: Sequence[Plane], true_pos, p) -> None:
     for pl in planes:
         sd = pl.signed_distance(true_pos)
         if np.any(sd == 0.0) or np.any(np.sign(sd) != np.sign(sd[0])):
-            raise ValueError(
+            raise InputError(
                 f"the {pl.name} plane (normal {list(pl.normal)}, offset {pl.offset_m:g} m) passes through "
                 "the array; every sensor must be on the same side of a reflecting plane"
             )
         if p is not None:
             sp = float(pl.signed_distance(p))
             if sp == 0.0 or np.sign(sp) != np.sign(sd[0]):
-                raise ValueError(
+                raise InputError(
                     f"the source at {np.round(p, 6).tolist()} m is not on the array's side of the {pl.name} plane "
                     f"(normal {list(pl.normal)}, offset {pl.offset_m:g} m); move the source or the plane"
                 )
@@ -468,19 +469,19 @@ def simulate_capture(
     speed = solver.check_speed(speed_m_s)
     fs = float(fs_hz)
     if not math.isfinite(fs) or fs <= 0:
-        raise ValueError(f"sampling rate must be a positive number of Hz; got {fs_hz!r}")
+        raise InputError(f"sampling rate must be a positive number of Hz; got {fs_hz!r}")
     dur = float(duration_s)
     n = int(round(dur * fs)) if math.isfinite(dur) else 0
     if n < 1:
-        raise ValueError(f"duration must be a positive number of seconds (at least one sample); got {duration_s!r}")
+        raise InputError(f"duration must be a positive number of seconds (at least one sample); got {duration_s!r}")
     if not isinstance(signal, (Ping, Chirp, BandNoise, Waveform)):
-        raise ValueError(f"signal must be a Ping, Chirp, BandNoise or Waveform; got {type(signal).__name__}")
+        raise InputError(f"signal must be a Ping, Chirp, BandNoise or Waveform; got {type(signal).__name__}")
     signal.check(fs)
     if snr_db is not None and not math.isfinite(float(snr_db)):
         if float(snr_db) == math.inf:
             snr_db = None
         else:
-            raise ValueError(f"SNR must be a finite number of dB (or None for no noise); got {snr_db!r}")
+            raise InputError(f"SNR must be a finite number of dB (or None for no noise); got {snr_db!r}")
     seed = int(seed)
     planes = tuple(reflectors)
 
@@ -495,13 +496,13 @@ def simulate_capture(
     pe = np.asarray(position_error_m, dtype=np.float64)
     if pe.ndim == 0:
         if not math.isfinite(float(pe)) or float(pe) < 0:
-            raise ValueError(f"position error standard deviation must be a finite non-negative number of metres; "
+            raise InputError(f"position error standard deviation must be a finite non-negative number of metres; "
                              f"got {position_error_m!r}")
         pos_sigma: float | None = float(pe)
         pos_err = pos_sigma * pos_rng.standard_normal((m, 3))
     else:
         if pe.shape != (m, 3) or not np.all(np.isfinite(pe)):
-            raise ValueError(f"position errors: give a standard deviation in metres or an ({m}, 3) array of "
+            raise InputError(f"position errors: give a standard deviation in metres or an ({m}, 3) array of "
                              f"offsets; got shape {pe.shape}")
         pos_sigma, pos_err = None, pe.copy()
     gain_db, gain_sigma = _per_sensor("channel gain error", gain_error_db, m, gain_rng, "dB")
@@ -510,7 +511,7 @@ def simulate_capture(
     try:
         ArrayGeometry(true_pos)
     except solver.GeometryError as exc:
-        raise ValueError(f"the position errors make an unusable array: {exc}") from None
+        raise InputError(f"the position errors make an unusable array: {exc}") from None
 
     p, u, dist_c = _source_point(source_m, azimuth, elevation, range_m, centroid)
     _check_planes(planes, true_pos, p)
@@ -525,7 +526,7 @@ def simulate_capture(
     a = min(0, math.floor(s_lo * fs) - _GUARD)
     b = max(n, math.ceil(s_hi * fs) + _GUARD)
     if b - a > _MAX_GRID:
-        raise ValueError(
+        raise InputError(
             f"the paths and the source span {(b - a) / fs:g} s of source time for a {dur:g} s capture "
             f"(delays {all_delays_s.min():g}..{all_delays_s.max():g} s); bring the reflecting planes or the "
             "source closer, or shorten the capture"
@@ -539,7 +540,7 @@ def simulate_capture(
     on = signal.on_mask(t_cap)
     ref = x_src[-a:-a + n]
     if not np.any(on):
-        raise ValueError(
+        raise InputError(
             f"the source is never on during the {dur:g} s capture (first pulse at "
             f"{getattr(signal, 'first_s', getattr(signal, 'start_s', 0.0)):g} s); lengthen --duration-s or move "
             "the first pulse"
@@ -638,18 +639,13 @@ def truth_path(audio_path: str | os.PathLike) -> str:
 
 
 def bundled_captures() -> dict[str, str]:
-    """Paths of the sample captures shipped in ``data/`` (package ``pipelines._data``): name -> sound file.
+    """Paths of the sample captures shipped in ``data/`` (package ``tetraloc.data``): name -> sound file.
 
     Each has its truth next to it (:func:`truth_path`); see ``data/README.md``.
     """
     from importlib.resources import files
 
-    try:
-        root = files("pipelines._data")  # installed: data/ ships as this package
-    except ModuleNotFoundError:  # running from a source checkout
-        from pathlib import Path
-
-        root = Path(__file__).resolve().parent.parent / "data"
+    root = files("tetraloc.data")  # data/ ships as this package
     return {
         os.path.splitext(p.name)[0]: os.fspath(p)  # type: ignore[call-overload]
         for p in sorted(root.iterdir(), key=lambda q: q.name)
@@ -663,12 +659,12 @@ def check_output(path: str | os.PathLike, subtype: str | None = None) -> tuple[s
     ext = os.path.splitext(path)[1].lower()
     fmt = {".wav": "WAV", ".flac": "FLAC"}.get(ext)
     if fmt is None:
-        raise ValueError(f"output {path!r}: unknown extension {ext or '(none)'!r}; use .wav or .flac")
+        raise InputError(f"output {path!r}: unknown extension {ext or '(none)'!r}; use .wav or .flac")
     st = (subtype or "PCM_24").upper()
     if st not in SUBTYPES:
-        raise ValueError(f"unknown sample format {subtype!r}; choose one of {', '.join(SUBTYPES)}")
+        raise InputError(f"unknown sample format {subtype!r}; choose one of {', '.join(SUBTYPES)}")
     if fmt == "FLAC" and st == "FLOAT":
-        raise ValueError("FLAC holds integer samples only; use --subtype PCM_16 or PCM_24, or write a .wav")
+        raise InputError("FLAC holds integer samples only; use --subtype PCM_16 or PCM_24, or write a .wav")
     parent = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(parent):
         raise OSError(f"cannot write {path!r}: directory {parent!r} does not exist")
@@ -710,7 +706,7 @@ def write_capture(
     fmt, st = check_output(path, subtype)
     fs = capture.fs_hz
     if abs(fs - round(fs)) > 1e-9 * fs:
-        raise ValueError(f"sound files need an integer sampling rate; got {fs!r} Hz")
+        raise InputError(f"sound files need an integer sampling rate; got {fs!r} Hz")
     x = capture.samples
     if st == "FLOAT":
         scale = 1.0

@@ -83,9 +83,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.signal import find_peaks
 
-import dsp
-import solver
-from solver import ArrayGeometry
+from tetraloc import dsp
+from tetraloc._validate import check_positive
+from tetraloc.errors import InputError
+from tetraloc import solver
+from tetraloc.solver import ArrayGeometry
 
 __all__ = [
     "PULSE_KINDS",
@@ -120,7 +122,7 @@ POINT_COLUMNS: tuple[str, ...] = (
 )
 
 
-class SonarError(ValueError):
+class SonarError(InputError):
     """A capture, pulse or option the sonar cannot use; the message says why and how to fix it."""
 
 
@@ -162,8 +164,8 @@ def make_pulse(
 
     from ._signals import WINDOWS, pulse_window
 
-    fs = _positive(fs_hz, "sampling rate fs_hz", "Hz")
-    T = _positive(duration_s, "pulse duration duration_s", "s")
+    fs = check_positive(fs_hz, "sampling rate fs_hz", "Hz")
+    T = check_positive(duration_s, "pulse duration duration_s", "s")
     if kind not in PULSE_KINDS:
         raise SonarError(f"unknown pulse kind {kind!r}; choose one of {', '.join(PULSE_KINDS)}")
     if window not in WINDOWS:
@@ -173,13 +175,13 @@ def make_pulse(
     n = int(round(T * fs))
     if n < 2:
         raise SonarError(f"a {T:g} s pulse at {fs:g} Hz has {n} sample(s); make it longer or sample faster")
-    f0 = _positive(f0_hz, "f0_hz", "Hz")
+    f0 = check_positive(f0_hz, "f0_hz", "Hz")
     nyq = 0.5 * fs
     freqs = [f0]
     if kind != "cw":
         if f1_hz is None:
             raise SonarError(f"a {kind} pulse needs an end frequency f1_hz (--f1-hz)")
-        freqs.append(_positive(f1_hz, "f1_hz", "Hz"))
+        freqs.append(check_positive(f1_hz, "f1_hz", "Hz"))
         if freqs[1] == f0:
             raise SonarError(f"a {kind} needs f1_hz != f0_hz; for a single frequency use kind 'cw'")
     if max(freqs) >= nyq:
@@ -205,7 +207,7 @@ def write_pulse(path: str | os.PathLike, pulse: ArrayLike, fs_hz: float, *, subt
 
     p = os.fspath(path)
     _, st = check_output(p, subtype)
-    fs = _positive(fs_hz, "fs_hz", "Hz")
+    fs = check_positive(fs_hz, "fs_hz", "Hz")
     if abs(fs - round(fs)) > 1e-9 * fs:
         raise SonarError(f"sound files need an integer sampling rate; got {fs!r} Hz")
     x = np.asarray(pulse, dtype=np.float64)
@@ -276,7 +278,7 @@ def check_pulse(pulse: ArrayLike, fs_hz: float, geometry: ArrayGeometry, speed_m
     """Compare the compressed pulse's length in space with the receiver spacing (paper Section 3.6)."""
     c = solver.check_speed(speed_m_s)
     p = np.asarray(pulse, dtype=np.float64)
-    fs = _positive(fs_hz, "fs_hz", "Hz")
+    fs = check_positive(fs_hz, "fs_hz", "Hz")
     pos = geometry.positions_m
     d = np.linalg.norm(pos[:, None] - pos[None, :], axis=-1)
     spacing = float(np.min(d[np.triu_indices(len(pos), 1)]))
@@ -573,16 +575,6 @@ def solve_round_trip(
 
 
 # -- the processor ------------------------------------------------------------------------------
-def _positive(v, name: str, unit: str) -> float:
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        raise SonarError(f"{name} must be a number of {unit}; got {v!r}") from None
-    if not (math.isfinite(x) and x > 0):
-        raise SonarError(f"{name} must be a finite positive number of {unit}; got {v!r}")
-    return x
-
-
 class SonarProcessor:
     """Pulse echoes of one ping -> points. Made once per (pulse, rate, options, window length).
 
@@ -609,7 +601,7 @@ class SonarProcessor:
             raise SonarError(f"the sonar needs four receivers (a 3-D array); this array has {g.n_sensors}")
         g.require_3d()
         self.c = c = solver.check_speed(o.speed_m_s)
-        self.fs = fs = _positive(fs_hz, "fs_hz", "Hz")
+        self.fs = fs = check_positive(fs_hz, "fs_hz", "Hz")
         self.pulse = p = np.ascontiguousarray(pulse, dtype=np.float64)
         if p.ndim != 1 or p.size < 2 or not np.all(np.isfinite(p)) or not np.any(p):
             raise SonarError("the pulse must be one channel of at least 2 finite, not all zero, samples")
@@ -633,10 +625,10 @@ class SonarProcessor:
                 raise SonarError(f"--blank-s must be a finite non-negative number of seconds; got {o.blank_s!r}")
             self.blank_s = b
         if o.max_range_m is not None:
-            self.max_delay_s = (2.0 * _positive(o.max_range_m, "--max-range-m", "metres") + reach) / c
+            self.max_delay_s = (2.0 * check_positive(o.max_range_m, "--max-range-m", "metres") + reach) / c
         else:
             self.max_delay_s = math.inf
-        self.listen_s = _positive(listen_s, "listening window", "s")
+        self.listen_s = check_positive(listen_s, "listening window", "s")
         self.n = int(math.ceil(self.listen_s * fs)) + 1
         if p.size > self.n:
             raise SonarError(
@@ -833,11 +825,11 @@ def _plan(n_frames: int, fs: float, pulse: NDArray, options: SonarOptions) -> _P
     reach = float(np.max(np.linalg.norm(g.positions_m - q, axis=1)))
     width = dsp.compressed_width_s(pulse, fs)
     if o.max_range_m is not None:
-        need = (2.0 * _positive(o.max_range_m, "--max-range-m", "metres") + reach) / c + L + 4.0 * width
+        need = (2.0 * check_positive(o.max_range_m, "--max-range-m", "metres") + reach) / c + L + 4.0 * width
     else:
         need = math.inf
     if o.period_s is not None:
-        T = _positive(o.period_s, "--period-s", "s")
+        T = check_positive(o.period_s, "--period-s", "s")
         if T <= L:
             raise SonarError(f"--period-s {T:g} s is not longer than the pulse ({L:g} s)")
         if need > T:
@@ -915,7 +907,7 @@ def sonar_capture(
     x = np.asarray(samples, dtype=np.float64)
     if x.ndim != 2:
         raise SonarError(f"samples must have shape (n_samples, n_channels); got {x.shape}")
-    fs = _positive(fs_hz, "fs_hz", "Hz")
+    fs = check_positive(fs_hz, "fs_hz", "Hz")
     _check_rate(pulse_fs_hz, fs, "")
     p = np.ascontiguousarray(pulse, dtype=np.float64)
     plan = _plan(x.shape[0], fs, p, options)
@@ -1024,14 +1016,14 @@ def simulate_echoes(
     from .simulate import odd_fast_length
 
     c = solver.check_speed(speed_m_s)
-    fs = _positive(fs_hz, "fs_hz", "Hz")
+    fs = check_positive(fs_hz, "fs_hz", "Hz")
     p = np.asarray(pulse, dtype=np.float64)
     P = np.atleast_2d(np.asarray(reflectors_m, dtype=np.float64)).reshape(-1, 3)
     rho = np.broadcast_to(np.asarray(strengths, dtype=np.float64), (P.shape[0],))
     q = _tx(geometry, transmitter_m)
     s = geometry.positions_m
     m_s = s.shape[0]
-    n = int(round(_positive(duration_s, "duration_s", "s") * fs))
+    n = int(round(check_positive(duration_s, "duration_s", "s") * fs))
     delays, gains = [], []  # per path: (M,) seconds and amplitudes, for one ping starting at 0
     if P.shape[0]:
         d_out = np.linalg.norm(P - q, axis=1)
@@ -1049,7 +1041,7 @@ def simulate_echoes(
         D, G = np.vstack(delays), np.vstack(gains)
     starts = [float(t0_s)]
     if period_s is not None:
-        T = _positive(period_s, "period_s", "s")
+        T = check_positive(period_s, "period_s", "s")
         k = 1
         while t0_s + k * T < n / fs:
             starts.append(t0_s + k * T)

@@ -51,7 +51,8 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numpy.typing import NDArray
 
-import dsp
+from tetraloc.errors import DeviceError, InputError
+from tetraloc import dsp
 
 from .locate import BlockCore, Estimate, LocateError, LocateOptions, decide_mode
 
@@ -75,7 +76,7 @@ STANDARD_RATES_HZ = (8000, 16000, 22050, 44100, 48000, 88200, 96000, 192000)
 AUTO_DECIDE_S = 2.0
 
 
-class StreamError(RuntimeError):
+class StreamError(DeviceError):
     """A live input that cannot be opened or that stopped; the message says why and what to do."""
 
 
@@ -327,7 +328,7 @@ class LiveStream:
         on_block: Callable[[NDArray, int], None] | None = None,
     ):
         if not isinstance(options, LocateOptions):
-            raise TypeError(f"options must be LocateOptions; got {type(options).__name__}")
+            raise InputError(f"options must be LocateOptions; got {type(options).__name__}")
         for name, v in (("blocksize", blocksize), ("queue_blocks", queue_blocks),
                         ("estimate_queue", estimate_queue)):
             if not (isinstance(v, int) and v > 0):

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-import solver
-from solver import flags as F
+from tetraloc import solver
+from tetraloc.solver import flags as F
 
 __all__ = ["SweepResult", "SweepRow", "run_sweep", "plot_sweep", "PAPER_DISTANCES_M"]
 

@@ -16,9 +16,11 @@ import math
 import types
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
-from ._config import CACHE, FASTMATH
+from .._numba import njit
+
+from .._numba import CACHE, FASTMATH
 from ._flags import (
     AMBIGUOUS,
     CLIPPED,

@@ -10,6 +10,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..errors import InputError
 from . import _kernels as K
 from ._flags import AMBIGUOUS, DEGENERATE, DEGRADED, INVALID, NO_DIRECTION
 from .geometry import ArrayGeometry, GeometryError, check_speed
@@ -183,21 +184,21 @@ def _check_rows(x: ArrayLike, m: int, what: str, unit: str) -> tuple[NDArray[np.
     try:
         arr = np.asarray(x)
     except Exception as exc:  # pragma: no cover - numpy's own message is clear
-        raise TypeError(f"{what} must be an array of numbers in {unit}: {exc}") from None
+        raise InputError(f"{what} must be an array of numbers in {unit}: {exc}") from None
     if arr.dtype.kind == "c":
-        raise TypeError(f"{what} must be real numbers in {unit}; got complex values")
+        raise InputError(f"{what} must be real numbers in {unit}; got complex values")
     if arr.dtype.kind not in "fiub":
         try:
             arr = arr.astype(np.float64)
         except (TypeError, ValueError):
-            raise TypeError(
+            raise InputError(
                 f"{what} must be an array of numbers in {unit}; got dtype {arr.dtype}"
             ) from None
     single = arr.ndim == 1
     if single:
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[1] != m:
-        raise ValueError(
+        raise InputError(
             f"{what} must have shape (N, {m}) or ({m},): one {unit} value per sensor of the "
             f"{m}-sensor array; got shape {np.shape(x)}"
         )
@@ -275,7 +276,7 @@ def _constant(value, shape, dtype=np.float64) -> NDArray:
 
 def _check_method(method: str, geometry: ArrayGeometry) -> None:
     if method not in METHODS:
-        raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+        raise InputError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
     if geometry.n_sensors < 4 or geometry.is_coplanar:
         raise GeometryError(
             f"method {method!r} needs a 3-D array of at least 4 sensors not all in one plane; "
@@ -363,20 +364,20 @@ def solve(
     (30.0, 10.0)
     """
     if not isinstance(geometry, ArrayGeometry):
-        raise TypeError(
+        raise InputError(
             f"geometry must be an ArrayGeometry (e.g. regular_tetrahedron(0.5)); got {geometry!r}"
         )
     _check_method(method, geometry)
     up = _check_up(up_vertex)
     tol = float(consistency_tol)
     if not tol >= 0:
-        raise ValueError(f"consistency_tol must be >= 0; got {consistency_tol!r}")
+        raise InputError(f"consistency_tol must be >= 0; got {consistency_tol!r}")
     mr = float(min_range_m)
     if not (math.isfinite(mr) and mr >= 0):
-        raise ValueError(f"min_range_m must be a finite distance >= 0 in metres; got {min_range_m!r}")
+        raise InputError(f"min_range_m must be a finite distance >= 0 in metres; got {min_range_m!r}")
     xr = float(max_range_m)
     if not (xr > mr):
-        raise ValueError(
+        raise InputError(
             f"max_range_m must be a distance in metres above min_range_m ({mr:g}), or inf; got {max_range_m!r}"
         )
     r, single = _check_rows(range_diffs_m, geometry.n_sensors, "range_diffs_m", "metres")
@@ -387,7 +388,7 @@ def solve(
             np.broadcast_to(np.asarray(sigma_m, dtype=np.float64), (n,))
         )
         if np.any(~(np.isfinite(sig) & (sig >= 0))):
-            raise ValueError(f"sigma_m must be finite and >= 0 metres; got {sigma_m!r}")
+            raise InputError(f"sigma_m must be finite and >= 0 metres; got {sigma_m!r}")
     out = _run(r, geometry, method, up, tol, parallel, sig, mr, xr)
     az_std = el_std = rng_std = _constant(np.nan, (n,))
     if sig is not None and n:
@@ -414,10 +415,10 @@ def solve(
 def _check_up(up_vertex) -> int:
     if isinstance(up_vertex, str):
         if up_vertex != "best":
-            raise ValueError(f"up_vertex must be 'best' or a vertex 0..3; got {up_vertex!r}")
+            raise InputError(f"up_vertex must be 'best' or a vertex 0..3; got {up_vertex!r}")
         return -1
     if up_vertex not in (0, 1, 2, 3):
-        raise ValueError(f"up_vertex must be 'best' or a vertex 0..3 (a..d); got {up_vertex!r}")
+        raise InputError(f"up_vertex must be 'best' or a vertex 0..3 (a..d); got {up_vertex!r}")
     return int(up_vertex)
 
 
@@ -575,13 +576,13 @@ def solve_degraded(
     m = geometry.n_sensors
     if sensors is None:
         if m != 3:
-            raise ValueError(
+            raise InputError(
                 f"the array has {m} sensors; name the three working ones with sensors=(i, j, k)"
             )
         sensors = (0, 1, 2)
     idx = [int(k) for k in sensors]
     if len(idx) != 3 or len(set(idx)) != 3 or not all(0 <= k < m for k in idx):
-        raise ValueError(f"sensors must be three distinct indices below {m}; got {sensors!r}")
+        raise InputError(f"sensors must be three distinct indices below {m}; got {sensors!r}")
     arr = np.asarray(range_diffs_m)
     if arr.shape[-1:] == (m,) and m != 3:
         arr = arr[..., idx]

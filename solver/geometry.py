@@ -18,6 +18,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._validate import check_speed
+from ..errors import InputError
+
 __all__ = [
     "ArrayGeometry",
     "GeometryError",
@@ -37,7 +40,7 @@ VERTEX_NAMES = ("a", "b", "c", "d")
 _REGULAR_RTOL = 0.01
 
 
-class GeometryError(ValueError):
+class GeometryError(InputError):
     """An array description that no solver can use; the message says why and how to fix it."""
 
 
@@ -280,20 +283,6 @@ class ArrayGeometry:
         return cls.from_dict(d, source=f"array file {path!r}")
 
 
-def check_speed(speed_m_s: float) -> float:
-    """Return ``speed_m_s`` as a float after checking it is a finite positive speed."""
-    try:
-        c = float(speed_m_s)
-    except (TypeError, ValueError):
-        raise ValueError(f"speed must be a number in m/s; got {speed_m_s!r}") from None
-    if not math.isfinite(c) or c <= 0.0:
-        raise ValueError(
-            f"speed of propagation must be a finite positive number in m/s (343 in air, about "
-            f"1482 in water); got {speed_m_s!r}"
-        )
-    return c
-
-
 def regular_tetrahedron(edge_m: float = 0.5, *, name: str = "") -> ArrayGeometry:
     """The paper's Table 1 array: a regular tetrahedron with face abc flat and d up.
 
@@ -426,7 +415,7 @@ def vertex_up_rotation(
     """
     geometry.require_tetrahedron()
     if vertex not in range(4):
-        raise ValueError(f"vertex must be 0, 1, 2 or 3 (a, b, c, d); got {vertex!r}")
+        raise InputError(f"vertex must be 0, 1, 2 or 3 (a, b, c, d); got {vertex!r}")
     s = geometry.centred_m
     target = _unit_tetrahedron(geometry.circumradius_m)
     best: tuple[float, NDArray[np.float64], tuple[int, ...]] | None = None

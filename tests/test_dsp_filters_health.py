@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from dsp_signals import bandlimited_noise, fractional_delay_copies
 
-import dsp
+from tetraloc import dsp
 
 FS = 48_000.0
 

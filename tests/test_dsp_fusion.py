@@ -9,7 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-import dsp
+from tetraloc import dsp
 
 #: float64 round-off on delays of order 1e-3 s
 ATOL_S = 1e-15

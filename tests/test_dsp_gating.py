@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from dsp_signals import C_WATER, pinger_capture, pulse_train, random_directions, tetra_positions
 
-import dsp
+from tetraloc import dsp
 
 FS = 96_000.0
 F_HZ = 25_000.0

@@ -18,7 +18,7 @@ from dsp_signals import (
 from hypothesis import given
 from hypothesis import strategies as st
 
-import dsp
+from tetraloc import dsp
 
 FS = 48_000.0
 BAND = (300.0, 12_000.0)

@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from dsp import _kernels as K
+from tetraloc.dsp import _kernels as K
 
 #: float64 round-off allowance for sums of a few thousand terms
 SUM_RTOL = 1e-12

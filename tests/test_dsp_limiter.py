@@ -17,7 +17,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-import dsp
+from tetraloc import dsp
 
 FS = 48_000.0
 BAND = (300.0, 12_000.0)

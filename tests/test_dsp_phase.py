@@ -11,7 +11,7 @@ from dsp_signals import C_WATER, pinger_capture, random_directions, tetra_positi
 from hypothesis import given
 from hypothesis import strategies as st
 
-import dsp
+from tetraloc import dsp
 
 FS = 192_000.0
 F0 = 37_500.0
@@ -135,5 +135,5 @@ def test_pinger_errors():
         dsp.baseband(block, FS, 100_000.0, 10_000.0)
     with pytest.raises(ValueError, match="no channel rose"):
         dsp.pinger_delays(block, FS, F0, POS, C_WATER, start=0, stop=300)
-    with pytest.raises(ValueError, match="speed_m_s must be a finite positive"):
+    with pytest.raises(ValueError, match="speed of propagation must be a finite positive"):
         dsp.resolve_cycles(np.zeros(4), np.zeros(4), F0, POS, 0.0)

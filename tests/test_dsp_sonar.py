@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from scipy.signal import chirp
 
-import dsp
-from pipelines.simulate import fractional_delay
+from tetraloc import dsp
+from tetraloc.pipelines.simulate import fractional_delay
 
 FS = 192_000.0
 

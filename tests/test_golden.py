@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.cli import main
+from tetraloc.pipelines.cli import main
 
 HERE = Path(__file__).resolve().parent / "golden"
 ROOT = HERE.parent.parent

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from numba import njit
 
-from solver import _kernels as K
+from tetraloc.solver import _kernels as K
 
 #: allowed error in units in the last place of the reference
 MAX_ULP = 4

@@ -4,7 +4,8 @@ import subprocess
 import sys
 
 CODE = """
-import numpy as np, numba, solver
+import numpy as np, numba
+from tetraloc import solver
 g = solver.regular_tetrahedron(0.5)
 r = np.zeros((64, 4)); r[:, 0] = 0.1
 solver.solve(r, g, "farfield", parallel=True)  # the cheapest to compile; all share _compile

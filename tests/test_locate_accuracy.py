@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-import solver
-from pipelines.files import locate_file
-from pipelines.locate import LocateOptions
-from pipelines.simulate import BandNoise, Ping, Plane, simulate_capture
+from tetraloc import solver
+from tetraloc.pipelines.files import locate_file
+from tetraloc.pipelines.locate import LocateOptions
+from tetraloc.pipelines.simulate import BandNoise, Ping, Plane, simulate_capture
 
 #: Target 1: broadband in air, tetra:0.1, 48 kHz, SNR 20 dB, free field.
 AIR_MEDIAN_DEG = 0.1
@@ -123,7 +123,7 @@ def test_pinger_in_water_with_surface_echo(tmp_path):
 
 
 def test_bundled_pinger_capture():
-    from pipelines.simulate import bundled_captures
+    from tetraloc.pipelines.simulate import bundled_captures
 
     path = bundled_captures()["pinger_water"]
     g = solver.regular_tetrahedron(0.05)

@@ -13,13 +13,13 @@ import math
 import numpy as np
 import pytest
 
-import dsp
-import solver
-from dsp import _kernels as K
-from pipelines.locate import BlockCore, LocateOptions
-from pipelines.simulate import BandNoise, simulate_capture
+from tetraloc import dsp
+from tetraloc import solver
+from tetraloc.dsp import _kernels as K
+from tetraloc.pipelines.locate import BlockCore, LocateOptions
+from tetraloc.pipelines.simulate import BandNoise, simulate_capture
 
-gcc_mod = importlib.import_module("dsp.gcc")
+gcc_mod = importlib.import_module("tetraloc.dsp.gcc")
 
 FIELDS = ("azimuth_deg", "elevation_deg", "range_m", "azimuth_std_deg", "elevation_std_deg",
           "quality", "consistency")

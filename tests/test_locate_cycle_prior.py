@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-import solver
-from pipelines import locate as L
-from pipelines.locate import BlockCore, LocateOptions
-from pipelines.simulate import Ping, simulate_capture
+from tetraloc import solver
+from tetraloc.pipelines import locate as L
+from tetraloc.pipelines.locate import BlockCore, LocateOptions
+from tetraloc.pipelines.simulate import Ping, simulate_capture
 
 FS = 192_000.0
 F0 = 37_500.0

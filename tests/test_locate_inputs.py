@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from pipelines import cli
-from pipelines.simulate import BandNoise, simulate_capture
+from tetraloc.pipelines import cli
+from tetraloc.pipelines.simulate import BandNoise, simulate_capture
 
 ARRAY = "tetra:0.1"
 C = 343.0
@@ -33,7 +33,7 @@ def _write(path, x, fs=48_000, subtype="FLOAT"):
 
 def _run(*argv):
     """The CLI in a subprocess: exit code, stdout lines, stderr."""
-    p = subprocess.run([sys.executable, "-m", "pipelines", *argv], capture_output=True, text=True)
+    p = subprocess.run([sys.executable, "-m", "tetraloc", *argv], capture_output=True, text=True)
     return p.returncode, p.stdout.splitlines(), p.stderr
 
 

@@ -18,8 +18,8 @@ import math
 import numpy as np
 import pytest
 
-import solver
-from pipelines.locate import BlockCore, LocateOptions
+from tetraloc import solver
+from tetraloc.pipelines.locate import BlockCore, LocateOptions
 
 import pyroomacoustics as pra  # a test dependency (pip install '.[test]'): the room target
 

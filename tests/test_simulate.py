@@ -19,9 +19,9 @@ import soundfile as sf
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import solver
-from pipelines import cli
-from pipelines import simulate as S
+from tetraloc import solver
+from tetraloc.pipelines import cli
+from tetraloc.pipelines import simulate as S
 
 DATA = os.path.join(os.path.dirname(__file__), os.pardir, "data")
 

@@ -10,7 +10,7 @@ import pytest
 import solver_reference as ref
 from solver_reference import EPS
 
-from solver import flags, range_from_height, regular_tetrahedron, solve_degraded
+from tetraloc.solver import flags, range_from_height, regular_tetrahedron, solve_degraded
 
 G = regular_tetrahedron(0.5)
 P = G.positions_m

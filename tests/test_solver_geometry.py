@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from solver_reference import EPS, table1_vertices, vertex_up_frame
 
-from solver import (
+from tetraloc.solver import (
     ArrayGeometry,
     GeometryError,
     far_field_range_differences,

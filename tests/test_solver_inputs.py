@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 import solver_reference as ref
 
-from solver import (
+from tetraloc.errors import InputError
+
+from tetraloc.solver import (
     METHODS,
     flags,
     range_differences,
@@ -99,9 +101,9 @@ def test_shape_errors_are_clear(x, needle, method):
 def test_other_input_errors_are_clear():
     r = np.zeros(4)
     r[0] = 0.1
-    with pytest.raises(TypeError, match="real numbers"):
+    with pytest.raises(InputError, match="real numbers"):
         solve(r.astype(complex), G)
-    with pytest.raises(TypeError, match="numbers"):
+    with pytest.raises(InputError, match="numbers"):
         solve(np.array(["a", "b", "c", "d"]), G)
     with pytest.raises(ValueError, match="method must be one of simplex, farfield, exact"):
         solve(r, G, "fast")
@@ -111,7 +113,7 @@ def test_other_input_errors_are_clear():
         solve(r, G, sigma_m=-1.0)
     with pytest.raises(ValueError, match="speed of propagation must be a finite positive"):
         solve_delays(r, G, 0.0)
-    with pytest.raises(TypeError, match="geometry must be an ArrayGeometry"):
+    with pytest.raises(InputError, match="geometry must be an ArrayGeometry"):
         solve(r, P)
     with pytest.raises(ValueError) as exc:
         solve_delays(np.zeros((2, 5)), G, 343.0)

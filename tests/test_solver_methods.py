@@ -13,7 +13,7 @@ import pytest
 import solver_reference as ref
 from solver_reference import EPS
 
-from solver import (
+from tetraloc.solver import (
     ArrayGeometry,
     flags,
     range_differences,
@@ -257,7 +257,7 @@ def test_exact_with_delays_from_a_timestamp_offset():
     far-field and simplex methods lose only round-off (EPS * 148 m / R ~ 1e-13
     rad); the exact method must do no worse.
     """
-    from solver import solve_delays
+    from tetraloc.solver import solve_delays
 
     u = random_directions(500, 30)
     tau = ref.plane_wave(u, P) / 1482.0 + 0.1

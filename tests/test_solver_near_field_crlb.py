@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 import solver_reference as ref
 
-from solver import angular_rms_bound, regular_tetrahedron, solve
-from solver.flags import FARFIELD_FALLBACK
+from tetraloc.solver import angular_rms_bound, regular_tetrahedron, solve
+from tetraloc.solver.flags import FARFIELD_FALLBACK
 
 G = regular_tetrahedron(0.5)
 P = G.positions_m

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import solver_reference as ref
 
-from solver import angular_rms_bound, regular_tetrahedron, solve
+from tetraloc.solver import angular_rms_bound, regular_tetrahedron, solve
 
 G = regular_tetrahedron(0.5)
 P = G.positions_m

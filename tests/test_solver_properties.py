@@ -17,7 +17,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from solver_reference import EPS
 
-from solver import (
+from tetraloc.solver import (
     METHODS,
     ArrayGeometry,
     flags,

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-import solver
-from pipelines import sonar as S
-from pipelines.simulate import fractional_delay
+from tetraloc import solver
+from tetraloc.pipelines import sonar as S
+from tetraloc.pipelines.simulate import fractional_delay
 
 FS = 192_000.0
 C_WATER = 1500.0
@@ -252,7 +252,7 @@ def test_room_first_order_wall_echoes():
 
 # -- files and the CLI ------------------------------------------------------------------------------
 def _run(*argv):
-    p = subprocess.run([sys.executable, "-m", "pipelines", *argv], capture_output=True, text=True)
+    p = subprocess.run([sys.executable, "-m", "tetraloc", *argv], capture_output=True, text=True)
     return p.returncode, p.stdout, p.stderr
 
 

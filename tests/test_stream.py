@@ -50,7 +50,7 @@ def capture(tmp_path_factory):
     """A broadband source at (60, 10) deg, 40 dB SNR, 2 s at 48 kHz: float32 samples and a FLOAT WAV."""
     import soundfile as sf
 
-    from pipelines import simulate as S
+    from tetraloc.pipelines import simulate as S
 
     cap = S.simulate_capture(ARRAY, C, S.BandNoise(300.0, 12_000.0), azimuth=math.radians(AZ_DEG),
                              elevation=math.radians(EL_DEG), fs_hz=FS, duration_s=CAPTURE_S, snr_db=40.0, seed=7)
@@ -88,7 +88,7 @@ def jack(tmp_path_factory):
         # in processes of their own: under this process's GIL their callbacks could be late (xruns)
         work = str(tmp_path_factory.mktemp("feeders"))
         feeders = [jack_rig.FeederProcess(FEEDER, 4, srv.env(), work)]
-        from pipelines.stream import rescan_devices
+        from tetraloc.pipelines.stream import rescan_devices
 
         rescan_devices()  # PortAudio lists JACK clients (and the JACK host API) only when it starts
         yield {"server": srv, "feeder": feeders[0], "env": srv.env(), "work": work}
@@ -110,7 +110,7 @@ def jack(tmp_path_factory):
 @pytest.fixture
 def two_ch(jack):
     """A two-port feeder, only for the tests that need it (every client in the graph can cause xruns)."""
-    from pipelines.stream import rescan_devices
+    from tetraloc.pipelines.stream import rescan_devices
 
     f = jack_rig.FeederProcess(TWO_CH, 2, jack["env"], jack["work"])
     try:
@@ -122,8 +122,8 @@ def two_ch(jack):
 
 
 def _opts(**kw):
-    import solver
-    from pipelines.locate import LocateOptions
+    from tetraloc import solver
+    from tetraloc.pipelines.locate import LocateOptions
 
     return LocateOptions(solver.load_array(ARRAY), C, **{"mode": "continuous", **kw})
 
@@ -173,7 +173,7 @@ def _listen_cmd(*extra: str) -> list[str]:
 
 # -- tests -------------------------------------------------------------------------------
 def test_live_estimate_dict_has_overflows_and_latency():
-    from pipelines.stream import LiveEstimate
+    from tetraloc.pipelines.stream import LiveEstimate
 
     d = LiveEstimate(time_s=0.05, status="ok", overflows=3, latency_s=0.004).to_dict()
     assert d["overflows"] == 3 and d["latency_s"] == 0.004
@@ -212,8 +212,8 @@ def test_listen_cli_matches_locate(jack, capture, locate_ref):
 
 def test_api_iterator_identical_samples_identical_estimates(jack, capture, locate_ref):
     """The API receives the capture bit-exactly, and its estimates equal the core's on those samples."""
-    from pipelines.locate import BlockCore
-    from pipelines.stream import LiveStream
+    from tetraloc.pipelines.locate import BlockCore
+    from tetraloc.pipelines.stream import LiveStream
 
     x = capture["x"]
     blocks: list[tuple[int, np.ndarray]] = []
@@ -243,7 +243,7 @@ def test_api_iterator_identical_samples_identical_estimates(jack, capture, locat
 
 def test_api_callback_option_and_auto_mode(jack, capture, locate_ref):
     """``on_estimate`` + ``wait()``; ``auto`` decides from the first 2 s, then the same estimates come."""
-    from pipelines.stream import LiveStream
+    from tetraloc.pipelines.stream import LiveStream
 
     got = []
     jack["feeder"].play(capture["x"])
@@ -259,7 +259,7 @@ def test_api_callback_option_and_auto_mode(jack, capture, locate_ref):
 
 def test_slow_consumer_counts_dropped_blocks_and_goes_on(jack, capture):
     """A reader that stalls: the worker waits, the callback drops blocks (counted), the stream survives."""
-    from pipelines.stream import LiveStream
+    from tetraloc.pipelines.stream import LiveStream
 
     jack["feeder"].play(capture["x"], loop=True)
     live = []
@@ -285,7 +285,7 @@ def test_slow_consumer_counts_dropped_blocks_and_goes_on(jack, capture):
 
 def test_slow_audio_callback_counts_input_overflow(jack, capture):
     """PortAudio's ``input_overflow`` (a late callback: 80 ms once) is counted and the stream goes on."""
-    from pipelines.stream import LiveStream
+    from tetraloc.pipelines.stream import LiveStream
 
     class LateOnce(LiveStream):
         slept = False
@@ -309,7 +309,7 @@ def test_slow_audio_callback_counts_input_overflow(jack, capture):
 
 
 def test_device_errors_name_what_the_device_has(jack, two_ch):
-    from pipelines.stream import StreamError, find_input_device
+    from tetraloc.pipelines.stream import StreamError, find_input_device
 
     with pytest.raises(StreamError, match=r"has 2 input channel\(s\); the array needs 4"):
         find_input_device(TWO_CH, 4)
@@ -398,7 +398,7 @@ def test_server_killed_mid_stream_ends_with_error(capture, sig):
 
 def test_stop_from_another_thread_flushes(jack, capture):
     """``stop()`` while iterating ends the iteration after the last complete block (and the flush)."""
-    from pipelines.stream import LiveStream
+    from tetraloc.pipelines.stream import LiveStream
 
     jack["feeder"].play(capture["x"])
     s = LiveStream(_opts(), FEEDER)
@@ -418,7 +418,7 @@ def test_missing_jack_fails_with_the_install_command(monkeypatch):
 
 def test_watchdog_ends_a_silent_stream_without_a_device():
     """A stream that stays 'active' but delivers nothing (a stuck driver) ends with DeviceLostError."""
-    from pipelines.stream import DeviceLostError, InputDevice, LiveStream
+    from tetraloc.pipelines.stream import DeviceLostError, InputDevice, LiveStream
 
     class Stuck:  # what PortAudio shows of a stream whose callbacks stopped
         active = True

@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from pipelines import cli
-from pipelines.sweep import PAPER_DISTANCES_M, run_sweep
+from tetraloc.pipelines import cli
+from tetraloc.pipelines.sweep import PAPER_DISTANCES_M, run_sweep
 
 # The far-field bias of the paper's method for the 0.5 m array: about R^2 / 2x
 # in range, so a positional error that does not shrink with distance. Measured
@@ -62,7 +62,7 @@ def test_far_twin_is_flagged_and_both_solutions_fit():
     # At 10 km, bearing 90, elevation 35 (near a direction where the range is not
     # observable to first order) a second source 12.4 km away gives the same
     # differences: the solver must say so and return both.
-    import solver
+    from tetraloc import solver
 
     g = solver.regular_tetrahedron(0.5)
     u = solver.direction_vector(np.radians(90.0), np.radians(35.0))
@@ -116,14 +116,14 @@ def test_sweep_table_and_plots(tmp_path, capsys):
     ],
 )
 def test_bad_arguments_give_one_clear_line(argv, message):
-    p = subprocess.run([sys.executable, "-m", "pipelines", *argv], capture_output=True, text=True)
+    p = subprocess.run([sys.executable, "-m", "tetraloc", *argv], capture_output=True, text=True)
     assert p.returncode == 2
     assert message in p.stderr
     assert "Traceback" not in p.stderr
 
 
 def test_no_command_prints_help():
-    p = subprocess.run([sys.executable, "-m", "pipelines"], capture_output=True, text=True)
+    p = subprocess.run([sys.executable, "-m", "tetraloc"], capture_output=True, text=True)
     assert p.returncode == 2 and "COMMAND" in p.stdout
 
 

@@ -95,7 +95,7 @@ CASES = [
 
 def _synth(name: str, args: str) -> None:
     out = CAP / f"{name}.flac"
-    cmd = [sys.executable, "-m", "pipelines", "synth", str(out), *shlex.split(args), "--subtype", "PCM_16"]
+    cmd = [sys.executable, "-m", "tetraloc", "synth", str(out), *shlex.split(args), "--subtype", "PCM_16"]
     subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
 
 
@@ -135,7 +135,7 @@ def _locate(capture: str, args: str) -> list[dict]:
     for i, a in enumerate(argv):
         if a == "--array" and argv[i + 1].endswith(".json"):
             argv[i + 1] = str(CAP / argv[i + 1])
-    cmd = [sys.executable, "-m", "pipelines", "locate", path, *argv, "--json", "--no-progress"]
+    cmd = [sys.executable, "-m", "tetraloc", "locate", path, *argv, "--json", "--no-progress"]
     r = subprocess.run(cmd, check=True, cwd=ROOT, capture_output=True, text=True)
     return [json.loads(line) for line in r.stdout.splitlines() if line.strip()]
 
