@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, fields
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -29,7 +29,7 @@ __all__ = [
 ]
 
 Method = Literal["simplex", "farfield", "exact"]
-METHODS: tuple[str, ...] = ("simplex", "farfield", "exact")
+METHODS: tuple[Method, ...] = get_args(Method)
 
 #: Rows from which the parallel build of a kernel is used.
 PARALLEL_MIN_ROWS = 20_000
@@ -223,7 +223,7 @@ def _run(
 ) -> dict[str, NDArray]:
     n, m = r.shape
     prep = _prepared(geometry)
-    out = {
+    out: dict[str, NDArray] = {
         "direction": np.empty((n, 3)),
         "azimuth": np.empty(n),
         "elevation": np.empty(n),
@@ -356,7 +356,7 @@ def solve(
     Examples
     --------
     >>> import numpy as np
-    >>> from solver import regular_tetrahedron, far_field_range_differences, direction_vector
+    >>> from tetraloc.solver import regular_tetrahedron, far_field_range_differences, direction_vector
     >>> g = regular_tetrahedron(0.5)
     >>> r = far_field_range_differences(direction_vector(np.radians(30), np.radians(10)), g)
     >>> s = solve(r, g, "simplex")

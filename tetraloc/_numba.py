@@ -57,14 +57,14 @@ def _cache_location() -> Iterator[None]:
     ``config.CACHE_DIR`` then), so setting it for that moment moves this kernel's
     cache and nobody else's. A ``NUMBA_CACHE_DIR`` set by the user wins.
     """
-    if _numba_config.CACHE_DIR:
+    if getattr(_numba_config, "CACHE_DIR", ""):
         yield
         return
-    _numba_config.CACHE_DIR = cache_dir()
+    setattr(_numba_config, "CACHE_DIR", cache_dir())  # noqa: B010 (numba's config has no stubs)
     try:
         yield
     finally:
-        _numba_config.CACHE_DIR = ""
+        setattr(_numba_config, "CACHE_DIR", "")  # noqa: B010
 
 
 def njit(fn: Callable[..., Any] | None = None, **options: Any) -> Any:
