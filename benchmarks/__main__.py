@@ -296,10 +296,10 @@ def write_report(res: dict, out: str) -> None:
         md += ["## 1. Solvers against the Cramer-Rao bound", "",
                f"0.5 m tetrahedron, exact range differences plus Gaussian noise sigma_r = {c['sigma_r_m'] * 1e3:g} mm "
                f"per sensor, {c['trials']} trials per direction; RMS angular error divided by the far-field bound "
-               f"sqrt(3/2) sigma_r / R = {c['bound_deg']:.4f} deg (SPEC 3.2). Sweeps: elevation at bearing 30 deg and "
-               "bearing at elevation 20 deg; plane wave and sources 5 m and 1.5 m away. The 5 m and 1.5 m columns "
-               "divide by the near-field CRLB instead (azimuth, elevation, range and the common offset unknown; "
-               "max and median over the sweep points), the last by the far-field bound (what a plane-wave "
+               f"sqrt(3/2) sigma_r / R = {c['bound_deg']:.4f} deg (docs/method.md section 3). Sweeps: elevation at "
+               "bearing 30 deg and bearing at elevation 20 deg; plane wave and sources 5 m and 1.5 m away. The 5 m and "
+               "1.5 m columns divide by the near-field CRLB instead (azimuth, elevation, range and the common offset "
+               "unknown; max and median over the sweep points), the last by the far-field bound (what a plane-wave "
                "model's curvature bias costs).", "",
                t["crlb"], "", "![solvers vs CRLB](crlb.png)", ""]
     if "pipeline" in t:

@@ -1,4 +1,4 @@
-"""Part 1: the solvers against the far-field Cramer-Rao bound of SPEC 3.2.
+"""Part 1: the solvers against the far-field Cramer-Rao bound (docs/method.md section 3).
 
 Exact range differences of a source seen by the 0.5 m regular tetrahedron plus
 independent Gaussian noise of known standard deviation ``sigma_r`` per sensor;
@@ -14,8 +14,8 @@ outliers from a wide core, and, at finite range, the near-field CRLB (azimuth,
 elevation, range and the common offset unknown; :func:`near_field_bound`) over
 the far-field one.
 
-The near-field rows keep the far-field bound as the yardstick (the issue asks
-for the bound of SPEC 3.2): a far-field method there carries the curvature bias
+The near-field rows keep the far-field bound as the yardstick (the bound of
+docs/method.md section 3): a far-field method there carries the curvature bias
 of a plane-wave model, which the ratio shows; ``exact`` models the curvature.
 """
 
@@ -99,7 +99,7 @@ def run(quick: bool = False, seed: int = 0) -> dict:
     azs = np.arange(0.0, 360.0 + 1e-9, 2 * step)
     res = {"sigma_r_m": SIGMA_R_M, "edge_m": EDGE_M, "circumradius_m": g.circumradius_m, "trials": n,
            "bound_deg": math.degrees(float(solver.angular_rms_bound(g, SIGMA_R_M))),
-           "bound_formula": "sqrt(3/2) sigma_r / R (SPEC 3.2)", "sweeps": {}}
+           "bound_formula": "sqrt(3/2) sigma_r / R (docs/method.md section 3)", "sweeps": {}}
     for rng_m in RANGES_M:
         key = "far" if math.isinf(rng_m) else f"{rng_m:g}m"
         ev = {m: [] for m in METHODS}

@@ -13,7 +13,7 @@ must be chosen:
 2. the envelope's leading edge on each channel gives a coarse (group) delay;
 3. every vector of whole cycles whose pair delays respect the geometry
    (``|tau_ij| <= |s_i - s_j| / c + margin``) is scored by its distance to the
-   coarse delays and by the SPEC 3.6 far-field consistency (a plane wave
+   coarse delays and by the far-field consistency (docs/method.md section 7.1) (a plane wave
    across the given sensor positions has slowness ``1 / c``); the best wins,
    and the runner-up's score is reported as the ambiguity margin.
 

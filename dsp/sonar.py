@@ -1,6 +1,6 @@
 """Pulse compression and echo detection: matched filter, compressed width, CFAR, sub-sample peak times.
 
-Generic building blocks for an active sonar (paper Section 3.6, SPEC 5); the
+Generic building blocks for an active sonar (paper Section 3.6; docs/method.md section 9.2); the
 sonar pipeline (:mod:`pipelines.sonar`) strings them together.
 
 Matched filter

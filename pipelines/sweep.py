@@ -1,4 +1,4 @@
-"""The paper's simulation protocol (its Section 8; SPEC section 6).
+"""The paper's simulation protocol (its Section 8; docs/method.md section 10).
 
 A regular tetrahedron (edge 0.5 m, face abc flat, d up) and point sources at
 distances 1 m to 1,000,000 m, bearings 0-355 degrees and elevations -35..+35
@@ -103,8 +103,8 @@ def run_sweep(
     distances_m : tuple of float
         Source distances from the centroid, metres.
     up_vertex : 3 (d, the paper's choice) or "best"
-        ``simplex`` only: which vertex is read as up (SPEC 6: d by default; the
-        best-range choice of SPEC 3.1 step 5 as an option).
+        ``simplex`` only: which vertex is read as up (d by default, as the paper
+        does; the best-range choice of docs/method.md section 2.5 as an option).
     step_deg : float
         Grid step of bearing and elevation, degrees.
 

@@ -1,6 +1,6 @@
 """tetraloc solvers: array geometry and the numba-jitted direction solvers.
 
-``solver`` imports nothing from ``dsp`` or ``pipelines`` (SPEC section 1).
+``solver`` imports nothing from ``dsp`` or ``pipelines`` (docs/conventions.md section 8).
 
 Main entry points
 -----------------
@@ -9,7 +9,7 @@ regular_tetrahedron, ArrayGeometry, load_array
 solve, solve_delays
     Batch of range differences (or delays) -> directions, with quality and flags.
 solve_degraded
-    Three working sensors -> the two mirror solutions (SPEC 3.4).
+    Three working sensors -> the two mirror solutions (docs/method.md section 5).
 range_from_height, angular_rms_bound
     Range from a height difference; the far-field Cramer-Rao bound.
 """

@@ -9,7 +9,7 @@ DEGENERATE = 2  #: the delays give no direction (all equal, or a zero vector)
 CLIPPED = 4  #: a reading exceeded its physical limit (|r'_k| > R) and was clipped
 FARFIELD_FALLBACK = 8  #: exact solver: no near source fits better than the noise explains; far-field direction
 AMBIGUOUS = 16  #: two solutions fit the delays (near-field pair, or degraded-mode mirrors)
-DEGRADED = 32  #: three-sensor solve (SPEC 3.4)
+DEGRADED = 32  #: three-sensor solve (docs/method.md section 5)
 INCONSISTENT = 64  #: far-field consistency ratio far from 1 (multipath, noise, wrong c or order)
 NO_RANGE = 128  #: exact solver: the range is not observable here (range_m is NaN)
 

@@ -161,7 +161,7 @@ def _consistency(rc, m, ux, uy, uz, gram):
 
 
 def _farfield_rows(r, pinv, gram, tol, out_dir, out_az, out_el, out_q, out_flags):
-    """Far-field least squares, SPEC 3.2: u = -pinv(S_c) r', normalised.
+    """Far-field least squares (docs/method.md section 3): u = -pinv(S_c) r', normalised.
 
     r : (N, M) range differences, m.  pinv : (3, M) pseudo-inverse of the
     centred positions.  gram : (3, 3) S_c^T S_c.  tol : consistency tolerance.
@@ -202,7 +202,7 @@ def _simplex_rows(
     r, axes, radii, face_pinv, gram, up_mode, tol, out_dir, out_az, out_el, out_q, out_flags, out_up,
     out_face,
 ):
-    """The paper's direct method, SPEC 3.1, written in the array frame.
+    """The paper's direct method (docs/method.md section 2), written in the array frame.
 
     axes : (4, 3) unit vectors from the centroid to each vertex.  radii : (4,)
     their distances.  face_pinv : (4, 3, 4) for each up vertex k, the
@@ -480,7 +480,7 @@ def _exact_rows(
     r, pos, ainv, sq, pinv, gram, sigma, kmax, kmin, tol, out_dir, out_az, out_el, out_q, out_flags,
     out_range, out_alt, out_alt_range,
 ):
-    """Near-field solve, SPEC 3.3: closed form for a start, then Gauss-Newton in
+    """Near-field solve (docs/method.md section 4): closed form for a start, then Gauss-Newton in
     (direction, inverse range); range only where it is observable.
 
     pos : (M, 3) positions about the centroid.  ainv : (3, M-1) pseudo-inverse of
@@ -757,7 +757,7 @@ def _admissible(x, rc, m):
 
 
 def _face_rows(r, face_pinv, normal, out_up, out_down, out_flags):
-    """Three-sensor (degraded) mode, SPEC 3.4: both mirror solutions.
+    """Three-sensor (degraded) mode (docs/method.md section 5): both mirror solutions.
 
     r : (N, 3) range differences of one face.  face_pinv : (3, 3) pseudo-inverse
     of the face's positions about its centre.  normal : (3,) unit face normal.

@@ -58,7 +58,7 @@ class Solution:
         Distance from the centroid in metres where observable (``exact`` only),
         else NaN.
     consistency : ndarray
-        Far-field consistency ratio (SPEC 3.6): 1 for a clean far source.
+        Far-field consistency ratio (docs/method.md section 7.1): 1 for a clean far source.
     flags : ndarray of uint16
         Bits of :mod:`solver.flags`; 0 is a clean solve. Rows with NaN or inf
         input have the ``INVALID`` bit and NaN outputs.
@@ -111,7 +111,7 @@ class Solution:
 
 @dataclass(frozen=True)
 class DegradedSolution:
-    """Three-sensor solve (SPEC 3.4): a direction and its mirror in the face plane.
+    """Three-sensor solve (docs/method.md section 5): a direction and its mirror in the face plane.
 
     Attributes
     ----------
@@ -311,13 +311,14 @@ def solve(
     geometry : ArrayGeometry
         The array; M sensors, not all in one plane.
     method : {"farfield", "simplex", "exact"}
-        ``"farfield"``: least squares for any geometry (SPEC 3.2), the efficient
+        ``"farfield"``: least squares for any geometry (docs/method.md section 3), the efficient
         estimator for a far source. ``"simplex"``: the paper's direct method
-        (SPEC 3.1), regular tetrahedron only. ``"exact"``: closed-form near-field
-        solve with range, far-field fallback (SPEC 3.3).
+        (docs/method.md section 2), regular tetrahedron only. ``"exact"``: closed-form near-field
+        solve with range, far-field fallback (docs/method.md section 4).
     up_vertex : "best" or int in 0..3
         ``simplex``: which vertex to read as "up"; ``"best"`` picks, per row, the
-        vertex whose reading is nearest its equator (Section 6).
+        vertex whose reading is nearest its equator (the paper's Section 6;
+        docs/method.md section 2.5).
     sigma_m : float or array_like of shape (N,), optional
         Standard deviation of the independent range-difference noise in metres
         (c times the delay noise). When given, ``azimuth_std``,
@@ -473,7 +474,7 @@ def _propagate(r, geometry, method, up, out, sig, parallel, min_range_m, max_ran
 def angular_rms_bound(
     geometry: ArrayGeometry, sigma_m: float, direction: ArrayLike | None = None
 ) -> float | NDArray[np.float64]:
-    """Cramer-Rao bound on the far-field angular RMS error, radians (SPEC 3.2).
+    """Cramer-Rao bound on the far-field angular RMS error, radians (docs/method.md section 3).
 
     For independent Gaussian range-difference noise of standard deviation
     ``sigma_m`` (metres), the covariance of the efficient (least-squares)
@@ -551,7 +552,7 @@ def solve_degraded(
     previous: ArrayLike | None = None,
     parallel: bool | None = None,
 ) -> DegradedSolution:
-    """Direction from three sensors (one face), with its mirror in the face plane (SPEC 3.4).
+    """Direction from three sensors (one face), with its mirror in the face plane (docs/method.md section 5).
 
     Parameters
     ----------
@@ -636,7 +637,7 @@ def range_from_height(
     *,
     min_elevation: float = math.radians(1.0),
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """Range from a height difference and an elevation: R = h / sin(theta) (SPEC 3.5).
+    """Range from a height difference and an elevation: R = h / sin(theta) (docs/method.md section 6).
 
     Parameters
     ----------

@@ -1,6 +1,6 @@
 """Array geometry: sensor positions, the regular tetrahedron of the paper, and its symmetries.
 
-Conventions (SPEC section 2): right-handed array frame in metres, origin at the
+Conventions (docs/conventions.md section 2): right-handed array frame in metres, origin at the
 array centroid for the default tetrahedron, whose vertices are the paper's
 Table 1 points a, b, c (face abc flat) and d (up). Channels 0..3 feed a, b, c, d
 unless a channel map says otherwise.
@@ -45,7 +45,7 @@ class GeometryError(InputError):
 
 
 def _unit_tetrahedron(circumradius_m: float) -> NDArray[np.float64]:
-    """The paper's Table 1 vertices a, b, c, d for circumradius ``R`` (SPEC section 2)."""
+    """The paper's Table 1 vertices a, b, c, d for circumradius ``R`` (docs/conventions.md section 2.2)."""
     R = float(circumradius_m)
     s2, s6 = math.sqrt(2.0), math.sqrt(6.0)
     return np.array(
@@ -403,7 +403,7 @@ def vertex_up_rotation(
     """The rotation that takes the array frame to the frame in which ``vertex`` is up.
 
     In that frame the array is the default tetrahedron of :func:`regular_tetrahedron`
-    (SPEC 3.1 step 5): sensor ``vertex`` sits at d = (0, 0, R) and the opposite
+    (docs/method.md section 2.5): sensor ``vertex`` sits at d = (0, 0, R) and the opposite
     face lies flat.
 
     Returns

@@ -1,4 +1,4 @@
-"""Shared test configuration: a deterministic Hypothesis profile (STYLE.md, Tests)."""
+"""Shared test configuration: a deterministic Hypothesis profile, so a failing example reproduces."""
 
 from hypothesis import HealthCheck, settings
 

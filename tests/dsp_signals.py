@@ -18,7 +18,7 @@ C_WATER = 1482.0
 
 
 def tetra_positions(edge_m: float) -> np.ndarray:
-    """SPEC 2 regular tetrahedron of edge ``edge_m``: a, b, c, d, centroid at 0, (4, 3) m."""
+    """Tetrahedron a, b, c, d of edge ``edge_m``, centroid at 0 (docs/conventions.md section 2.2), (4, 3) m."""
     R = math.sqrt(6.0) / 4.0 * edge_m
     return np.array(
         [
@@ -31,7 +31,7 @@ def tetra_positions(edge_m: float) -> np.ndarray:
 
 
 def unit_vector(az: float, el: float) -> np.ndarray:
-    """SPEC 2 direction from azimuth and elevation in radians."""
+    """Direction (docs/conventions.md section 3) from azimuth and elevation in radians."""
     return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
 
 

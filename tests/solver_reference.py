@@ -1,10 +1,10 @@
-"""Slow, plain-numpy reference implementations of the solvers (SPEC section 3).
+"""Slow, plain-numpy reference implementations of the solvers (docs/method.md).
 
-Written from SPEC.md and the paper (Acres & Barca, sections 4-6), not from the
+Written from docs/method.md and the paper (Acres & Barca, sections 4-6), not from the
 numba kernels, so that the tests are an independent check of the kernels' math.
 Every function handles one row at a time with ordinary numpy; clarity beats speed.
 
-Conventions (SPEC section 2): u = (cos el cos az, cos el sin az, sin el) points
+Conventions (docs/conventions.md sections 3 and 4.3): u = (cos el cos az, cos el sin az, sin el) points
 from the array centroid towards the source; for a far source the range
 differences are r_k = -(u . s_k) + const.
 """
@@ -24,7 +24,7 @@ FACE_PHI = np.radians([90.0, -30.0, 210.0])
 
 # -- geometry ----------------------------------------------------------------------
 def table1_vertices(circumradius_m: float) -> np.ndarray:
-    """The paper's Table 1 (SPEC section 2) vertices a, b, c, d, shape (4, 3)."""
+    """The paper's Table 1 (docs/conventions.md section 2.2) vertices a, b, c, d, shape (4, 3)."""
     R = circumradius_m
     return np.array(
         [
@@ -78,7 +78,7 @@ def spherical(p: np.ndarray, positions: np.ndarray) -> np.ndarray:
 
 
 def vertex_up_frame(positions: np.ndarray, up: int) -> tuple[np.ndarray, tuple[int, ...]]:
-    """Rotation into the frame where vertex ``up`` is d = (0, 0, R) (SPEC 3.1 step 5).
+    """Rotation into the frame where vertex ``up`` is d = (0, 0, R) (docs/method.md section 2.5).
 
     Built directly: z' along the up vertex, y' along the part of the lowest-index
     other vertex perpendicular to z' (that vertex plays a, which Table 1 puts at
@@ -102,7 +102,7 @@ def vertex_up_frame(positions: np.ndarray, up: int) -> tuple[np.ndarray, tuple[i
     return Q, (others[0], b, c, up)
 
 
-# -- SPEC 3.2: far-field least squares ---------------------------------------------
+# -- method.md section 3: far-field least squares ----------------------------------
 def farfield_ls(r: np.ndarray, positions: np.ndarray) -> np.ndarray:
     """u_hat = -pinv(S_c) r' normalised, via numpy's least squares, for any geometry."""
     s = positions - positions.mean(axis=0)
@@ -120,7 +120,7 @@ def farfield_tetra(r: np.ndarray, positions: np.ndarray) -> np.ndarray:
     return u / np.linalg.norm(u)
 
 
-# -- SPEC 3.1: the paper's simplex method, literally -------------------------------
+# -- method.md section 2: the paper's simplex method, literally --------------------
 def face_bearing(f: np.ndarray, face_radius: float) -> tuple[float, float, np.ndarray]:
     """Paper 4.1.3 on the three readings of the face a, b, c (vertex-up frame).
 
@@ -197,7 +197,7 @@ def simplex(r: np.ndarray, positions: np.ndarray, up: int | None = None) -> dict
     }
 
 
-# -- SPEC 3.4: degraded mode --------------------------------------------------------
+# -- method.md section 5: degraded mode ---------------------------------------------
 def degraded_pair(f: np.ndarray, positions: np.ndarray, face: tuple[int, int, int]):
     """Both mirror directions from the three readings of a tetrahedron face.
 
@@ -214,12 +214,12 @@ def degraded_pair(f: np.ndarray, positions: np.ndarray, face: tuple[int, int, in
     return Q.T @ direction(az, theta), Q.T @ direction(az, -theta)
 
 
-# -- SPEC 3.3: exact near-field closed form -----------------------------------------
+# -- method.md section 4.1: exact near-field closed form ----------------------------
 def exact_sources(r: np.ndarray, positions: np.ndarray) -> list[np.ndarray]:
     """All admissible source positions (about the centroid) fitting four range differences.
 
     d_k = r_k - r_0; 2 (s_k - s_0) . p = |s_k|^2 - |s_0|^2 - d_k^2 - 2 r_0 d_k
-    gives p = m + r_0 n; r_0^2 = |p - s_0|^2 is a quadratic in r_0 (SPEC 3.3).
+    gives p = m + r_0 n; r_0^2 = |p - s_0|^2 is a quadratic in r_0 (docs/method.md section 4.1).
     A root is admissible when r_0 >= 0 and every r_0 + d_k >= 0 (distances).
     """
     s = positions - positions.mean(axis=0)

@@ -1,4 +1,4 @@
-"""Degraded mode (SPEC 3.4, paper 7.2) and range from height (SPEC 3.5)."""
+"""Degraded mode (docs/method.md section 5, paper 7.2) and range from height (docs/method.md section 6)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Bad rows and bad shapes: flagged or refused clearly, never a crash (SPEC 3)."""
+"""Bad rows and bad shapes: flagged or refused clearly, never a crash (docs/method.md section 1)."""
 
 from __future__ import annotations
 

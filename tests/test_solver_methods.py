@@ -95,7 +95,7 @@ def test_farfield_matches_reference(array):
     assert truth.max() <= DIR_TOL, f"farfield vs truth: max {truth.max():.3g} rad"
     assert np.all(sol.flags == 0), np.unique(sol.flags)
     assert np.max(np.abs(sol.consistency - 1.0)) <= DIR_TOL
-    # angles agree with the direction (SPEC 2 convention)
+    # angles agree with the direction (docs/conventions.md section 3)
     az, el = sol.azimuth, sol.elevation
     assert np.all((az >= 0) & (az < 2 * np.pi))
     back = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
@@ -223,7 +223,7 @@ def test_exact_ambiguous_pairs_contain_the_truth():
 
 @pytest.mark.parametrize("distance_m", [1.0, 10.0, 100.0, 1e3, 1e4, 1e5, 1e6])
 def test_exact_removes_near_field_error_on_paper_protocol(distance_m):
-    """SPEC 3.3 / section 6: noise-free, the exact solver has no near-field error."""
+    """docs/method.md sections 4 and 10: noise-free, the exact solver has no near-field error."""
     az = np.radians(np.arange(0, 360, 5.0))
     el = np.radians(np.arange(-35, 36, 5.0))
     A, E = np.meshgrid(az, el)
@@ -250,7 +250,7 @@ def test_exact_removes_near_field_error_on_paper_protocol(distance_m):
 
 
 def test_exact_with_delays_from_a_timestamp_offset():
-    """SPEC 2: delays may carry any common offset, e.g. seconds since the capture began.
+    """docs/conventions.md section 4.1: delays may carry any common offset, e.g. seconds since the capture began.
 
     Plane waves from random directions, delays in water (1482 m/s) measured
     from a reference 0.1 s earlier: every range difference carries 148.2 m. The

@@ -32,7 +32,7 @@ TRIALS = 2000
 #: is only 5 to 7 standard deviations, e.g. 5 m at elevation -50 or 50 deg, the far
 #: field cannot be ruled out reliably and the RMS is still 1.6 to 2.2 x the bound.)
 NEAR_FIELD_FACTOR = 1.5
-#: Far sources: RMS over the far-field bound (SPEC 3.2); the decision may add a few
+#: Far sources: RMS over the far-field bound (docs/method.md section 3); the decision may add a few
 #: per cent of mean squared error, 4000 trials measure the RMS to ~1.1 %.
 FAR_FIELD_FACTOR = 1.05
 

@@ -1,4 +1,4 @@
-"""Monte-Carlo check of SPEC 3.2 (Cramer-Rao bound) and of the reported uncertainties."""
+"""Monte-Carlo check of docs/method.md section 3 (Cramer-Rao bound) and of the reported uncertainties."""
 
 from __future__ import annotations
 
@@ -93,7 +93,7 @@ def test_simplex_reported_std_matches_its_own_monte_carlo():
     assert rms >= (1 - MC_RTOL) * math.sqrt(1.5) * SIGMA_M / R
 
 
-# -- exact solver on noisy far sources (SPEC 3.3: fall back when range is not observable)
+# -- exact solver on noisy far sources (method.md section 4.4: no range where it is not observable)
 EXACT_TRIALS = 4000
 #: The kernel reports a range when the inverse range exceeds 3 of its standard
 #: deviations: a one-sided 3-sigma test false-alarms on 0.135 % of far sources

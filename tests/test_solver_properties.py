@@ -88,7 +88,7 @@ def test_common_offset_changes_nothing_far_field(az, el, c, method):
 
 @given(azimuths, elevations, offsets)
 def test_common_offset_changes_nothing_exact_far_source(az, el, c):
-    """SPEC 2: every solver must be invariant to a common offset -- also the exact one."""
+    """docs/conventions.md section 4.1: every solver must be invariant to a common offset -- also the exact one."""
     u = unit_vec(az, el)
     r = ref.plane_wave(u, P)
     a = solve(r, G, "exact")

@@ -1,4 +1,4 @@
-"""The paper's simplex method (SPEC 3.1): Eq. 14 check, best range, the paper's protocol."""
+"""The paper's simplex method (docs/method.md section 2): Eq. 14 check, best range, the paper's protocol."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ S = P - P.mean(axis=0)
 AXES = S / np.linalg.norm(S, axis=1)[:, None]
 
 #: Half the dihedral angle: some vertex axis is always within this of the source's
-#: equator (paper Section 6, SPEC 3.1 step 5).
+#: equator (paper Section 6, docs/method.md section 2.5).
 HALF_DIHEDRAL = math.acos(1.0 / 3.0) / 2.0
 #: |e_k| from arcsin of a reading good to a few ulps.
 E_TOL = 64 * EPS
