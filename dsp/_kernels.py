@@ -151,7 +151,7 @@ def _zero_crossings_after(x, after, stop, out):
 #: rotation recurrence in between adds at most a few ulps per bin.
 _RESEED = 32
 #: The same for the four-chain :func:`_interp_corr4` (each chain's phasor takes a
-#: quarter of the steps between reseeds; a cos and a sin cost ~30 bins' work).
+#: quarter of the steps between reseeds, and a cos and a sin cost many bins' work).
 _RESEED4 = 128
 
 

@@ -41,11 +41,11 @@ KAPPA_SIGNIFICANCE = 5.0
 #: With sigma given, a near solution replaces the far-field direction where the chance
 #: that a far source fits a near solution that much better, times the squared angle
 #: between the two, stays below this fraction of the far-field direction variance
-#: (see _near_wins): far sources then lose about 0.2 % of mean squared error. The
-#: loss comes in rare gross errors (a far source taken for a near twin 20 standard
-#: deviations away, once in 10^5 rows), which dominate an RMS over a few thousand
-#: rows: at 0.005 one such row in 4000 already put a far point of benchmarks/crlb.py
-#: at 1.07 x the bound, while each doubling gains near sources only ~10 %.
+#: (see _near_wins), so that far sources lose only that fraction of mean squared
+#: error. The loss comes as rare gross errors (a far source taken for a near twin
+#: many standard deviations away), which dominate an RMS over a few thousand rows;
+#: a larger value gains near sources little. benchmarks/crlb.py (part 1 of
+#: ``python -m benchmarks``) measures both sides (docs/method.md section 4.3).
 FAR_FIELD_EXCESS = 0.002
 #: ... and only where it fits better by at least this, in sigma^2 (Akaike's penalty
 #: for the one parameter more, kappa).
@@ -74,9 +74,10 @@ _ATAN_P = (
 def _atan2(y, x):
     """atan2 to within about one ulp, with no call into libm.
 
-    numba's math.atan2 calls the C library once per element (~17 ns here),
-    three times slower than numpy's SIMD arctan2; this polynomial form inlines
-    into the kernels. Checked against numpy.arctan2 in tests/test_kernels_atan.py.
+    numba's math.atan2 calls the C library once per element, which costs more
+    than numpy's vectorised arctan2; this polynomial form inlines into the
+    kernels instead (benchmarks/solver_throughput.py times the solvers). Checked
+    against numpy.arctan2 in tests/test_kernels_atan.py.
     """
     ax = abs(x)
     ay = abs(y)
@@ -209,7 +210,8 @@ def _simplex_rows(
     pseudo-inverse of the opposite face's vertices about the face centre, placed
     in the columns of the face's sensors (column k is zero): ``-face_pinv[k] @ r``
     is the source direction projected on the face plane (Eq. 10-13).
-    up_mode : -1 for the best-range vertex (Section 6), else the fixed up vertex.
+    up_mode : -1 for the best-range vertex (the paper's Section 6; docs/method.md
+    section 2.5), else the fixed up vertex.
     """
     nrows = r.shape[0]
     for n in prange(nrows):

@@ -328,9 +328,10 @@ def solve(
         better than the far field by more than a far source would plausibly
         produce, weighed by how far apart the two directions are, and the range is
         reported only where the inverse range also exceeds 5 of its standard
-        deviations. Without ``sigma_m`` only round-off is assumed, so noise-made
-        near solutions are kept (for far sources with 0.3 mm noise on the 0.5 m
-        array: RMS error 37x the bound without it, 0.99x with it).
+        deviations (docs/method.md section 4.3). Without ``sigma_m`` only
+        round-off is assumed, so near solutions made by the noise are kept and
+        far sources lose much of their accuracy (``python -m benchmarks``,
+        part 1, compares the solvers with the bound).
     min_range_m : float >= 0
         ``exact``: sources nearer than this to the centroid are not considered.
         With four sensors, a second source position often fits the same delays

@@ -1,4 +1,4 @@
-"""Limiter / FM capture: properties, and its measured benefit under impulsive noise."""
+"""Limiter / FM capture: properties, and its benefit under impulsive noise."""
 
 from __future__ import annotations
 
@@ -26,8 +26,9 @@ POS = tetra_positions(0.1)
 #: +7 dB), independent on each channel.
 IMPULSE_RATE = 0.002
 IMPULSE_AMP = 50.0
-#: Required improvement of the pair-delay RMS with the limiter on (measured: hard
-#: about 5x, soft about 15-25x) -- fails if the limiter stops removing impulses.
+#: Required improvement of the pair-delay RMS with the limiter on, well below what
+#: either mode gives (the test prints it) -- fails if the limiter stops removing
+#: impulses.
 MIN_IMPROVEMENT = {"hard": 3.0, "soft": 8.0}
 #: ... and the limited result must still meet the 0.1-degree air budget in samples.
 DELAY_BUDGET_SAMPLES = 0.0123

@@ -25,14 +25,16 @@ from tetraloc.solver import (
 #: map is well conditioned (all singular values of S_c equal 2R/sqrt(3)), so a
 #: direction is good to a few ulps; 64 ulps leaves room for the trig of angles.
 DIR_TOL = 64 * EPS
-#: The brief's bound for the far-field LS against its reference.
+#: Far-field LS against its numpy reference: both are a few well-conditioned
+#: operations on numbers of order 1 (docs/conventions.md section 2.3).
 FARFIELD_TOL = 1e-12
 #: arcsin(x) near |x| = 1 amplifies round-off by 1/cos(el): compare fixed-vertex
 #: simplex readings only where the frame elevation is within 60 degrees (factor 2).
 MAX_FRAME_EL = math.radians(60.0)
 #: Exact solver: position error in units of ||J^-1|| * EPS * R (the round-off of
 #: the range differences propagated through the Jacobian of the near-field map).
-#: Measured <= 3.1 on 2000 sources at 1-10 m; 64 leaves margin for the iteration.
+#: A converged solve is a few of these units off; 64 leaves margin for the
+#: iteration's own round-off; a failure reports the worst value.
 EXACT_TOL_UNITS = 64.0
 
 G = regular_tetrahedron(0.5)

@@ -30,7 +30,8 @@ TRIALS = 2000
 #: well observable (inverse range 12 to 90 of its standard deviations from zero), so
 #: the decision between near and far field must cost next to nothing there. (Where it
 #: is only 5 to 7 standard deviations, e.g. 5 m at elevation -50 or 50 deg, the far
-#: field cannot be ruled out reliably and the RMS is still 1.6 to 2.2 x the bound.)
+#: field cannot be ruled out reliably and the RMS stays above the bound; part 1 of
+#: ``python -m benchmarks`` shows by how much.)
 NEAR_FIELD_FACTOR = 1.5
 #: Far sources: RMS over the far-field bound (docs/method.md section 3); the decision may add a few
 #: per cent of mean squared error, 4000 trials measure the RMS to ~1.1 %.
