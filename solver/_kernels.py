@@ -41,11 +41,11 @@ KAPPA_SIGNIFICANCE = 5.0
 #: With sigma given, a near solution replaces the far-field direction where the chance
 #: that a far source fits a near solution that much better, times the squared angle
 #: between the two, stays below this fraction of the far-field direction variance
-#: (see _near_wins): far sources then lose about 0.2 % of mean squared error. The
-#: loss comes in rare gross errors (a far source taken for a near twin 20 standard
-#: deviations away, once in 10^5 rows), which dominate an RMS over a few thousand
-#: rows: at 0.005 one such row in 4000 already put a far point of benchmarks/crlb.py
-#: at 1.07 x the bound, while each doubling gains near sources only ~10 %.
+#: (see _near_wins), so that far sources lose only that fraction of mean squared
+#: error. The loss comes as rare gross errors (a far source taken for a near twin
+#: many standard deviations away), which dominate an RMS over a few thousand rows;
+#: a larger value gains near sources little. benchmarks/crlb.py (part 1 of
+#: ``python -m benchmarks``) measures both sides (docs/method.md section 4.3).
 FAR_FIELD_EXCESS = 0.002
 #: ... and only where it fits better by at least this, in sigma^2 (Akaike's penalty
 #: for the one parameter more, kappa).
@@ -74,9 +74,10 @@ _ATAN_P = (
 def _atan2(y, x):
     """atan2 to within about one ulp, with no call into libm.
 
-    numba's math.atan2 calls the C library once per element (~17 ns here),
-    three times slower than numpy's SIMD arctan2; this polynomial form inlines
-    into the kernels. Checked against numpy.arctan2 in tests/test_kernels_atan.py.
+    numba's math.atan2 calls the C library once per element, which costs more
+    than numpy's vectorised arctan2; this polynomial form inlines into the
+    kernels instead (benchmarks/solver_throughput.py times the solvers). Checked
+    against numpy.arctan2 in tests/test_kernels_atan.py.
     """
     ax = abs(x)
     ay = abs(y)
@@ -161,7 +162,7 @@ def _consistency(rc, m, ux, uy, uz, gram):
 
 
 def _farfield_rows(r, pinv, gram, tol, out_dir, out_az, out_el, out_q, out_flags):
-    """Far-field least squares, SPEC 3.2: u = -pinv(S_c) r', normalised.
+    """Far-field least squares (docs/method.md section 3): u = -pinv(S_c) r', normalised.
 
     r : (N, M) range differences, m.  pinv : (3, M) pseudo-inverse of the
     centred positions.  gram : (3, 3) S_c^T S_c.  tol : consistency tolerance.
@@ -202,14 +203,15 @@ def _simplex_rows(
     r, axes, radii, face_pinv, gram, up_mode, tol, out_dir, out_az, out_el, out_q, out_flags, out_up,
     out_face,
 ):
-    """The paper's direct method, SPEC 3.1, written in the array frame.
+    """The paper's direct method (docs/method.md section 2), written in the array frame.
 
     axes : (4, 3) unit vectors from the centroid to each vertex.  radii : (4,)
     their distances.  face_pinv : (4, 3, 4) for each up vertex k, the
     pseudo-inverse of the opposite face's vertices about the face centre, placed
     in the columns of the face's sensors (column k is zero): ``-face_pinv[k] @ r``
     is the source direction projected on the face plane (Eq. 10-13).
-    up_mode : -1 for the best-range vertex (Section 6), else the fixed up vertex.
+    up_mode : -1 for the best-range vertex (the paper's Section 6; docs/method.md
+    section 2.5), else the fixed up vertex.
     """
     nrows = r.shape[0]
     for n in prange(nrows):
@@ -480,7 +482,7 @@ def _exact_rows(
     r, pos, ainv, sq, pinv, gram, sigma, kmax, kmin, tol, out_dir, out_az, out_el, out_q, out_flags,
     out_range, out_alt, out_alt_range,
 ):
-    """Near-field solve, SPEC 3.3: closed form for a start, then Gauss-Newton in
+    """Near-field solve (docs/method.md section 4): closed form for a start, then Gauss-Newton in
     (direction, inverse range); range only where it is observable.
 
     pos : (M, 3) positions about the centroid.  ainv : (3, M-1) pseudo-inverse of
@@ -757,7 +759,7 @@ def _admissible(x, rc, m):
 
 
 def _face_rows(r, face_pinv, normal, out_up, out_down, out_flags):
-    """Three-sensor (degraded) mode, SPEC 3.4: both mirror solutions.
+    """Three-sensor (degraded) mode (docs/method.md section 5): both mirror solutions.
 
     r : (N, 3) range differences of one face.  face_pinv : (3, 3) pseudo-inverse
     of the face's positions about its centre.  normal : (3,) unit face normal.

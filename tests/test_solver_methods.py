@@ -25,14 +25,16 @@ from tetraloc.solver import (
 #: map is well conditioned (all singular values of S_c equal 2R/sqrt(3)), so a
 #: direction is good to a few ulps; 64 ulps leaves room for the trig of angles.
 DIR_TOL = 64 * EPS
-#: The brief's bound for the far-field LS against its reference.
+#: Far-field LS against its numpy reference: both are a few well-conditioned
+#: operations on numbers of order 1 (docs/conventions.md section 2.3).
 FARFIELD_TOL = 1e-12
 #: arcsin(x) near |x| = 1 amplifies round-off by 1/cos(el): compare fixed-vertex
 #: simplex readings only where the frame elevation is within 60 degrees (factor 2).
 MAX_FRAME_EL = math.radians(60.0)
 #: Exact solver: position error in units of ||J^-1|| * EPS * R (the round-off of
 #: the range differences propagated through the Jacobian of the near-field map).
-#: Measured <= 3.1 on 2000 sources at 1-10 m; 64 leaves margin for the iteration.
+#: A converged solve is a few of these units off; 64 leaves margin for the
+#: iteration's own round-off; a failure reports the worst value.
 EXACT_TOL_UNITS = 64.0
 
 G = regular_tetrahedron(0.5)
@@ -95,7 +97,7 @@ def test_farfield_matches_reference(array):
     assert truth.max() <= DIR_TOL, f"farfield vs truth: max {truth.max():.3g} rad"
     assert np.all(sol.flags == 0), np.unique(sol.flags)
     assert np.max(np.abs(sol.consistency - 1.0)) <= DIR_TOL
-    # angles agree with the direction (SPEC 2 convention)
+    # angles agree with the direction (docs/conventions.md section 3)
     az, el = sol.azimuth, sol.elevation
     assert np.all((az >= 0) & (az < 2 * np.pi))
     back = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
@@ -223,7 +225,7 @@ def test_exact_ambiguous_pairs_contain_the_truth():
 
 @pytest.mark.parametrize("distance_m", [1.0, 10.0, 100.0, 1e3, 1e4, 1e5, 1e6])
 def test_exact_removes_near_field_error_on_paper_protocol(distance_m):
-    """SPEC 3.3 / section 6: noise-free, the exact solver has no near-field error."""
+    """docs/method.md sections 4 and 10: noise-free, the exact solver has no near-field error."""
     az = np.radians(np.arange(0, 360, 5.0))
     el = np.radians(np.arange(-35, 36, 5.0))
     A, E = np.meshgrid(az, el)
@@ -250,7 +252,7 @@ def test_exact_removes_near_field_error_on_paper_protocol(distance_m):
 
 
 def test_exact_with_delays_from_a_timestamp_offset():
-    """SPEC 2: delays may carry any common offset, e.g. seconds since the capture began.
+    """docs/conventions.md section 4.1: delays may carry any common offset, e.g. seconds since the capture began.
 
     Plane waves from random directions, delays in water (1482 m/s) measured
     from a reference 0.1 s earlier: every range difference carries 148.2 m. The
