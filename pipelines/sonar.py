@@ -467,111 +467,15 @@ class SonarResult:
 
 # -- the round-trip geometry -----------------------------------------------------------------
 def _tx(geometry: ArrayGeometry, transmitter_m) -> NDArray[np.float64]:
-    if transmitter_m is None:
-        return np.asarray(geometry.centroid_m, dtype=np.float64)
-    q = np.asarray(transmitter_m, dtype=np.float64).reshape(-1)
-    if q.shape != (3,) or not np.all(np.isfinite(q)):
-        raise SonarError(f"transmitter_m must be three finite coordinates in metres; got {transmitter_m!r}")
-    return q
+    """The transmitter position (:func:`solver.transmitter_position`), a bad one as a :class:`SonarError`."""
+    try:
+        return solver.transmitter_position(geometry, transmitter_m)
+    except InputError as exc:
+        raise SonarError(str(exc)) from None
 
 
-def round_trip_times(
-    points_m: ArrayLike, geometry: ArrayGeometry, speed_m_s: float, *, transmitter_m=None
-) -> NDArray[np.float64]:
-    """Round-trip times (N, M) in seconds: ``(|p - q| + |p - s_k|) / c`` for points p (N, 3), transmitter q."""
-    c = solver.check_speed(speed_m_s)
-    p = np.atleast_2d(np.asarray(points_m, dtype=np.float64))
-    q = _tx(geometry, transmitter_m)
-    s = geometry.positions_m
-    return (np.linalg.norm(p - q, axis=1)[:, None] + np.linalg.norm(p[:, None, :] - s[None], axis=-1)) / c
-
-
-def solve_round_trip(
-    arrivals_s: ArrayLike,
-    geometry: ArrayGeometry,
-    speed_m_s: float,
-    *,
-    transmitter_m=None,
-    method: str = "farfield",
-    iterations: int = 12,
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Echo points from per-receiver round-trip times (exact geometry, no far-field shortcut).
-
-    Solves ``c t_k = |p - q| + |p - s_k|`` for p in the least-squares sense
-    (M >= 4 equations, 3 unknowns) by damped Gauss-Newton, started from the
-    direction the solver gives for the arrival differences (which are exactly
-    the one-way range differences of a source at p) and the range
-    ``c * mean(t) / 2``.
-
-    Parameters
-    ----------
-    arrivals_s : array_like, shape (N, M)
-        Round-trip time to each receiver since the transmit instant, seconds.
-    geometry : ArrayGeometry
-    speed_m_s : float
-    transmitter_m : 3 floats, optional
-        Default: the array centroid.
-    method : solver method for the starting direction.
-
-    Returns
-    -------
-    points_m : ndarray (N, 3), array frame
-    residual_m : ndarray (N,), RMS of ``|p - q| + |p - s_k| - c t_k`` at the solution
-    """
-    c = solver.check_speed(speed_m_s)
-    t = np.atleast_2d(np.asarray(arrivals_s, dtype=np.float64))
-    m = geometry.n_sensors
-    if t.ndim != 2 or t.shape[1] != m:
-        raise SonarError(f"arrivals_s must have shape (N, {m}); got {t.shape}")
-    q = _tx(geometry, transmitter_m)
-    s = geometry.positions_m - q  # receivers relative to the transmitter
-    n = t.shape[0]
-    if n == 0:
-        return np.zeros((0, 3)), np.zeros(0)
-    L = c * t
-    sol = solver.solve_delays(t - t.mean(axis=1, keepdims=True), geometry, c, method)  # type: ignore[arg-type]
-    u = np.asarray(sol.direction, dtype=np.float64).reshape(n, 3)
-    bad = ~np.all(np.isfinite(u), axis=1)
-    if np.any(bad):  # plain far-field least squares as a last resort
-        sc = geometry.centred_m
-        r = L[bad] - L[bad].mean(axis=1, keepdims=True)
-        v = -(np.linalg.pinv(sc) @ r.T).T
-        u[bad] = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
-    p = u * (0.5 * L.mean(axis=1))[:, None]
-
-    def cost(pp):
-        d0 = np.linalg.norm(pp, axis=1)
-        dk = np.linalg.norm(pp[:, None, :] - s[None], axis=-1)
-        f = d0[:, None] + dk - L
-        return f, d0, dk
-
-    f, d0, dk = cost(p)
-    rss = np.sum(f * f, axis=1)
-    lam = np.full(n, 1e-9)
-    eye = np.eye(3)
-    scale = max(float(np.max(np.linalg.norm(s, axis=1))), 1e-12)
-    for _ in range(int(iterations)):
-        J = (p / np.maximum(d0, 1e-300)[:, None])[:, None, :] + (p[:, None, :] - s[None]) / np.maximum(
-            dk, 1e-300)[..., None]
-        JtJ = np.einsum("nki,nkj->nij", J, J)
-        Jtf = np.einsum("nki,nk->ni", J, f)
-        diag = np.einsum("nii->ni", JtJ)
-        A = JtJ + lam[:, None, None] * diag[:, None, :] * eye
-        step = np.linalg.solve(A, Jtf[..., None])[..., 0]
-        p_new = p - step
-        f_new, d0_new, dk_new = cost(p_new)
-        rss_new = np.sum(f_new * f_new, axis=1)
-        better = rss_new <= rss
-        p = np.where(better[:, None], p_new, p)
-        f = np.where(better[:, None], f_new, f)
-        d0 = np.where(better, d0_new, d0)
-        dk = np.where(better[:, None], dk_new, dk)
-        rss = np.where(better, rss_new, rss)
-        lam = np.where(better, np.maximum(lam / 10.0, 1e-12), lam * 10.0)
-        # converged: steps below 1e-9 of the range (timing noise moves points by far more)
-        if np.all(np.linalg.norm(step, axis=1) < 1e-9 * (scale + d0)):
-            break
-    return p + q, np.sqrt(rss / m)
+round_trip_times = solver.round_trip_times
+solve_round_trip = solver.solve_round_trip
 
 
 # -- the processor ------------------------------------------------------------------------------

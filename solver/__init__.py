@@ -39,6 +39,7 @@ from .geometry import (
     tetrahedral_rotations,
     vertex_up_rotation,
 )
+from .round_trip import round_trip_times, solve_round_trip, transmitter_position
 
 __all__ = [
     "ArrayGeometry",
@@ -62,6 +63,9 @@ __all__ = [
     "range_from_height",
     "angular_rms_bound",
     "warmup",
+    "transmitter_position",
+    "round_trip_times",
+    "solve_round_trip",
     "flags",
     "flag_names",
 ]
