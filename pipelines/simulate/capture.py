@@ -64,8 +64,8 @@ from tetraloc.errors import InputError
 from tetraloc import solver
 from tetraloc.solver import ArrayGeometry
 
-from ._json import json_safe
-from ._signals import (
+from .._json import json_safe
+from .._signals import (
     SIGNAL_KINDS,
     WINDOWS,
     BandNoise,
