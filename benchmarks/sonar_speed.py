@@ -62,7 +62,7 @@ def _capture(n_pings: int, seed: int = 0):
 
 def _stages(proc, x, n_pings):
     from tetraloc import dsp
-    from tetraloc.pipelines.sonar import solve_round_trip
+    from tetraloc.solver import solve_round_trip
 
     t = {"matched filter": 0.0, "detection": 0.0, "association": 0.0, "solve": 0.0}
     n = proc.n

@@ -105,6 +105,21 @@ def test_transmitter_off_centroid():
     assert np.max(np.abs(est - p)) < 1e-9
 
 
+def test_round_trip_and_echoes_are_the_solver_and_simulator_ones():
+    # the sonar re-exports the round-trip solver (tetraloc.solver) and the echo simulator
+    # (tetraloc.pipelines.simulate): one implementation of each
+    from tetraloc.pipelines import simulate
+
+    assert S.round_trip_times is solver.round_trip_times and S.solve_round_trip is solver.solve_round_trip
+    assert S.simulate_echoes is simulate.simulate_echoes
+
+
+def test_bad_transmitter_is_a_sonar_error(chirp):
+    opts = S.SonarOptions(geometry=GEOM, speed_m_s=C_WATER, transmitter_m=(0.0, 1.0))
+    with pytest.raises(S.SonarError, match=r"transmitter_m must be three finite coordinates.*\(0\.0, 1\.0\)"):
+        S.SonarProcessor(chirp, FS, opts, 0.02)
+
+
 def test_several_pings_give_one_map_each_and_a_combined_one(chirp):
     truth = _reflectors(4, seed=3) * 0.8
     T, t0 = 0.04, 0.0071

@@ -1,73 +1,10 @@
-"""Spherical sonar (paper Section 3.6, SPEC 5): pulse echoes of a centroid transmitter into a 3D point map.
+"""The sonar processor: one ping's receiver samples -> echo points, and whole captures -> point maps.
 
-A transmitter at the array centroid sends a pulse; sample 0 of a capture is the
-transmit instant (or ``t0_s``), and with a repetition ``period_s`` every period
-holds one ping. For each ping the four receive buffers go through
-
-1. **matched filter** against the pulse (FFT, analytic output, normalised so
-   that an echo ``a * pulse`` peaks at ``a``; :class:`dsp.MatchedFilter`);
-2. **blanking** of the direct blast: lags before ``blank_s`` (default: the
-   pulse length plus the transit from the transmitter to the farthest
-   receiver plus two compressed widths, when the blast's correlation has
-   died away) and after the ``max_range_m`` round trip are not searched and
-   do not train the CFAR;
-3. **detection**: local maxima of the envelope above a cell-averaging CFAR
-   threshold (``pfa`` per independent cell, training and guard cells sized in
-   compressed-pulse widths), never below ``-ln(pfa)`` times the channel's
-   median noise power nor ``dynamic_range_db`` below its strongest echo;
-   peaks that the pulse's own range sidelobes explain (the autocorrelation
-   envelope around a stronger peak, plus ``sidelobe_margin_db``) are dropped;
-   each peak's time is refined on the band-limited interpolant
-   (:func:`dsp.refine_peaks`);
-4. **association**: strongest detection first, one arrival per receiver such
-   that every pair obeys the geometric bound ``|t_i - t_j| <= |s_i - s_j| / c``
-   (plus a margin of two samples and a quarter compressed width); among
-   several admissible sets the one whose arrival differences best fit a
-   plane wave (``|pinv(S) r'|`` closest to 1) wins;
-5. **solve**: the direction from :func:`solver.solve_delays` on the arrival
-   differences, the range ``c * mean(t) / 2``, then the exact round-trip
-   geometry ``c t_k = |p - q| + |p - s_k|`` (transmitter q, receiver k at s_k;
-   4 equations, 3 unknowns) by Gauss-Newton from that start. Sets whose
-   residual exceeds ``residual_tol_m`` are dropped as mis-associated.
-
-Pulse-length check (:func:`check_pulse`)
-----------------------------------------
-The paper asks for a receiver spacing greater than the pulse width. What
-matters after pulse compression is the *compressed* pulse: its -3 dB main-lobe
-width ``tau_c`` (about 0.89 / bandwidth for a chirp, about 0.6 x the length of
-a CW burst), in space ``c * tau_c``. Arrivals of one echo differ across the
-array by at most ``spacing / c``; if ``c * tau_c`` is not below the smallest
-receiver spacing, the differences that carry the direction are smaller than
-the peak they are read from, and two reflectors whose echoes fall within one
-transit time merge into one peak, so association is no longer clean. The
-check warns then (a long CW burst typically breaks it; a long chirp of wide
-band does not, although its uncompressed length in space exceeds the spacing),
-and processing goes on the same way -- the peak times are still the best
-estimates the data give.
-
-Outputs
--------
-A :class:`PointMap` per ping and one for all pings: ``x_m, y_m, z_m`` (array
-frame, metres), ``range_m`` (from the transmitter), ``azimuth_deg``,
-``elevation_deg`` (seen from the transmitter), ``strength_db`` (echo amplitude
-as received, mean over the receivers, dB re the pulse template's amplitude:
-0 dB is an echo as strong as the pulse file), ``time_s`` (capture time of the
-echo: the transmit instant plus the mean round-trip time). Written as CSV or
-PLY (:func:`write_points`), plotted by :func:`plot_points`.
-
-Measured (tests/test_sonar.py): eight simulated point reflectors 2.6-30 m away
-in water (0.5 m tetrahedron, 192 kHz, 2 ms 20-60 kHz chirp, noise 1e-3 of the
-pulse) come back within 0.002 % of range and 0.32 degree; the six first-order
-wall echoes of a pyroomacoustics room (48 kHz, 2-12 kHz chirp, walls 1.2-3.6 m
-from the centroid) within 0.06-0.55 % of range and 1.8 degrees -- a wall is an
-image source, not a point, and the point model absorbs the difference (about
-|s_perp|^2 / 4d in the range differences) as a small tilt. Reflectors whose
-echoes arrive within one transit time of each other at different directions
-(ranges closer than about half the aperture) are not separated.
-
-Speed (benchmarks/sonar_speed.py, one shared core): about 100-130 pings per
-second for 4 channels at 192 kHz with 50 ms listening windows and 8 echoes per
-ping (5-6 x real time), from memory or from a WAV file.
+See :mod:`pipelines.sonar` for the steps (matched filter, blanking, CFAR
+detection, association, round-trip solve). :class:`SonarProcessor` is made
+once per (pulse, rate, options, window length) and processes one listening
+window; :func:`sonar_capture` (samples in memory) and :func:`sonar_file`
+(read one window at a time) cut a capture into pings and collect the maps.
 """
 
 from __future__ import annotations
@@ -75,231 +12,30 @@ from __future__ import annotations
 import itertools
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.signal import find_peaks
 
-from tetraloc import dsp
+from tetraloc import dsp, solver
 from tetraloc._validate import check_positive
 from tetraloc.errors import InputError
-from tetraloc import solver
-from tetraloc.solver import ArrayGeometry
+from tetraloc.solver import ArrayGeometry, solve_round_trip
 
-from .simulate import simulate_echoes
+from .errors import SonarError
+from .points import PointMap
+from .pulses import PulseCheck, check_pulse, load_pulse
 
 __all__ = [
-    "PULSE_KINDS",
-    "POINT_COLUMNS",
-    "SonarError",
-    "make_pulse",
-    "write_pulse",
-    "load_pulse",
-    "PulseCheck",
-    "check_pulse",
     "SonarOptions",
-    "PointMap",
     "PingMap",
     "SonarResult",
     "SonarProcessor",
     "sonar_capture",
     "sonar_file",
-    "round_trip_times",
-    "solve_round_trip",
-    "simulate_echoes",
-    "write_points",
-    "read_points",
-    "plot_points",
 ]
-
-PulseKind = Literal["chirp", "hyperbolic", "cw"]
-#: Pulses :func:`make_pulse` makes: linear chirp, hyperbolic chirp, CW burst.
-PULSE_KINDS: tuple[str, ...] = ("chirp", "hyperbolic", "cw")
-#: Columns of a point map, in file order (CSV header, PLY vertex properties).
-POINT_COLUMNS: tuple[str, ...] = (
-    "x_m", "y_m", "z_m", "range_m", "azimuth_deg", "elevation_deg", "strength_db", "time_s",
-)
-
-
-class SonarError(InputError):
-    """A capture, pulse or option the sonar cannot use; the message says why and how to fix it."""
-
-
-# -- pulses --------------------------------------------------------------------------------
-def make_pulse(
-    kind: PulseKind,
-    fs_hz: float,
-    duration_s: float,
-    f0_hz: float,
-    f1_hz: float | None = None,
-    *,
-    window: str = "tukey",
-    taper: float = 0.2,
-) -> NDArray[np.float64]:
-    """A sonar pulse sampled at ``fs_hz``: samples at t = i / fs, i = 0 .. round(duration * fs) - 1.
-
-    Parameters
-    ----------
-    kind : {"chirp", "hyperbolic", "cw"}
-        ``chirp``: linear frequency sweep f0 -> f1; ``hyperbolic``: hyperbolic
-        sweep (instantaneous period linear in time; Doppler tolerant);
-        ``cw``: tone burst at f0.
-    fs_hz : float > 0
-        Sampling rate, Hz.
-    duration_s : float > 0
-        Pulse length (the window's full length), seconds.
-    f0_hz, f1_hz : float
-        Start and end frequency in Hz (``f1_hz`` not used for ``cw``). Both
-        below the Nyquist frequency; a hyperbolic sweep needs both > 0.
-    window : {"tukey", "hann", "rect"}, taper : float in [0, 1]
-        Envelope (:func:`pipelines.simulate.pulse_window`); a taper lowers the
-        range sidelobes of the compressed pulse.
-
-    Returns
-    -------
-    ndarray of float64, unit peak amplitude
-    """
-    from scipy.signal import chirp
-
-    from ._signals import WINDOWS, pulse_window
-
-    fs = check_positive(fs_hz, "sampling rate fs_hz", "Hz")
-    T = check_positive(duration_s, "pulse duration duration_s", "s")
-    if kind not in PULSE_KINDS:
-        raise SonarError(f"unknown pulse kind {kind!r}; choose one of {', '.join(PULSE_KINDS)}")
-    if window not in WINDOWS:
-        raise SonarError(f"unknown pulse window {window!r}; choose one of {', '.join(WINDOWS)}")
-    if not (0.0 <= float(taper) <= 1.0):
-        raise SonarError(f"taper must be a fraction in [0, 1]; got {taper!r}")
-    n = int(round(T * fs))
-    if n < 2:
-        raise SonarError(f"a {T:g} s pulse at {fs:g} Hz has {n} sample(s); make it longer or sample faster")
-    f0 = check_positive(f0_hz, "f0_hz", "Hz")
-    nyq = 0.5 * fs
-    freqs = [f0]
-    if kind != "cw":
-        if f1_hz is None:
-            raise SonarError(f"a {kind} pulse needs an end frequency f1_hz (--f1-hz)")
-        freqs.append(check_positive(f1_hz, "f1_hz", "Hz"))
-        if freqs[1] == f0:
-            raise SonarError(f"a {kind} needs f1_hz != f0_hz; for a single frequency use kind 'cw'")
-    if max(freqs) >= nyq:
-        raise SonarError(
-            f"pulse frequency {max(freqs):g} Hz is at or above the Nyquist frequency {nyq:g} Hz of "
-            f"--fs {fs:g}; sample above {2 * max(freqs):g} Hz or lower the frequency"
-        )
-    t = np.arange(n) / fs
-    if kind == "cw":
-        x = np.sin(2.0 * np.pi * f0 * t)
-    else:
-        x = chirp(t, f0, T, freqs[1], method="linear" if kind == "chirp" else "hyperbolic", phi=-90.0)
-    w = pulse_window((np.arange(n) + 0.5) / n, window, float(taper))
-    x = x * w
-    return x / np.max(np.abs(x))
-
-
-def write_pulse(path: str | os.PathLike, pulse: ArrayLike, fs_hz: float, *, subtype: str = "FLOAT") -> None:
-    """Write a pulse as a mono sound file (WAV/FLAC by extension; FLOAT WAV keeps it exact)."""
-    import soundfile as sf
-
-    from .simulate import check_output
-
-    p = os.fspath(path)
-    _, st = check_output(p, subtype)
-    fs = check_positive(fs_hz, "fs_hz", "Hz")
-    if abs(fs - round(fs)) > 1e-9 * fs:
-        raise SonarError(f"sound files need an integer sampling rate; got {fs!r} Hz")
-    x = np.asarray(pulse, dtype=np.float64)
-    if st != "FLOAT":
-        x = x * (10 ** (-1 / 20) / np.max(np.abs(x)))
-    try:
-        sf.write(p, x, int(round(fs)), subtype=st)
-    except (sf.LibsndfileError, RuntimeError) as exc:
-        raise OSError(f"cannot write {p!r}: {exc}") from None
-
-
-def load_pulse(path: str | os.PathLike) -> tuple[NDArray[np.float64], float]:
-    """A pulse from a mono sound file: (samples, fs_hz). Clear errors for unusable files."""
-    import soundfile as sf
-
-    p = os.fspath(path)
-    if not os.path.exists(p):
-        raise SonarError(f"pulse {p!r} does not exist")
-    if os.path.isdir(p):
-        raise SonarError(f"pulse {p!r} is a folder; give a mono sound file")
-    if os.path.getsize(p) == 0:
-        raise SonarError(f"pulse {p!r} is empty (0 bytes)")
-    try:
-        x, rate = sf.read(p, dtype="float64", always_2d=True)
-    except (sf.LibsndfileError, RuntimeError, TypeError) as exc:
-        raise SonarError(f"pulse {p!r} is not a sound file soundfile can read: {exc}") from None
-    if x.shape[1] != 1:
-        raise SonarError(f"pulse {p!r} has {x.shape[1]} channels; give the transmitted waveform as a mono file")
-    x = x[:, 0]
-    if x.size < 2:
-        raise SonarError(f"pulse {p!r} holds {x.size} sample(s); a pulse needs at least 2")
-    if not np.all(np.isfinite(x)):
-        raise SonarError(f"pulse {p!r} holds NaN or infinite samples")
-    if not np.any(x):
-        raise SonarError(f"pulse {p!r} is silent (all zeros)")
-    return x, float(rate)
-
-
-# -- the pulse-length check ---------------------------------------------------------------------
-@dataclass(frozen=True)
-class PulseCheck:
-    """How a pulse suits an array (see the module docstring, "Pulse-length check").
-
-    Attributes
-    ----------
-    duration_s, length_m : the pulse as transmitted, in time and in space (c T)
-    compressed_s, compressed_m : -3 dB width of the matched-filter main lobe, and c times it
-    center_hz : power-weighted centre frequency
-    min_spacing_m : smallest distance between two receivers
-    ok : ``compressed_m < min_spacing_m``
-    message : one sentence saying what was checked and the verdict
-    """
-
-    duration_s: float
-    length_m: float
-    compressed_s: float
-    compressed_m: float
-    center_hz: float
-    min_spacing_m: float
-    ok: bool
-    message: str
-
-    def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
-
-
-def check_pulse(pulse: ArrayLike, fs_hz: float, geometry: ArrayGeometry, speed_m_s: float) -> PulseCheck:
-    """Compare the compressed pulse's length in space with the receiver spacing (paper Section 3.6)."""
-    c = solver.check_speed(speed_m_s)
-    p = np.asarray(pulse, dtype=np.float64)
-    fs = check_positive(fs_hz, "fs_hz", "Hz")
-    pos = geometry.positions_m
-    d = np.linalg.norm(pos[:, None] - pos[None, :], axis=-1)
-    spacing = float(np.min(d[np.triu_indices(len(pos), 1)]))
-    T = p.size / fs
-    tc = dsp.compressed_width_s(p, fs)
-    fc = dsp.center_frequency_hz(p, fs)
-    ok = c * tc < spacing
-    if ok:
-        msg = (f"compressed pulse {c * tc * 100:.3g} cm (-3 dB width {tc * 1e6:.3g} us x {c:g} m/s) is shorter "
-               f"than the smallest receiver spacing {spacing:.3g} m: echoes associate cleanly")
-        if c * T >= spacing:
-            msg += (f" (the {T * 1e3:.3g} ms pulse itself is {c * T:.3g} m long in space, but it compresses "
-                    "to the figure that counts)")
-    else:
-        msg = (f"compressed pulse {c * tc:.3g} m (-3 dB width {tc * 1e6:.3g} us x {c:g} m/s) is not shorter than "
-               f"the smallest receiver spacing {spacing:.3g} m: arrival differences across the array are "
-               "smaller than the echo peaks, close reflectors merge and directions are noisy; use a wider "
-               "band (a chirp) or a shorter pulse")
-    return PulseCheck(T, c * T, tc, c * tc, fc, spacing, bool(ok), msg)
 
 
 # -- options and results ----------------------------------------------------------------------
@@ -368,63 +104,6 @@ class SonarOptions:
 
 
 @dataclass(frozen=True, eq=False)
-class PointMap:
-    """Echo points; every attribute an array with one entry (row) per point.
-
-    ``x_m, y_m, z_m, range_m, azimuth_deg, elevation_deg, strength_db, time_s``
-    are the :data:`POINT_COLUMNS`; ``ping`` is the ping index,
-    ``arrivals_s`` (N, M) the per-receiver round-trip times and
-    ``residual_m`` the RMS misfit of the round-trip solve.
-    """
-
-    x_m: NDArray[np.float64]
-    y_m: NDArray[np.float64]
-    z_m: NDArray[np.float64]
-    range_m: NDArray[np.float64]
-    azimuth_deg: NDArray[np.float64]
-    elevation_deg: NDArray[np.float64]
-    strength_db: NDArray[np.float64]
-    time_s: NDArray[np.float64]
-    ping: NDArray[np.int64]
-    arrivals_s: NDArray[np.float64]
-    residual_m: NDArray[np.float64]
-
-    @classmethod
-    def empty(cls, n_sensors: int = 4) -> PointMap:
-        z = np.zeros(0)
-        return cls(z, z, z, z, z, z, z, z, np.zeros(0, dtype=np.int64), np.zeros((0, n_sensors)), z)
-
-    @classmethod
-    def concatenate(cls, maps: Sequence[PointMap], n_sensors: int = 4) -> PointMap:
-        if not maps:
-            return cls.empty(n_sensors)
-        return cls(**{f: np.concatenate([getattr(m, f) for m in maps]) for f in cls.__dataclass_fields__})
-
-    def __len__(self) -> int:
-        return int(self.range_m.size)
-
-    @property
-    def xyz_m(self) -> NDArray[np.float64]:
-        """(N, 3) positions in the array frame, metres."""
-        return np.stack([self.x_m, self.y_m, self.z_m], axis=1)
-
-    def columns(self) -> dict[str, NDArray[np.float64]]:
-        """The :data:`POINT_COLUMNS` as a dict of arrays."""
-        return {k: getattr(self, k) for k in POINT_COLUMNS}
-
-    def records(self) -> list[dict]:
-        """One dict per point: the columns, ``ping``, ``arrivals_s`` and ``residual_m``."""
-        out = []
-        for i in range(len(self)):
-            r = {k: float(getattr(self, k)[i]) for k in POINT_COLUMNS}
-            r["ping"] = int(self.ping[i])
-            r["arrivals_s"] = [float(v) for v in self.arrivals_s[i]]
-            r["residual_m"] = float(self.residual_m[i])
-            out.append(r)
-        return out
-
-
-@dataclass(frozen=True, eq=False)
 class PingMap:
     """One ping: its index, transmit instant (capture seconds), detections per receiver, and its points."""
 
@@ -467,17 +146,13 @@ class SonarResult:
         }
 
 
-# -- the round-trip geometry -----------------------------------------------------------------
+# -- the transmitter ------------------------------------------------------------------------
 def _tx(geometry: ArrayGeometry, transmitter_m) -> NDArray[np.float64]:
     """The transmitter position (:func:`solver.transmitter_position`), a bad one as a :class:`SonarError`."""
     try:
         return solver.transmitter_position(geometry, transmitter_m)
     except InputError as exc:
         raise SonarError(str(exc)) from None
-
-
-round_trip_times = solver.round_trip_times
-solve_round_trip = solver.solve_round_trip
 
 
 # -- the processor ------------------------------------------------------------------------------
@@ -688,7 +363,7 @@ class SonarProcessor:
         m = self.geometry.n_sensors
         if T.shape[0] == 0:
             return PointMap.empty(m), det
-        pts, res = solve_round_trip(T, self.geometry, self.c, transmitter_m=self.q, method=self.options.method)
+        pts, res = solve_round_trip(T, self.geometry, self.c, transmitter_m=self.q, method=self.options.method)  # type: ignore[arg-type]
         ok = np.all(np.isfinite(pts), axis=1) & (res <= self.residual_tol_m)
         pts, res, T, A = pts[ok], res[ok], T[ok], A[ok]
         v = pts - self.q
@@ -851,7 +526,7 @@ def sonar_file(
     options : SonarOptions
     progress : callable(pings_done, pings_total), optional
     """
-    from .files import open_capture
+    from ..files import open_capture
 
     label = ""
     if isinstance(pulse, (str, os.PathLike)):
@@ -884,100 +559,3 @@ def sonar_file(
             if progress:
                 progress(done + 1, len(plan.pings))
     return _result(proc, pings, plan.warnings, _max_range(proc, plan.listen_s))
-
-
-# -- files and plots ------------------------------------------------------------------------------
-def write_points(path: str | os.PathLike, points: PointMap, *, comment: str = "") -> str:
-    """Write a point map as CSV (header :data:`POINT_COLUMNS`) or ASCII PLY, by extension; returns the format.
-
-    The PLY has one vertex per point with ``x, y, z`` (the names point-cloud
-    viewers take as the position; equal to ``x_m, y_m, z_m``) followed by the
-    eight :data:`POINT_COLUMNS` as double properties.
-    """
-    p = os.fspath(path)
-    ext = os.path.splitext(p)[1].lower()
-    if ext not in (".csv", ".ply"):
-        raise SonarError(f"points file {p!r}: unknown extension {ext or '(none)'!r}; use .csv or .ply")
-    parent = os.path.dirname(os.path.abspath(p))
-    if not os.path.isdir(parent):
-        raise OSError(f"cannot write {p!r}: directory {parent!r} does not exist")
-    cols = points.columns()
-    data = np.stack([cols[k] for k in POINT_COLUMNS], axis=1) if len(points) else np.zeros((0, 8))
-    fmt = ["%.6f"] * 7 + ["%.9f"]
-    with open(p, "w", encoding="utf-8", newline="\n") as fh:
-        if ext == ".csv":
-            fh.write(",".join(POINT_COLUMNS) + "\n")
-            for row in data:
-                fh.write(",".join(f % v for f, v in zip(fmt, row, strict=True)) + "\n")
-            return "csv"
-        fh.write("ply\nformat ascii 1.0\n")
-        fh.write("comment tetraloc sonar point map: array frame, metres; x y z = x_m y_m z_m\n")
-        for line in comment.splitlines():
-            fh.write(f"comment {line}\n")
-        fh.write(f"element vertex {len(points)}\n")
-        for name in ("x", "y", "z", *POINT_COLUMNS):
-            fh.write(f"property double {name}\n")
-        fh.write("end_header\n")
-        for row in data:
-            vals = [row[0], row[1], row[2], *row]
-            fh.write(" ".join(f % v for f, v in zip(["%.6f"] * 3 + fmt, vals, strict=True)) + "\n")
-    return "ply"
-
-
-def read_points(path: str | os.PathLike) -> dict[str, NDArray[np.float64]]:
-    """Read back a CSV or ASCII PLY point map written by :func:`write_points`: column name -> array."""
-    p = os.fspath(path)
-    with open(p, encoding="utf-8") as fh:
-        text = fh.read().splitlines()
-    if p.lower().endswith(".csv"):
-        names = text[0].split(",")
-        rows = [list(map(float, ln.split(","))) for ln in text[1:] if ln.strip()]
-    else:
-        if not text or text[0] != "ply" or "format ascii 1.0" not in text[1]:
-            raise SonarError(f"{p!r} is not an ASCII PLY file")
-        names = [ln.split()[2] for ln in text if ln.startswith("property ")]
-        end = text.index("end_header")
-        rows = [list(map(float, ln.split())) for ln in text[end + 1:] if ln.strip()]
-    arr = np.array(rows, dtype=np.float64).reshape(-1, len(names))
-    return {nm: arr[:, i] for i, nm in enumerate(names)}
-
-
-def plot_points(points: PointMap, path: str, geometry: ArrayGeometry | None = None, title: str = "") -> None:
-    """The points in 3D and as a top view (x-y), coloured by strength; the receivers as black triangles."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:  # pragma: no cover
-        raise SonarError("plots need matplotlib: pip install 'tetraloc[plot]'") from None
-    xyz = points.xyz_m
-    s = points.strength_db
-    fig = plt.figure(figsize=(12, 5.5), constrained_layout=True)
-    a3 = fig.add_subplot(1, 2, 1, projection="3d")
-    a2 = fig.add_subplot(1, 2, 2)
-    kw = dict(c=s, cmap="viridis", s=14)
-    if len(points):
-        sc = a3.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], **kw)
-        a2.scatter(xyz[:, 0], xyz[:, 1], **kw)
-        fig.colorbar(sc, ax=[a3, a2], label="strength (dB re pulse)", shrink=0.8)
-    if geometry is not None:
-        g = geometry.positions_m
-        a3.scatter(g[:, 0], g[:, 1], g[:, 2], c="k", marker="^", s=20)
-        a2.scatter(g[:, 0], g[:, 1], c="k", marker="^", s=20, label="receivers")
-        a2.legend(loc="upper right")
-    allp = np.vstack([xyz, geometry.positions_m]) if geometry is not None else xyz
-    if allp.shape[0]:
-        a3.set_box_aspect(tuple(np.maximum(np.ptp(allp, axis=0), 0.05 * max(float(np.ptp(allp)), 1e-3))))
-    a3.set_xlabel("x (m)")
-    a3.set_ylabel("y (m)")
-    a3.set_zlabel("z (m)")
-    a3.set_title("3D")
-    a2.set_xlabel("x (m)")
-    a2.set_ylabel("y (m)")
-    a2.set_aspect("equal", adjustable="datalim")
-    a2.grid(alpha=0.3)
-    a2.set_title("top view")
-    fig.suptitle(f"{title}: {len(points)} points" if title else f"{len(points)} points")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
