@@ -363,7 +363,8 @@ class SonarProcessor:
         m = self.geometry.n_sensors
         if T.shape[0] == 0:
             return PointMap.empty(m), det
-        pts, res = solve_round_trip(T, self.geometry, self.c, transmitter_m=self.q, method=self.options.method)  # type: ignore[arg-type]
+        pts, res = solve_round_trip(T, self.geometry, self.c, transmitter_m=self.q,
+                                    method=self.options.method)  # type: ignore[arg-type]
         ok = np.all(np.isfinite(pts), axis=1) & (res <= self.residual_tol_m)
         pts, res, T, A = pts[ok], res[ok], T[ok], A[ok]
         v = pts - self.q
