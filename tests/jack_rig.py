@@ -1,6 +1,6 @@
 """A real JACK server with the dummy driver, and a client that plays known samples into it.
 
-Used by the streaming tests (see shared/notes/audio-server.md). No sound card
+Used by the streaming tests (see docs/audio-server.md). No sound card
 is needed: ``jackd -d dummy`` runs the graph on a timer, and :class:`Feeder`
 is a JACK client with output ports that plays a given float32 array,
 bit-exact, from the first cycle in which all its ports are connected.

@@ -29,7 +29,7 @@ R_M = math.sqrt(6.0) / 4.0 * EDGE_M
 #: Direction budget of the air case (pipeline requirement).
 DIR_TOL_DEG = 0.1
 #: The per-channel delay RMS that gives DIR_TOL_DEG through the far-field LS
-#: (SPEC 3.2: angular RMS = sqrt(3/2) sigma_r / R), in samples: about 0.0123.
+#: (docs/method.md section 3: angular RMS = sqrt(3/2) sigma_r / R), in samples: about 0.0123.
 CHANNEL_DELAY_TOL_SAMPLES = math.radians(DIR_TOL_DEG) * R_M / (math.sqrt(1.5) * C_AIR) * FS
 #: Pair delays: LS fusion of six pairs averages (per-channel std ~ 0.43-0.5 of a
 #: pair's), so holding every pair to the per-channel budget is conservative.

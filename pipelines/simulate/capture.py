@@ -1,6 +1,6 @@
 """Capture simulator: four-channel (M-channel) recordings of a source seen by an array.
 
-Physics (SPEC section 5, "Simulation")
+Physics (docs/method.md section 9.3)
 --------------------------------------
 For every sensor k at its *true* position s_k (nominal position plus the drawn
 position error) and every propagation path (the direct path, and one image
@@ -434,7 +434,7 @@ def simulate_capture(
     source_m : 3 floats, optional
         Source position in metres, array frame. Or give:
     azimuth, elevation : float
-        Direction from the nominal centroid, radians (SPEC section 2).
+        Direction from the nominal centroid, radians (docs/conventions.md section 3).
     range_m : float > 0
         Distance from the nominal centroid, metres; ``inf`` (default) is a plane wave.
     fs_hz : float > 0
