@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import asdict, dataclass, field
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -93,6 +93,7 @@ class _PulseTrain:
     Pulses before ``first_s`` are not emitted (m >= 0).
     """
 
+    kind: ClassVar[str]  # each waveform's name (SIGNAL_KINDS)
     pulse_s: float = 0.004
     period_s: float = 1.0
     first_s: float | None = None

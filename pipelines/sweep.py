@@ -10,6 +10,8 @@ errors CD = 2 x sin(|err| / 2) (Eq. 15), combined as sqrt(CD_b^2 + CD_e^2)
 
 from __future__ import annotations
 
+from typing import Any
+
 import os
 from dataclasses import dataclass, field
 
@@ -86,7 +88,7 @@ def _positional_cm(
 
 
 def run_sweep(
-    method: str = "simplex",
+    method: solver.Method = "simplex",
     edge_m: float = 0.5,
     distances_m: tuple[float, ...] = PAPER_DISTANCES_M,
     *,
@@ -125,7 +127,7 @@ def run_sweep(
     rows = []
     for x in distances_m:
         r = solver.range_differences(float(x) * u, g)
-        kw = {"up_vertex": up_vertex} if method == "simplex" else {}
+        kw: dict[str, Any] = {"up_vertex": up_vertex} if method == "simplex" else {}
         s = solver.solve(r, g, method, **kw)
         tot, eb, ee = _positional_cm(s.azimuth, s.elevation, az0.ravel(), el0.ravel(), float(x))
         amb = (s.flags & F.AMBIGUOUS) != 0

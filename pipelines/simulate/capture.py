@@ -499,7 +499,7 @@ def simulate_capture(
             raise InputError(f"position error standard deviation must be a finite non-negative number of metres; "
                              f"got {position_error_m!r}")
         pos_sigma: float | None = float(pe)
-        pos_err = pos_sigma * pos_rng.standard_normal((m, 3))
+        pos_err = float(pe) * pos_rng.standard_normal((m, 3))
     else:
         if pe.shape != (m, 3) or not np.all(np.isfinite(pe)):
             raise InputError(f"position errors: give a standard deviation in metres or an ({m}, 3) array of "
@@ -576,7 +576,7 @@ def simulate_capture(
         nominal_rd = solver.range_differences(p, geom)
     pulse_starts = []
     if hasattr(signal, "pulse_starts"):
-        pulse_starts = [float(t) for t in signal.pulse_starts(0.0, n / fs)]  # type: ignore[union-attr]
+        pulse_starts = [float(t) for t in signal.pulse_starts(0.0, n / fs)]
     truth = {
         "tetraloc_synth": 1,
         "command": None,

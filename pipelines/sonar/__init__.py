@@ -1,4 +1,4 @@
-"""Spherical sonar (the paper's Section 3.6; docs/method.md section 9.2): pulse echoes of a centroid transmitter into a 3D point map.
+"""Spherical sonar: pulse echoes of a centroid transmitter into a 3D point map (docs/method.md section 9.2).
 
 A transmitter at the array centroid sends a pulse; sample 0 of a capture is the
 transmit instant (or ``t0_s``), and with a repetition ``period_s`` every period

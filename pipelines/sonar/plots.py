@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from tetraloc.solver import ArrayGeometry
@@ -26,7 +28,7 @@ def plot_points(points: PointMap, path: str, geometry: ArrayGeometry | None = No
     fig = plt.figure(figsize=(12, 5.5), constrained_layout=True)
     a3 = fig.add_subplot(1, 2, 1, projection="3d")
     a2 = fig.add_subplot(1, 2, 2)
-    kw = dict(c=s, cmap="viridis", s=14)
+    kw: dict[str, Any] = dict(c=s, cmap="viridis", s=14)
     if len(points):
         sc = a3.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], **kw)
         a2.scatter(xyz[:, 0], xyz[:, 1], **kw)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -68,7 +70,7 @@ class PointMap:
         """One dict per point: the columns, ``ping``, ``arrivals_s`` and ``residual_m``."""
         out = []
         for i in range(len(self)):
-            r = {k: float(getattr(self, k)[i]) for k in POINT_COLUMNS}
+            r: dict[str, Any] = {k: float(getattr(self, k)[i]) for k in POINT_COLUMNS}
             r["ping"] = int(self.ping[i])
             r["arrivals_s"] = [float(v) for v in self.arrivals_s[i]]
             r["residual_m"] = float(self.residual_m[i])

@@ -92,7 +92,7 @@ class SonarOptions:
     t0_s: float = 0.0
     period_s: float | None = None
     pfa: float = 1e-6
-    cfar: str = "ca"
+    cfar: dsp.CfarMode = "ca"
     train_widths: float = 16.0
     guard_widths: float = 2.0
     dynamic_range_db: float = 60.0
@@ -321,7 +321,7 @@ class SonarProcessor:
                 if not idx:
                     break
                 if len(idx) > 4:  # keep the strongest few; the product stays small
-                    idx = sorted(idx, key=lambda j, k=k: -amps[k][j])[:4]
+                    idx = sorted(idx, key=amps[k].__getitem__, reverse=True)[:4]  # stable: ties keep their order
                 cands.append(idx)
             else:
                 best, best_score = None, math.inf
