@@ -16,7 +16,10 @@ For a far source in direction u, ``tau_k = -(u . s_k) / c + const``.
 The customer's chain (SPEC 4) and the functions for each step
 --------------------------------------------------------------
 Health      :func:`channel_health` -- RMS, clipping, dead and non-finite
-            channels (choose the 3-sensor mode from ``ok``).
+            channels (choose the 3-sensor mode from ``ok``);
+            :class:`HealthLimits` (its thresholds, checked once) and
+            :meth:`HealthLimits.figures` (the same figures as Python lists,
+            block after block).
 Conditioning :func:`remove_dc`, :func:`bandpass` (zero-phase by default),
             :class:`StreamingBandpass` (causal, state across blocks),
             :func:`design_bandpass`.
@@ -27,16 +30,22 @@ Gating      :func:`detect_pings` -- onsets of a pulse train (adaptive
             threshold, hold-off, re-arm before the next expected pulse);
             :func:`first_arrivals`, :func:`gate`, :func:`gate_window` -- the
             Section 7.1 gate from the first event on any channel;
-            :func:`energy_envelope`.
+            :func:`energy_envelope`; :func:`block_energy` and
+            :func:`detect_block_onsets` (the detector on a decimated envelope,
+            its state carried from one piece of input to the next).
 Broadband   :func:`pair_delays` -- GCC (PHAT, SCOT, Roth, HT, none) on all
             pairs, lags bounded by :func:`pair_max_lags_s`, unbiased
-            sub-sample refinement; :func:`gcc_delay`, :func:`gcc` for one pair.
+            sub-sample refinement; :func:`gcc_delay`, :func:`gcc` for one pair;
+            :func:`gcc_plan` -- the same in steps for many blocks of one length
+            (one transform shared with :func:`spectrum_band`, the band where
+            a block's signal is).
 Narrowband  :func:`pinger_delays` -- carrier phase on the leading edge with
             whole-cycle resolution; its steps :func:`baseband`,
             :func:`estimate_carrier_hz`, :func:`phase_pair_delays`,
             :func:`leading_edge_times`, :func:`resolve_cycles`.
 Fusion      :func:`fuse_pair_delays` -- six pair delays to four channel
             delays, with residual RMS and loop closures;
+            :func:`fuse_complete_pairs` (one complete set, no closures);
             :func:`far_field_consistency` (SPEC 3.6);
             :func:`channel_pairs`, :func:`loop_closures`.
 
@@ -57,20 +66,33 @@ from __future__ import annotations
 import numpy as np
 
 from .filters import StreamingBandpass, bandpass, design_bandpass, remove_dc
-from .fusion import FusedDelays, far_field_consistency, fuse_pair_delays, loop_closures
-from .gating import Gate, detect_pings, energy_envelope, first_arrivals, gate, gate_window
-from .gcc import (
+from .band import spectrum_band
+from .fusion import FusedDelays, far_field_consistency, fuse_complete_pairs, fuse_pair_delays, loop_closures
+from .gating import (
+    BlockOnsets,
+    Gate,
+    block_energy,
+    detect_block_onsets,
+    detect_pings,
+    energy_envelope,
+    first_arrivals,
+    gate,
+    gate_window,
+)
+from .crosscorr import (
     WEIGHTINGS,
+    GccPlan,
     PairDelays,
     Refine,
     Weighting,
     channel_pairs,
     gcc,
     gcc_delay,
+    gcc_plan,
     pair_delays,
     pair_max_lags_s,
 )
-from .health import ChannelHealth, channel_health
+from .health import ChannelFigures, ChannelHealth, HealthLimits, channel_health
 from .limiter import LimiterMode, limit, robust_scale
 from .phase import (
     CycleResolution,
@@ -87,6 +109,8 @@ __all__ = [
     # health
     "ChannelHealth",
     "channel_health",
+    "HealthLimits",
+    "ChannelFigures",
     # conditioning
     "remove_dc",
     "design_bandpass",
@@ -98,7 +122,10 @@ __all__ = [
     "robust_scale",
     # gating
     "energy_envelope",
+    "block_energy",
     "detect_pings",
+    "BlockOnsets",
+    "detect_block_onsets",
     "first_arrivals",
     "Gate",
     "gate_window",
@@ -113,6 +140,9 @@ __all__ = [
     "pair_delays",
     "gcc_delay",
     "gcc",
+    "GccPlan",
+    "gcc_plan",
+    "spectrum_band",
     # narrowband delays
     "baseband",
     "estimate_carrier_hz",
@@ -125,6 +155,7 @@ __all__ = [
     # fusion
     "FusedDelays",
     "fuse_pair_delays",
+    "fuse_complete_pairs",
     "loop_closures",
     "far_field_consistency",
     "warmup",

@@ -20,9 +20,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..errors import InputError
 from .._validate import check_positions, check_speed
-from .gcc import channel_pairs
+from .crosscorr import channel_pairs
 
-__all__ = ["FusedDelays", "fuse_pair_delays", "loop_closures", "far_field_consistency"]
+__all__ = ["FusedDelays", "fuse_pair_delays", "fuse_complete_pairs", "loop_closures", "far_field_consistency"]
 
 
 @dataclass(frozen=True)
@@ -56,6 +56,7 @@ class FusedDelays:
     triangles: NDArray[np.intp]
 
 
+@functools.lru_cache(maxsize=16)
 def _n_channels_for(n_pairs: int) -> int:
     m = int(round((1 + np.sqrt(1 + 8 * n_pairs)) / 2))
     if m * (m - 1) // 2 != n_pairs or m < 2:
@@ -210,6 +211,41 @@ def fuse_pair_delays(
     if d.ndim == 1:
         return FusedDelays(tau[0], rms[0], clos[0], mx[0], used[0], tri)
     return FusedDelays(tau, rms, clos, mx, used, tri)
+
+
+def fuse_complete_pairs(pair_delays_s: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+    """Per-channel delays and residual RMS of one complete, equally weighted set of pair delays.
+
+    The least-squares fit of :func:`fuse_pair_delays` when every pair is
+    finite and no weights are given (the same arithmetic), without the loop
+    closures: for a caller that fuses block after block.
+
+    Parameters
+    ----------
+    pair_delays_s : ndarray, shape (P,)
+        ``tau_i - tau_j`` in seconds for the pairs of :func:`dsp.channel_pairs`,
+        every one finite.
+
+    Returns
+    -------
+    delays_s : ndarray, shape (M,)
+        Per-channel delays, seconds, sum zero.
+    residual_rms_s : float
+        RMS over the pairs of ``d_p - (tau_i - tau_j)``, seconds.
+    """
+    d = pair_delays_s
+    if not isinstance(d, np.ndarray) or d.ndim != 1 or d.dtype != np.float64:
+        d = np.asarray(d, dtype=np.float64)
+        if d.ndim != 1:
+            raise InputError(f"pair_delays_s has shape {d.shape}; expected (P,) (fuse_pair_delays() takes batches)")
+    if not np.isfinite(d).all():
+        raise InputError(f"pair_delays_s must all be finite seconds; got {d.tolist()} (fuse_pair_delays() "
+                         "leaves NaN pairs out)")
+    a, pinv = _complete_design(_n_channels_for(d.shape[0]))[:2]
+    delays = pinv @ d
+    delays -= delays.mean()
+    res = d - a @ delays
+    return delays, float(np.sqrt(np.mean(res**2)))
 
 
 def far_field_consistency(

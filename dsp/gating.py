@@ -17,6 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.ndimage import median_filter, uniform_filter1d
@@ -29,6 +31,8 @@ __all__ = [
     "energy_envelope",
     "block_energy",
     "detect_pings",
+    "BlockOnsets",
+    "detect_block_onsets",
     "first_arrivals",
     "Gate",
     "gate_window",
@@ -205,6 +209,126 @@ def detect_pings(
         max_back, out,
     )
     return out[:count].copy()
+
+
+@dataclass(frozen=True)
+class BlockOnsets:
+    """Onsets found by :func:`detect_block_onsets`, and the detector state to carry on.
+
+    Attributes
+    ----------
+    onsets : ndarray of int64
+        Envelope block indices (into the ``energy`` given) of the onsets, increasing.
+    noise_power : float
+        The noise floor at the end of the scan (block energy, squared sample units).
+    rearm_block : int
+        Envelope block index (into ``energy``) from which the detector is armed again.
+    """
+
+    onsets: NDArray[np.int64]
+    noise_power: float
+    rearm_block: int
+
+
+def detect_block_onsets(
+    energy: ArrayLike,
+    fs_hz: float,
+    block_len: int,
+    *,
+    start: int = 0,
+    stop: int | None = None,
+    threshold_db: float = 10.0,
+    noise_tau_s: float = 0.05,
+    hold_blocks: int = 1,
+    period_blocks: int = 0,
+    guard_blocks: int = 0,
+    max_back_blocks: int = 8,
+    noise_power: float | None = None,
+    rearm_block: int = 0,
+    noise_percentile: float = _NOISE_PERCENTILE,
+) -> BlockOnsets:
+    """Pulse onsets on a decimated energy envelope, the detector's state carried between calls.
+
+    The detector of :func:`detect_pings` on :func:`block_energy`'s envelope, for
+    a caller that feeds a long input piece by piece: its noise floor and re-arm
+    time are returned and given back with the next piece, so a piece's start is
+    not a new start. A block fires it when the three-block running median of
+    the energy (an impulse shorter than a block cannot) exceeds
+    ``threshold_db`` over the noise floor while armed; the onset is traced back
+    over the blocks 3 dB above the floor (at most ``max_back_blocks``); it then
+    stays closed for ``period_blocks - guard_blocks`` blocks when the period is
+    known, else ``hold_blocks``.
+
+    Parameters
+    ----------
+    energy : array_like, shape (B,)
+        Block energies (:func:`block_energy`), squared sample units; one block of
+        look-ahead after ``stop`` gives the last block its running median.
+    fs_hz : float > 0
+        Sampling rate of the samples, Hz.
+    block_len : int >= 1
+        Samples per envelope block.
+    start, stop : int
+        Blocks ``start <= i < stop`` are scanned (default: all).
+    threshold_db : float > 0
+        Detection threshold, dB (power) over the noise floor.
+    noise_tau_s : float > 0
+        Time constant of the noise-floor tracker, seconds.
+    hold_blocks : int >= 1
+        Closed time after an onset when ``period_blocks`` is 0, blocks.
+    period_blocks, guard_blocks : int >= 0
+        Pulse repetition period and how long before the next pulse to re-arm,
+        blocks (0: period unknown).
+    max_back_blocks : int >= 0
+        Longest trace-back from a detection to its onset, blocks.
+    noise_power : float > 0, optional
+        Noise floor carried over; default the ``noise_percentile`` percentile of
+        the running median from ``start`` on.
+    rearm_block : int
+        Block index from which the detector is armed (carried over).
+    noise_percentile : float in [0, 100]
+        See ``noise_power``.
+
+    Returns
+    -------
+    BlockOnsets
+    """
+    env = np.ascontiguousarray(energy, dtype=np.float64)
+    if env.ndim != 1:
+        raise InputError(f"energy has shape {env.shape}; expected (n_blocks,) from block_energy()")
+    fs = check_fs(fs_hz)
+    ints = {"block_len": block_len, "start": start, "hold_blocks": hold_blocks, "period_blocks": period_blocks,
+            "guard_blocks": guard_blocks, "max_back_blocks": max_back_blocks}
+    for name, v in ints.items():
+        if int(v) != v or v < (1 if name in ("block_len", "hold_blocks") else 0):
+            raise InputError(f"{name} must be an integer >= {1 if name in ('block_len', 'hold_blocks') else 0} "
+                             f"(blocks); got {v!r}")
+    b = env.shape[0]
+    stop_i = b if stop is None else int(stop)
+    if not int(start) <= stop_i <= b:
+        raise InputError(f"start = {start!r} and stop = {stop!r} must satisfy 0 <= start <= stop <= "
+                         f"{b} (the envelope's blocks)")
+    thr = check_positive(threshold_db, "threshold_db", "dB")
+    tau = check_positive(noise_tau_s, "noise_tau_s", "s")
+    if not 0.0 <= float(noise_percentile) <= 100.0:
+        raise InputError(f"noise_percentile must be in [0, 100]; got {noise_percentile!r}")
+    if period_blocks and guard_blocks >= period_blocks:
+        raise InputError(f"guard_blocks = {guard_blocks} must be shorter than period_blocks = {period_blocks}")
+    start_i = int(start)
+    med = env.copy()
+    if b >= 3:
+        med[1:-1] = np.median(np.stack([env[:-2], env[1:-1], env[2:]]), axis=0)
+    if noise_power is None:
+        noise0 = max(float(np.percentile(med[start_i:], float(noise_percentile))), 1e-300) if b > start_i else 1e-300
+    else:
+        noise0 = check_positive(noise_power, "noise_power", "squared sample units")
+    state = np.array([noise0, float(rearm_block)])
+    found = np.empty(stop_i - start_i + 1, dtype=np.int64)
+    L = int(block_len)
+    count = K.detect_blocks(
+        env, med[:stop_i], start_i, 10.0 ** (thr / 10.0), 10.0 ** 0.3, 1.0 - math.exp(-L / (tau * fs)),
+        int(hold_blocks), int(period_blocks), int(guard_blocks), int(max_back_blocks), state, found)
+    return BlockOnsets(found[:count].copy(), float(state[0]), int(state[1]))
 
 
 def first_arrivals(

@@ -3,6 +3,7 @@ the three-sensor (degraded) mode."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -12,7 +13,7 @@ from ..errors import InputError
 from . import _kernels as K
 from .._validate import check_block, check_positive
 
-__all__ = ["ChannelHealth", "channel_health"]
+__all__ = ["ChannelHealth", "channel_health", "HealthLimits", "ChannelFigures"]
 
 
 @dataclass(frozen=True)
@@ -52,21 +53,30 @@ class ChannelHealth:
         return np.flatnonzero(self.ok)
 
 
-def channel_health(
-    block: ArrayLike,
-    *,
-    full_scale: float = 1.0,
-    clip_tol: float = 1e-3,
-    max_clip_fraction: float = 1e-3,
-    dead_rms: float = 1e-6,
-    dead_rel_db: float = 30.0,
-) -> ChannelHealth:
-    """RMS, clipping, dead-channel and non-finite figures per channel.
+@dataclass(frozen=True)
+class ChannelFigures:
+    """:class:`ChannelHealth`'s figures as Python lists (one entry per channel).
+
+    For a caller that turns them into per-channel records block after block:
+    reading numpy scalars one by one costs more than computing the figures.
+    The same values as :func:`channel_health` gives.
+    """
+
+    rms: list[float]
+    peak: list[float]
+    clip_fraction: list[float]
+    n_nonfinite: list[int]
+    dead: list[bool]
+    clipped: list[bool]
+    ok: list[bool]
+
+
+@dataclass(frozen=True)
+class HealthLimits:
+    """The thresholds of the channel-health verdict, checked once.
 
     Parameters
     ----------
-    block : array_like, shape (n_samples, n_channels)
-        Real samples; NaN and inf are counted, not rejected.
     full_scale : float > 0
         Full-scale amplitude (1.0 for soundfile's float reads).
     clip_tol : float in [0, 1)
@@ -78,31 +88,97 @@ def channel_health(
         Absolute RMS below which a channel is dead (sample units).
     dead_rel_db : float > 0
         A channel more than this many dB below the median channel RMS is dead.
+    """
+
+    full_scale: float = 1.0
+    clip_tol: float = 1e-3
+    max_clip_fraction: float = 1e-3
+    dead_rms: float = 1e-6
+    dead_rel_db: float = 30.0
+
+    def __post_init__(self) -> None:
+        fs = check_positive(self.full_scale, "full_scale", "sample units")
+        if not 0.0 <= float(self.clip_tol) < 1.0:
+            raise InputError(f"clip_tol must be in [0, 1); got {self.clip_tol!r}")
+        if not 0.0 <= float(self.max_clip_fraction) <= 1.0:
+            raise InputError(f"max_clip_fraction must be in [0, 1]; got {self.max_clip_fraction!r}")
+        dead_abs = check_positive(self.dead_rms, "dead_rms", "sample units", allow_zero=True)
+        rel = check_positive(self.dead_rel_db, "dead_rel_db", "dB")
+        for name, v in (("full_scale", fs), ("clip_tol", float(self.clip_tol)),
+                        ("max_clip_fraction", float(self.max_clip_fraction)), ("dead_rms", dead_abs),
+                        ("dead_rel_db", rel)):
+            object.__setattr__(self, name, v)
+
+    def figures(self, block: ArrayLike) -> ChannelFigures:
+        """RMS, peak, clipping, non-finite count and the verdict of each channel of ``block``.
+
+        Parameters
+        ----------
+        block : array_like, shape (n_samples, n_channels)
+            Real samples; NaN and inf are counted, not rejected.
+
+        Returns
+        -------
+        ChannelFigures
+            Python lists; the RMS and peak are of the finite samples (NaN RMS
+            when none is finite).
+        """
+        x = check_block(block, require_finite=False)
+        stats = np.empty((x.shape[1], 5))
+        K.health_stats(x, self.full_scale * (1.0 - self.clip_tol), stats)
+        n = x.shape[0]
+        st = stats.tolist()
+        rms = [math.sqrt(r[0] / r[1]) if r[1] > 0 else math.nan for r in st]
+        # the median of the channels' RMS: over all when every one is finite, else over
+        # those that are not NaN (numpy's nanmedian), NaN when none is finite
+        if all(math.isfinite(v) for v in rms):
+            med = _median(rms)
+        elif any(math.isfinite(v) for v in rms):
+            med = _median([v for v in rms if not math.isnan(v)])
+        else:
+            med = math.nan
+        low = med * 10.0 ** (-self.dead_rel_db / 20.0)
+        dead_abs, max_clip = self.dead_rms, self.max_clip_fraction
+        clip = [r[2] / n for r in st]
+        bad = [int(r[3]) for r in st]
+        dead = [not (r > dead_abs) or r < low for r in rms]
+        clipped = [c > max_clip for c in clip]
+        ok = [not d and not c and b == 0 for d, c, b in zip(dead, clipped, bad, strict=True)]
+        return ChannelFigures(rms, [r[4] for r in st], clip, bad, dead, clipped, ok)
+
+
+def _median(v: list[float]) -> float:
+    s = sorted(v)
+    h = len(s) // 2
+    return s[h] if len(s) % 2 else (s[h - 1] + s[h]) / 2.0
+
+
+def channel_health(
+    block: ArrayLike,
+    *,
+    full_scale: float = HealthLimits.full_scale,
+    clip_tol: float = HealthLimits.clip_tol,
+    max_clip_fraction: float = HealthLimits.max_clip_fraction,
+    dead_rms: float = HealthLimits.dead_rms,
+    dead_rel_db: float = HealthLimits.dead_rel_db,
+) -> ChannelHealth:
+    """RMS, clipping, dead-channel and non-finite figures per channel.
+
+    Parameters
+    ----------
+    block : array_like, shape (n_samples, n_channels)
+        Real samples; NaN and inf are counted, not rejected.
+    full_scale, clip_tol, max_clip_fraction, dead_rms, dead_rel_db
+        The thresholds, as :class:`HealthLimits` (whose defaults these are).
 
     Returns
     -------
     ChannelHealth
+        The figures of :meth:`HealthLimits.figures` as arrays.
     """
-    x = check_block(block, require_finite=False)
-    fs = check_positive(full_scale, "full_scale", "sample units")
-    if not 0.0 <= float(clip_tol) < 1.0:
-        raise InputError(f"clip_tol must be in [0, 1); got {clip_tol!r}")
-    if not 0.0 <= float(max_clip_fraction) <= 1.0:
-        raise InputError(f"max_clip_fraction must be in [0, 1]; got {max_clip_fraction!r}")
-    dead_abs = check_positive(dead_rms, "dead_rms", "sample units", allow_zero=True)
-    rel = check_positive(dead_rel_db, "dead_rel_db", "dB")
-    stats = np.empty((x.shape[1], 5))
-    K.health_stats(x, fs * (1.0 - float(clip_tol)), stats)
-    n = x.shape[0]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rms = np.sqrt(stats[:, 0] / stats[:, 1])
-    clip = stats[:, 2] / n
-    bad = stats[:, 3].astype(np.int64)
-    fin = np.isfinite(rms)
-    # np.median when every RMS is finite: the same value, without nanmedian's overhead
-    med = np.median(rms) if fin.all() else np.nanmedian(rms) if fin.any() else np.nan
-    with np.errstate(invalid="ignore"):
-        dead = ~(rms > dead_abs) | (rms < med * 10.0 ** (-rel / 20.0))
-    clipped = clip > float(max_clip_fraction)
-    ok = ~dead & ~clipped & (bad == 0)
-    return ChannelHealth(rms, stats[:, 4].copy(), clip, bad, dead, clipped, ok)
+    f = HealthLimits(full_scale, clip_tol, max_clip_fraction, dead_rms, dead_rel_db).figures(block)
+    return ChannelHealth(
+        np.array(f.rms, dtype=np.float64), np.array(f.peak, dtype=np.float64),
+        np.array(f.clip_fraction, dtype=np.float64), np.array(f.n_nonfinite, dtype=np.int64),
+        np.array(f.dead, dtype=bool), np.array(f.clipped, dtype=bool), np.array(f.ok, dtype=bool),
+    )

@@ -43,7 +43,7 @@ from .._validate import (
 from .filters import _design
 from .fusion import fuse_pair_delays
 from .gating import gate_window
-from .gcc import channel_pairs
+from .crosscorr import channel_pairs
 
 __all__ = [
     "baseband",

@@ -6,7 +6,7 @@ import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
-from .locate import BlockCore, Estimate, LocateError, LocateOptions, decide_mode
+from .locate import CoreStarter, Estimate, LocateError, LocateOptions
 
 __all__ = ["CaptureInfo", "open_capture", "locate_file"]
 
@@ -81,24 +81,12 @@ def locate_file(
                 f"capture has {f.channels} channel(s); a tetrahedral array needs 4 (or 3 for the "
                 "degraded mode)"
             )
-        mode = options.mode
         n_read = max(1, int(round(read_block_s * fs)))
-        first = None
-        if mode == "auto":
-            first = f.read(min(f.frames, int(round(2.0 * fs))), dtype="float64", always_2d=True)
-            mode = decide_mode(first, fs)
-        core = BlockCore(options, fs, f.channels, mode)
+        core = CoreStarter(options, fs, f.channels)  # auto: decides from the first seconds
         done = 0
         total = f.frames
         n_est = 0
         try:
-            if first is not None:
-                done += first.shape[0]
-                for e in core.feed(first):
-                    n_est += 1
-                    yield e
-                if progress:
-                    progress(done, total)
             while True:
                 room = core.reserve(n_read)  # decode straight into the core's buffer
                 try:
@@ -121,6 +109,6 @@ def locate_file(
                 yield e
         finally:
             if summary is not None:
-                summary.update(mode=mode, fs_hz=fs, n_channels=f.channels, duration_s=done / fs,
+                summary.update(mode=core.mode or options.mode, fs_hz=fs, n_channels=f.channels, duration_s=done / fs,
                                frames_read=done, frames_expected=total,
                                skipped_nonfinite=core.skipped_nonfinite, estimates=n_est)

@@ -54,7 +54,7 @@ from numpy.typing import NDArray
 from tetraloc.errors import DeviceError, InputError
 from tetraloc import dsp
 
-from .locate import BlockCore, Estimate, LocateError, LocateOptions, decide_mode
+from .locate import BlockCore, CoreStarter, Estimate, LocateError, LocateOptions
 
 __all__ = [
     "LiveStream",
@@ -72,8 +72,6 @@ __all__ = [
 
 #: Rates ``input_devices`` checks each device against, Hz.
 STANDARD_RATES_HZ = (8000, 16000, 22050, 44100, 48000, 88200, 96000, 192000)
-#: ``auto`` mode: seconds of input looked at before the mode is chosen (as the file pipeline).
-AUTO_DECIDE_S = 2.0
 
 
 class StreamError(DeviceError):
@@ -527,8 +525,7 @@ class LiveStream:
 
     def _work(self) -> None:
         fs = self.fs_hz
-        pending: list[NDArray] = []  # auto mode: input before the mode is chosen
-        pending_n = 0
+        starter = CoreStarter(self.options, fs, self.n_channels)  # auto: decides from the first seconds
         next_frame = 0  # stream index of the next frame the core gets
         arrivals: collections.deque = collections.deque(maxlen=4096)  # (end frame, arrival time)
         gaps: collections.deque = collections.deque(maxlen=256)  # (start, stop) of dropped frames
@@ -554,25 +551,15 @@ class LiveStream:
                 self._deliver(le)
 
         def feed(x: NDArray, start: int, t: float) -> None:
-            nonlocal pending_n
             if self.on_block is not None:
                 self.on_block(x, start)
             arrivals.append((start + x.shape[0], t))
-            if self.core is None:
-                pending.append(x)
-                pending_n += x.shape[0]
-                if pending_n < int(round(AUTO_DECIDE_S * fs)):
-                    return
-                first = np.concatenate(pending)
-                pending.clear()
-                self.mode = decide_mode(first.astype(np.float64), fs)
-                self.core = BlockCore(self.options, fs, self.n_channels, self.mode)
-                x = first
-            emit(self.core.feed(x))
+            ests = starter.feed(x)
+            self.mode, self.core = starter.mode, starter.core
+            emit(ests)
 
         try:
-            if self.mode is not None:
-                self.core = BlockCore(self.options, fs, self.n_channels, self.mode)
+            self.core = starter.core
             while True:
                 if (limit is not None and next_frame >= limit) or (self._stop.is_set() and self._in_q.empty()):
                     break
@@ -602,14 +589,9 @@ class LiveStream:
                 feed(blk, start, t)
                 next_frame = start + blk.shape[0]
             # normal end: what is left, as the file pipeline's flush
-            if self.core is None and pending:
-                first = np.concatenate(pending)
-                pending.clear()
-                self.mode = decide_mode(first.astype(np.float64), fs)
-                self.core = BlockCore(self.options, fs, self.n_channels, self.mode)
-                emit(self.core.feed(first))
-            if self.core is not None:
-                emit(self.core.flush())
+            ests = starter.flush()
+            self.mode, self.core = starter.mode, starter.core
+            emit(ests)
         except BaseException as exc:  # noqa: BLE001 - handed to the reader
             self._error = exc
             if isinstance(exc, DeviceLostError):

@@ -7,7 +7,6 @@ fed alone and within a batch agree to round-off. The fast GCC kernels (PHAT
 cross-spectra, four-chain sinc refinement) agree with the general path.
 """
 
-import importlib
 import math
 
 import numpy as np
@@ -16,10 +15,10 @@ import pytest
 from tetraloc import dsp
 from tetraloc import solver
 from tetraloc.dsp import _kernels as K
+from tetraloc.dsp import crosscorr as gcc_mod
+from tetraloc.pipelines.core.ping import segment_band
 from tetraloc.pipelines.locate import BlockCore, LocateOptions
 from tetraloc.pipelines.simulate import BandNoise, simulate_capture
-
-gcc_mod = importlib.import_module("tetraloc.dsp.gcc")
 
 FIELDS = ("azimuth_deg", "elevation_deg", "range_m", "azimuth_std_deg", "elevation_std_deg",
           "quality", "consistency")
@@ -84,8 +83,8 @@ def test_single_block_api_matches_batch():
     g, x = _capture(duration_s=0.5)
     core = BlockCore(LocateOptions(g, 343.0, mode="continuous"), 48_000.0, 4, "continuous")
     n = core.block_n
-    alone = [core._continuous(x[a:a + n], a) for a in range(0, 4 * n, n)]
-    batch = core._continuous_batch([(x[a:a + n], a) for a in range(0, 4 * n, n)])
+    alone = [core.estimator.estimate(x[a:a + n], a) for a in range(0, 4 * n, n)]
+    batch = core.estimator.batch([(x[a:a + n], a) for a in range(0, 4 * n, n)])
     _same(alone, batch)
 
 
@@ -158,18 +157,20 @@ def test_continuous_gcc_matches_pair_delays():
     use = np.ones(4, dtype=bool)
     for a in range(0, x.shape[0] - 4800 + 1, 4800):
         y = x[a:a + 4800] - x[a:a + 4800].mean(axis=0)
-        nfft, X = gcc_mod._block_spectrum(y)
-        band = core._auto_band_spectrum(X, nfft)
-        pd = core._pair_delays_spectrum(X, nfft, y.shape[0], use, band)
-        ref = dsp.pair_delays(y, 48_000.0, max_lag_s=core._max_lags_s(use), band_hz=band, weighting=core.o.weighting)
+        plan = core.estimator.plan(y.shape[0], use)[0]
+        nfft, X = plan.nfft, plan.spectrum(y)
+        band = core.estimator.band(X, nfft)
+        pd = plan.pair_delays(X, band)
+        ref = dsp.pair_delays(y, 48_000.0, max_lag_s=core.estimator.max_lags_s(use), band_hz=band,
+                              weighting=core.o.weighting)
         np.testing.assert_allclose(pd.delays_s, ref.delays_s, rtol=0, atol=1e-12)
         np.testing.assert_allclose(pd.peak, ref.peak, rtol=1e-12)
         assert np.array_equal(pd.at_bound, ref.at_bound)
         nh = gcc_mod.sfft.next_fast_len(y.shape[0], real=True)
-        hann = core._auto_band_spectrum(gcc_mod.sfft.rfft(y * np.hanning(y.shape[0])[:, None], nh, axis=0), nh)
+        hann = core.estimator.band(gcc_mod.sfft.rfft(y * np.hanning(y.shape[0])[:, None], nh, axis=0), nh)
         width = 48_000.0 / 256
         assert abs(band[0] - hann[0]) <= width and abs(band[1] - hann[1]) <= width
         # the source is 100 Hz - 20 kHz, white noise 20 dB below it fills the rest up to 24 kHz:
         # the coherence rule finds the source's band (the 30 dB rule alone reaches 23.5 kHz)
         assert abs(band[0] - 100.0) <= width and abs(band[1] - 20_000.0) <= width, band
-        assert core._auto_band(y)[1] > 23_000.0  # ping mode's segment band: the 30 dB rule only
+        assert segment_band(core.setup, y)[1] > 23_000.0  # ping mode's segment band: the 30 dB rule only

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tetraloc import solver
-from tetraloc.pipelines import locate as L
+from tetraloc.pipelines.core import pinger as L
 from tetraloc.pipelines.locate import BlockCore, LocateOptions
 from tetraloc.pipelines.simulate import Ping, simulate_capture
 
@@ -28,13 +28,13 @@ def _errors(c_true, snr_db, seeds, learn=True, duration_s=1.5):
                                fs_hz=FS, duration_s=duration_s, snr_db=snr_db, seed=seed)
         core = BlockCore(LocateOptions(g, C_GIVEN, mode="ping", period_s=0.05, carrier_hz=F0), FS, 4, "ping")
         if not learn:
-            core._cycle_prior = lambda use: (1.0, L._CYCLE_PRIOR_SIGMA_MAX)
+            core.estimator.pinger.cycle_prior = lambda use: (1.0, L._CYCLE_PRIOR_SIGMA_MAX)
         u = solver.direction_vector(az, el)
         for e in core.feed(cap.samples) + core.flush():
             if e.status == "ok":
                 v = solver.direction_vector(math.radians(e.azimuth_deg), math.radians(e.elevation_deg))
                 errs.append(math.degrees(2 * math.asin(min(1.0, 0.5 * float(np.linalg.norm(u - v))))))
-        priors.append(core._cycle_prior(np.ones(4, dtype=bool)))
+        priors.append(core.estimator.pinger.cycle_prior(np.ones(4, dtype=bool)))
     return np.array(errs), priors
 
 

@@ -46,6 +46,8 @@ __all__ = [
     "pair_max_lags_s",
     "PairDelays",
     "pair_delays",
+    "GccPlan",
+    "gcc_plan",
     "gcc",
     "gcc_delay",
 ]
@@ -465,6 +467,159 @@ def _pair_delays_spectrum(X, nfft, n, fs, pairs, bounds, w, band_hz, refine="sin
         psi[:, -1] = 0.0
     tau, peak, at_bound = _delays_from_spectra(psi, nfft, bounds, refine)
     return PairDelays(tau / fs, peak, at_bound, pairs, w)
+
+
+@dataclass(frozen=True, eq=False)
+class GccPlan:
+    """:func:`pair_delays` split in steps, for many blocks of one length and sensor set.
+
+    Made by :func:`gcc_plan`, which checks every argument once; the methods then
+    check only shapes, so that a caller that needs the block's spectrum for
+    something else too (an automatic band) transforms once, and per-block
+    overhead stays small. ``plan.pair_delays(plan.spectrum(x), band_hz)`` equals
+    ``pair_delays(x, fs_hz, max_lag_s=..., weighting=..., band_hz=band_hz,
+    taper=...)`` to round-off (with ``half_search`` the integer peak is searched
+    on half the inverse transform: the same delay unless the peak is within
+    noise of a lag half a transform away).
+
+    Attributes
+    ----------
+    n_samples : int
+        Block length, samples.
+    n_channels : int
+        Channels of the blocks given to :meth:`spectrum` (the sensors used).
+    fs_hz : float
+        Sampling rate, Hz.
+    pairs : ndarray of int, shape (P, 2)
+        :func:`channel_pairs` of ``n_channels``.
+    lag_bounds : ndarray, shape (P,)
+        Largest admissible ``|tau_ij|`` of each pair, samples.
+    nfft : int
+        Transform length (>= 2 n_samples - 1: the correlation does not wrap).
+    weighting : str
+        The checked GCC weighting.
+    taper : ndarray, shape (n_samples,)
+        The Tukey window applied before the transform.
+    half_search : bool
+        PHAT and SCOT: integer peak searched on nfft / 2 points.
+    """
+
+    n_samples: int
+    n_channels: int
+    fs_hz: float
+    pairs: NDArray[np.intp]
+    lag_bounds: NDArray[np.float64]
+    nfft: int
+    weighting: str
+    taper: NDArray[np.float64]
+    half_search: bool
+
+    def demean_taper(self, block: NDArray[np.float64], columns: NDArray[np.intp]
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The columns ``columns`` of ``block`` without their means, and the same times the taper.
+
+        Parameters
+        ----------
+        block : ndarray, shape (n_samples, n_inputs)
+            Real, finite samples (any number of input columns).
+        columns : ndarray of int, shape (n_channels,)
+            The input columns that are this plan's channels, in order.
+
+        Returns
+        -------
+        mean_free, tapered : ndarray, shape (n_samples, n_channels)
+            ``tapered`` is what :meth:`spectrum` transforms.
+        """
+        x = np.ascontiguousarray(block, dtype=np.float64)
+        cols = np.ascontiguousarray(columns, dtype=np.intp)
+        if x.ndim != 2 or x.shape[0] != self.n_samples:
+            raise InputError(f"block has shape {x.shape}; this plan is for ({self.n_samples}, n_inputs) blocks "
+                             "(make a plan per block length with gcc_plan())")
+        if cols.shape != (self.n_channels,) or (cols.size and not 0 <= cols.min() <= cols.max() < x.shape[1]):
+            raise InputError(f"columns must be {self.n_channels} column indices of the block's {x.shape[1]} "
+                             f"inputs; got {cols.tolist()}")
+        y = np.empty((self.n_samples, self.n_channels))
+        yt = np.empty((self.n_samples, self.n_channels))
+        K.demean_taper(x, cols, self.taper, y, yt)
+        return y, yt
+
+    def spectrum(self, block: NDArray[np.float64]) -> NDArray[np.complex128]:
+        """The rfft (nfft points, shape (nfft // 2 + 1, n_channels)) of the tapered block.
+
+        ``block`` (n_samples, n_channels) real samples, not yet tapered.
+        """
+        x = np.asarray(block, dtype=np.float64)
+        if x.shape != (self.n_samples, self.n_channels):
+            raise InputError(f"block has shape {x.shape}; this plan is for ({self.n_samples}, "
+                             f"{self.n_channels}) blocks")
+        return sfft.rfft(x * self.taper[:, None], self.nfft, axis=0)
+
+    def pair_delays(self, spectrum: NDArray[np.complex128], band_hz: tuple[float, float] | None = None
+                    ) -> PairDelays:
+        """GCC delays of every pair from the block's spectrum (:meth:`spectrum`).
+
+        Parameters
+        ----------
+        spectrum : ndarray, complex, shape (nfft // 2 + 1, n_channels)
+            rfft of the tapered block, zero-padded to ``nfft``.
+        band_hz : (low_hz, high_hz), optional
+            Only the bins of this band count (0 <= low < high <= fs / 2).
+
+        Returns
+        -------
+        PairDelays
+            As :func:`pair_delays` gives.
+        """
+        X = spectrum
+        if not isinstance(X, np.ndarray) or X.shape != (self.nfft // 2 + 1, self.n_channels):
+            raise InputError(f"spectrum has shape {getattr(X, 'shape', None)}; this plan needs "
+                             f"({self.nfft // 2 + 1}, {self.n_channels}) (plan.spectrum() of a block)")
+        return _pair_delays_spectrum(X, self.nfft, self.n_samples, self.fs_hz, self.pairs, self.lag_bounds,
+                                     self.weighting, band_hz, half_search=self.half_search)
+
+
+def gcc_plan(
+    n_samples: int,
+    n_channels: int,
+    fs_hz: float,
+    *,
+    max_lag_s: float | ArrayLike | None = None,
+    weighting: Weighting = "scot",
+    taper: float = 0.1,
+    half_search: bool = True,
+) -> GccPlan:
+    """A checked :class:`GccPlan` for blocks of ``n_samples`` x ``n_channels`` at ``fs_hz``.
+
+    Parameters
+    ----------
+    n_samples : int >= 4
+        Block length, samples.
+    n_channels : int >= 2
+        Channels (sensors) whose pairs are correlated.
+    fs_hz : float > 0
+        Sampling rate, Hz.
+    max_lag_s, weighting, taper
+        As for :func:`pair_delays` (``max_lag_s`` normally :func:`pair_max_lags_s`).
+    half_search : bool
+        Search the integer peak of PHAT and SCOT on half the inverse transform
+        (half its work; the sinc refinement still uses every bin).
+
+    Returns
+    -------
+    GccPlan
+    """
+    if int(n_samples) != n_samples or n_samples < 4:
+        raise InputError(f"n_samples must be an integer >= 4 (samples per block); got {n_samples!r}")
+    if int(n_channels) != n_channels or n_channels < 2:
+        raise InputError(f"n_channels must be an integer >= 2; got {n_channels!r}")
+    n = int(n_samples)
+    fs = check_fs(fs_hz)
+    w = _check_weighting(weighting)
+    pairs = _pairs(int(n_channels))
+    bounds = _lag_bounds(max_lag_s, len(pairs), fs, n)
+    bounds.flags.writeable = False
+    return GccPlan(n, int(n_channels), fs, pairs, bounds, _gcc_nfft(n), w, _taper_cached(taper, n),
+                   bool(half_search))
 
 
 def gcc_delay(

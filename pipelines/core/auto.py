@@ -1,0 +1,117 @@
+"""``auto`` mode, decided in one place: from the first seconds of the input.
+
+:class:`CoreStarter` is what the file pipeline and the live stream feed: it
+holds the input until :data:`AUTO_DECIDE_S` seconds have arrived (or the input
+ends), lets :func:`decide_mode` choose from exactly those first seconds, builds
+the :class:`~.block.BlockCore` and feeds it everything held; with the mode
+given it builds the core at once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tetraloc import dsp
+
+from .block import BlockCore
+from .options import Estimate, LocateOptions
+from .ping import PING_THRESHOLD_DB
+
+__all__ = ["AUTO_DECIDE_S", "decide_mode", "CoreStarter"]
+
+#: ``auto`` mode: seconds of input looked at before the mode is chosen.
+AUTO_DECIDE_S = 2.0
+
+
+def decide_mode(x: NDArray, fs_hz: float) -> str:
+    """``ping`` when the capture is pulsed (short loud events over a quiet floor), else ``continuous``."""
+    y = dsp.remove_dc(np.where(np.isfinite(x), x, 0.0))
+    env = dsp.energy_envelope(y, fs_hz, smooth_s=1e-3)
+    if not np.any(env > 0):
+        return "continuous"
+    floor = np.percentile(env, 20)
+    loud = env > max(floor, 1e-30) * 10 ** (PING_THRESHOLD_DB / 10)
+    duty = float(np.mean(loud))
+    if 0 < duty < 0.3:
+        onsets = dsp.detect_pings(y, fs_hz, threshold_db=PING_THRESHOLD_DB)
+        if len(onsets) >= 1:
+            return "ping"
+    return "continuous"
+
+
+class CoreStarter:
+    """The block core behind a mode that may still have to be decided.
+
+    Parameters
+    ----------
+    options : LocateOptions
+        ``options.mode`` ``auto``: the mode is decided from the first
+        :data:`AUTO_DECIDE_S` seconds of input; else the core is built now.
+    fs_hz : float
+        Sampling rate of the input, Hz.
+    n_channels : int
+        Channels of the input blocks.
+
+    Attributes
+    ----------
+    mode : str or None
+        The mode (None until decided).
+    core : BlockCore or None
+        The core (None until the mode is decided).
+    """
+
+    def __init__(self, options: LocateOptions, fs_hz: float, n_channels: int):
+        self.options = options
+        self.fs = float(fs_hz)
+        self.n_channels = n_channels
+        self.decide_n = int(round(AUTO_DECIDE_S * self.fs))
+        self._pending: list[NDArray] = []
+        self._pending_n = 0
+        self.mode: str | None = None
+        self.core: BlockCore | None = None
+        if options.mode != "auto":
+            self._build(options.mode)
+
+    @property
+    def skipped_nonfinite(self) -> int:
+        """The core's count of skipped blocks or pings (0 before it exists)."""
+        return 0 if self.core is None else self.core.skipped_nonfinite
+
+    def reserve(self, n: int) -> NDArray | None:
+        """:meth:`BlockCore.reserve` once the core exists, else None (use :meth:`feed`)."""
+        return None if self.core is None else self.core.reserve(n)
+
+    def feed_reserved(self, n: int) -> list[Estimate]:
+        """:meth:`BlockCore.feed_reserved` (only after :meth:`reserve` gave room)."""
+        if self.core is None:
+            raise RuntimeError("feed_reserved() before the core exists: reserve() gave no room")
+        return self.core.feed_reserved(n)
+
+    def feed(self, block: NDArray) -> list[Estimate]:
+        """Add samples (n, n_channels); the estimates now complete (none before the mode is decided)."""
+        if self.core is not None:
+            return self.core.feed(block)
+        self._pending.append(np.asarray(block))
+        self._pending_n += self._pending[-1].shape[0]
+        if self._pending_n < self.decide_n:
+            return []
+        return self._start()
+
+    def flush(self) -> list[Estimate]:
+        """The end of the input: decide on what there is if still undecided, then flush the core."""
+        out = self._start() if self.core is None and self._pending else []
+        if self.core is None:  # no input at all
+            return out
+        return out + self.core.flush()
+
+    def _start(self) -> list[Estimate]:
+        held = np.concatenate(self._pending) if len(self._pending) > 1 else self._pending[0]
+        self._pending.clear()
+        self._pending_n = 0
+        self._build(decide_mode(held[: self.decide_n].astype(np.float64), self.fs))
+        return self.core.feed(held)
+
+    def _build(self, mode: str) -> None:
+        self.core = BlockCore(self.options, self.fs, self.n_channels, mode)
+        self.mode = mode

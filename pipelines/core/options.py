@@ -1,0 +1,168 @@
+"""What the block core takes and gives: the options, one estimate, the error."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from tetraloc import dsp, solver
+from tetraloc.errors import InputError
+
+__all__ = ["LocateOptions", "Estimate", "LocateError", "num"]
+
+
+class LocateError(InputError):
+    """A capture or an option that cannot be used; the message says why and how to fix it."""
+
+
+@dataclass(frozen=True)
+class LocateOptions:
+    """How to turn a capture into directions.
+
+    Parameters
+    ----------
+    geometry : ArrayGeometry
+        The array; ``geometry.channels[k]`` is the capture channel of sensor k.
+    speed_m_s : float > 0
+        Speed of propagation, m/s.
+    mode : {"auto", "ping", "continuous"}
+    band_hz : (low_hz, high_hz), optional
+        Analysis band in Hz; default: found from the signal's spectrum.
+    method : {"farfield", "simplex", "exact"}
+        Solver (``exact`` also gives range where observable).
+    block_s : float > 0
+        Continuous mode: analysis block length, seconds.
+    weighting : str
+        GCC weighting ("scot", default; "phat", "roth", "ht", "none"). SCOT
+        whitens by the smoothed auto-spectra, so the bins where this block's
+        signal is strong count more: within 2 % of the delay CRLB for a
+        broadband source in white noise, where PHAT (every bin alike) is
+        1.5-1.6x the bound, and as good or better in the reverberant-room
+        benchmarks (``python -m benchmarks``).
+    limiter : {None, "hard", "soft"}
+        Limit each channel before the delay estimation (impulsive noise,
+        strong amplitude-modulated interference: FM capture).
+    period_s : float, optional
+        Ping mode: pulse repetition period (re-arms the detector just before
+        the next pulse); default found from the first pulses.
+    carrier_hz : float, optional
+        Ping mode: pinger frequency; default found per pulse. ``0`` forces
+        broadband processing of pulses.
+    edge_window_s : float > 0
+        Ping mode: how much of the leading edge after the transit across the
+        array is used, seconds; keep it shorter than the earliest echo's
+        extra delay. Pingers use it only with ``edge_adaptive=False``.
+    edge_adaptive : bool
+        Pingers: use the whole echo-free part of each pulse -- from the first
+        arrival until the channels' carrier phases change (an echo arrives,
+        or the pulse ends) -- instead of ``edge_window_s``; the change is
+        found by a chi-square test (:data:`ECHO_CHI2`).
+    broadband_window_s : float > 0, optional
+        Broadband pulses: GCC window after the transit, seconds (default
+        ``edge_window_s``); end it before the first reflection.
+    min_range_m : float >= 0
+        ``exact``: sources nearer than this are not considered.
+    max_range_m : float > min_range_m, or inf
+        ``exact``: the source is known to be within this distance (a room, a
+        tank): the far field is ruled out (``solver.solve``'s ``max_range_m``).
+    height_sign : {None, +1, -1}
+        Degraded (three-sensor) mode: the source is above (+1) or below (-1)
+        the array; picks one of the two mirror solutions.
+    """
+
+    geometry: solver.ArrayGeometry
+    speed_m_s: float
+    mode: str = "auto"
+    band_hz: tuple[float, float] | None = None
+    method: str = "farfield"
+    block_s: float = 0.1
+    weighting: str = "scot"
+    limiter: str | None = None
+    period_s: float | None = None
+    carrier_hz: float | None = None
+    edge_window_s: float = 3e-4
+    edge_adaptive: bool = True
+    broadband_window_s: float | None = None
+    min_range_m: float = 0.0
+    max_range_m: float = math.inf
+    height_sign: int | None = None
+
+    def __post_init__(self):
+        solver.check_speed(self.speed_m_s)
+        if self.mode not in ("auto", "ping", "continuous"):
+            raise LocateError(f"mode must be auto, ping or continuous; got {self.mode!r}")
+        if self.method not in solver.METHODS:
+            raise LocateError(f"method must be one of {', '.join(solver.METHODS)}; got {self.method!r}")
+        if self.band_hz is not None:
+            lo, hi = self.band_hz
+            if not (0 <= lo < hi):
+                raise LocateError(f"band must be LO:HI in Hz with 0 <= LO < HI; got {lo:g}:{hi:g}")
+        if not self.block_s > 0:
+            raise LocateError(f"block length must be > 0 s; got {self.block_s}")
+        if self.limiter not in (None, "hard", "soft"):
+            raise LocateError(f"limiter must be hard or soft; got {self.limiter!r}")
+        if self.weighting not in dsp.WEIGHTINGS:
+            raise LocateError(f"weighting must be one of {', '.join(dsp.WEIGHTINGS)}; got {self.weighting!r}")
+        if not (self.min_range_m >= 0 and self.max_range_m > self.min_range_m):
+            raise LocateError(f"ranges must be 0 <= --min-range-m < --max-range-m (metres); got "
+                              f"{self.min_range_m:g} and {self.max_range_m:g}")
+
+
+@dataclass
+class Estimate:
+    """One direction estimate (or the reason there is none).
+
+    Angles in degrees; ``None`` where not available (never NaN).
+    """
+
+    time_s: float
+    status: str  # "ok", "no_source", "bad_block"
+    mode: str | None = None  # "full" or "degraded"
+    kind: str = "continuous"  # "continuous" or "ping"
+    method: str = "farfield"
+    azimuth_deg: float | None = None
+    elevation_deg: float | None = None
+    range_m: float | None = None
+    azimuth_std_deg: float | None = None
+    elevation_std_deg: float | None = None
+    quality: float | None = None
+    consistency: float | None = None
+    flags: list[str] = field(default_factory=list)
+    reason: str | None = None
+    mirror_azimuth_deg: float | None = None
+    mirror_elevation_deg: float | None = None
+    channels: list[dict] = field(default_factory=list)
+    samples: tuple[int, int] = (0, 0)
+
+    def to_dict(self) -> dict:
+        d = {
+            "time_s": num(self.time_s),
+            "azimuth_deg": num(self.azimuth_deg),
+            "elevation_deg": num(self.elevation_deg),
+            "range_m": num(self.range_m),
+            "azimuth_std_deg": num(self.azimuth_std_deg),
+            "elevation_std_deg": num(self.elevation_std_deg),
+            "quality": num(self.quality),
+            "method": self.method,
+            "mode": self.mode,
+            "status": self.status,
+            "kind": self.kind,
+            "consistency": num(self.consistency),
+            "flags": list(self.flags),
+            "channels": self.channels,
+        }
+        if self.reason:
+            d["reason"] = self.reason
+        if self.mode == "degraded":
+            d["mirror_azimuth_deg"] = num(self.mirror_azimuth_deg)
+            d["mirror_elevation_deg"] = num(self.mirror_elevation_deg)
+        return d
+
+
+def num(x) -> float | None:
+    """``x`` as a float; None for None or a non-finite value (JSON has no NaN)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+

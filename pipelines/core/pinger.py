@@ -1,0 +1,204 @@
+"""Tone bursts (pingers): carrier phase on the echo-free part of each pulse.
+
+The pair delays come from the carrier phase (``dsp.pinger_delays``), the
+whole-cycle ambiguity resolved with the leading-edge timing and a prior on
+the far-field consistency learnt from earlier unambiguous pings
+(:meth:`PingerPhase.cycle_prior`); with ``edge_adaptive`` the window runs from
+the first arrival until the channels' carrier phases change (an echo arrives,
+or the pulse ends), found by a chi-square test (:data:`ECHO_CHI2`).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tetraloc import dsp
+
+from .options import Estimate
+from .shared import CoreSetup, solve
+
+__all__ = ["PingerPhase", "ECHO_CHI2"]
+
+#: Pinger whole-cycle prior (:meth:`PingerPhase.cycle_prior`): unambiguous pings needed, pings
+#: kept, and the tolerance on the far-field consistency (loosest: dsp's default).
+_CYCLE_PRIOR_MIN = 5
+_CYCLE_PRIOR_PINGS = 32
+_CYCLE_PRIOR_SIGMA_MIN = 0.01
+_CYCLE_PRIOR_SIGMA_MAX = 0.05
+#: Pinger baseband bandwidth (two-sided) as a fraction of the carrier.
+_PINGER_BW_FRACTION = 0.4
+#: Pinger gate: time before the first arrival and extra open time after the transit, seconds.
+_PINGER_PRE_S = 1e-4
+_PINGER_MARGIN_S = 5e-5
+#: Echo test: a change of the channels' carrier phases is declared when the chi-square
+#: statistic (M - 1 = 3 degrees of freedom) of the best split exceeds this. Under no
+#: echo the statistic's maximum over the ~100 splits of a ping stays below it in about
+#: 99 % of pulses; an echo that shifts the phases by a few noise standard deviations
+#: (the size at which it starts to bias the direction) exceeds it.
+ECHO_CHI2 = 30.0
+#: Chunks dropped before a detected echo (its leading edge rises gradually).
+_ECHO_BACKOFF_CHUNKS = 2
+
+
+class PingerPhase:
+    """Estimates of tone-burst pings, and the whole-cycle prior they build up.
+
+    Parameters
+    ----------
+    setup : CoreSetup
+    threshold_db : float
+        The ping detector's threshold, dB over the noise (the pulse's edge in
+        ``dsp.pinger_delays``).
+    """
+
+    def __init__(self, setup: CoreSetup, threshold_db: float):
+        self.setup = setup
+        self.threshold_db = threshold_db
+        # the far-field consistency of unambiguous pings, per sensor set (cycle_prior)
+        self._q_hist: dict[bytes, list[float]] = {}
+
+    def locate(self, x: NDArray, a: int, carrier: float, use: NDArray, est: Estimate) -> Estimate:
+        """A tone burst: carrier phase on the echo-free part of the pulse, with whole cycles resolved."""
+        setup = self.setup
+        fs = setup.fs
+        pos = setup.pos[use]
+        c = setup.o.speed_m_s
+        bw = _PINGER_BW_FRACTION * carrier
+        q_ref, q_sigma = self.cycle_prior(use)
+        try:
+            pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window_s=setup.o.edge_window_s,
+                                    margin_s=_PINGER_MARGIN_S, pre_s=_PINGER_PRE_S,
+                                    threshold_db=self.threshold_db, consistency_ref=q_ref,
+                                    consistency_sigma=q_sigma)
+            bb = dsp.baseband(x, fs, carrier, bw)
+            p_noise, s0 = _baseband_noise(bb, pdl.start, fs, bw)
+            start, stop = pdl.start, pdl.stop
+            if setup.o.edge_adaptive:
+                first = start + _PINGER_PRE_S * fs
+                open_end = int(math.ceil(first + (setup.transit_s + _PINGER_MARGIN_S) * fs)) + 1
+                stop = _echo_free_stop(bb, start, min(open_end, bb.shape[0]), s0,
+                                       max(4, int(round(fs / bw))))
+                pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window=(start, stop),
+                                        consistency_ref=q_ref, consistency_sigma=q_sigma)
+        except ValueError as exc:
+            est.status, est.reason = "no_source", f"ping not usable: {exc}"
+            return est
+        # first-order carrier-phase noise of each channel over the window (module notes)
+        seg = bb[start:stop]
+        n_w = seg.shape[0]
+        energy = np.maximum(np.sum(np.abs(seg) ** 2, axis=0) - n_w * p_noise, 1e-300)
+        var_phase = s0 / (2.0 * energy) * (1.0 + n_w * p_noise / energy)
+        sigma_model = math.sqrt(float(np.mean(var_phase))) / (2.0 * math.pi * pdl.carrier_hz)
+        sigma = max(sigma_model, float(pdl.residual_rms_s), 1e-6 / fs)
+        est.time_s = (a + pdl.start) / fs
+        est = solve(setup, pdl.delays_s, use, sigma, est)
+        if est.status == "ok":
+            r = pdl.resolution
+            margin = r.runner_up_cost - r.cost
+            q = float(np.mean(pdl.coherence))
+            if math.isfinite(margin) and margin < 4.0:
+                est.flags = [*est.flags, "cycle_ambiguous"]
+                q *= max(0.0, margin / 4.0)
+            elif math.isfinite(r.consistency):
+                hist = self._q_hist.setdefault(use.tobytes(), [])
+                hist.append(r.consistency)
+                del hist[:-_CYCLE_PRIOR_PINGS]
+            est.quality = max(0.0, min(1.0, q))
+        return est
+
+    def cycle_prior(self, use: NDArray) -> tuple[float, float]:
+        """(expected consistency, its tolerance) for the whole-cycle choice of the next ping.
+
+        Until :data:`_CYCLE_PRIOR_MIN` unambiguous pings have been seen with these
+        sensors: 1 and dsp's loose default (0.05: speed, array-scale and position
+        errors unknown). Then the median consistency of the last
+        :data:`_CYCLE_PRIOR_PINGS` of them -- a speed of sound 2 % off moves every
+        ping's consistency by 2 % -- and 4 robust standard deviations of their spread,
+        at least :data:`_CYCLE_PRIOR_SIGMA_MIN`: wrong cycles that the envelope timing
+        favours at low SNR are then held to what this array and water really give.
+        """
+        hist = self._q_hist.get(use.tobytes())
+        if hist is None or len(hist) < _CYCLE_PRIOR_MIN:
+            return 1.0, _CYCLE_PRIOR_SIGMA_MAX
+        q = np.asarray(hist)
+        ref = float(np.median(q))
+        spread = 1.4826 * float(np.median(np.abs(q - ref)))
+        return ref, min(_CYCLE_PRIOR_SIGMA_MAX, max(_CYCLE_PRIOR_SIGMA_MIN, 4.0 * spread))
+
+
+@functools.lru_cache(maxsize=32)
+def _lowpass_power_gain(fs: float, bw: float, order: int = 4) -> float:
+    """Sum of the squared impulse response of ``dsp.baseband``'s zero-phase low-pass.
+
+    The baseband noise power is ``S0`` times this, ``S0`` the noise level at the
+    carrier (what a sum over many samples sees), for white noise near the carrier.
+    """
+    from scipy import signal as ss
+
+    sos = ss.butter(order, bw / 2, btype="lowpass", fs=fs, output="sos")
+    f, h = ss.sosfreqz(sos, worN=1 << 15, fs=fs)
+    return float(2.0 / fs * np.trapezoid(np.abs(h) ** 4, f))
+
+
+def _baseband_noise(bb: NDArray, start: int, fs: float, bw: float) -> tuple[NDArray, NDArray]:
+    """Per-channel baseband noise power and its level ``S0`` near the carrier.
+
+    From the samples before the gate (the detector gives 2 ms of them), else the
+    quietest quarter of the segment. ``|b|^2`` of complex Gaussian noise is
+    exponential: mean = median / ln 2.
+    """
+    guard = int(round(2.0 * fs / bw))  # the low-pass's response to the pulse's edge
+    pre = bb[: max(0, start - guard)]
+    pw = np.abs(pre if pre.shape[0] >= 32 else bb) ** 2
+    if pre.shape[0] >= 32:
+        p = np.median(pw, axis=0) / math.log(2.0)
+    else:
+        p = np.percentile(pw, 25.0, axis=0) / math.log(4.0 / 3.0)
+    p = np.maximum(p, 1e-300)
+    return p, p / _lowpass_power_gain(float(fs), float(bw))
+
+
+def _echo_free_stop(bb: NDArray, start: int, open_end: int, s0: NDArray, chunk: int) -> int:
+    """End of the part of a ping where every channel's carrier phase stays constant.
+
+    The gate [start, open_end) holds the direct arrival on every channel. After
+    it, the baseband is cut into chunks; the window is extended over every chunk
+    before the first change of the channels' relative phases (an echo, or the
+    end of the direct pulse with an echo still on). Changes are found by binary
+    segmentation: for each split of the chunks, the phase of the sum after it
+    against the sum before it, each channel weighted by the inverse variance of
+    that difference, common phase removed, gives a chi-square statistic; the
+    best split above :data:`ECHO_CHI2` cuts the window, and the part before it
+    is searched again.
+    """
+    n = bb.shape[0]
+    n_chunks = (n - open_end) // chunk
+    if n_chunks <= 0:
+        return open_end
+    u0 = bb[start:open_end].sum(axis=0)
+    m = bb[open_end:open_end + n_chunks * chunk].reshape(n_chunks, chunk, -1).sum(axis=1)
+    n0 = open_end - start
+    end = n_chunks
+    while end > 0:
+        cum = np.cumsum(m[:end], axis=0)
+        u = u0 + np.vstack([np.zeros((1, m.shape[1])), cum[:-1]])  # before split t = 0..end-1
+        v = cum[-1] - (u - u0)  # chunks t..end-1
+        nu = (n0 + chunk * np.arange(end))[:, None]
+        nv = (chunk * (end - np.arange(end)))[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            var = s0 * nv / (2.0 * np.abs(v) ** 2) + s0 * nu / (2.0 * np.abs(u) ** 2)
+            w = np.where(np.isfinite(var) & (var > 0), 1.0 / var, 0.0)
+        z = v * np.conj(u)
+        d = np.angle(z)
+        common = np.angle(np.sum(w * np.exp(1j * d), axis=1))
+        r = np.angle(np.exp(1j * (d - common[:, None])))
+        stat = np.sum(w * r * r, axis=1)
+        t = int(np.argmax(stat))
+        if not stat[t] > ECHO_CHI2:
+            break
+        end = max(0, t - _ECHO_BACKOFF_CHUNKS)
+    return open_end + end * chunk

@@ -1,0 +1,266 @@
+"""What both estimators share: the set-up, the channels' health, conditioning, the solve.
+
+The per-channel health records come from one function (:func:`assess_channels`),
+with ``dsp``'s thresholds (:class:`dsp.HealthLimits`); the solver step that
+turns per-channel delays into a filled :class:`Estimate` is :func:`solve` (or
+:func:`solve_full` and :func:`fill_full` for a batch).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tetraloc import dsp, solver
+
+from .options import Estimate, LocateError, LocateOptions, num
+
+__all__ = [
+    "CoreSetup",
+    "make_setup",
+    "assess_channels",
+    "condition",
+    "solve",
+    "solve_full",
+    "fill_full",
+    "gcc_channel_sigma_s",
+    "consistency_factor",
+    "hann",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class CoreSetup:
+    """The options and the capture's layout, as both estimators need them.
+
+    Attributes
+    ----------
+    o : LocateOptions
+    fs : float
+        Sampling rate, Hz.
+    sensor_channel : list of int
+        Capture channel of each sensor; -1 where the capture lacks it.
+    available : ndarray of bool
+        Sensors with a capture channel.
+    pos : ndarray, shape (M, 3)
+        Sensor positions about their centroid, metres.
+    transit_s : float
+        Longest transit time across the array, seconds.
+    limits : dsp.HealthLimits
+        The channel-health thresholds.
+    sensor_names : list
+        Each sensor's name in the records (vertex names A-D of a tetrahedron, else indices).
+    """
+
+    o: LocateOptions
+    fs: float
+    sensor_channel: list[int]
+    available: NDArray[np.bool_]
+    pos: NDArray[np.float64]
+    transit_s: float
+    limits: dsp.HealthLimits
+    sensor_names: list[str | int]
+
+
+def make_setup(options: LocateOptions, fs_hz: float, n_channels: int) -> CoreSetup:
+    """Check the capture against the options (channels, Nyquist) and lay it out."""
+    fs = float(fs_hz)
+    g = options.geometry
+    sensor_channel = [c if c < n_channels else -1 for c in g.channels]
+    available = np.array([c >= 0 for c in sensor_channel])
+    if int(available.sum()) < 3:
+        raise LocateError(
+            f"capture has {n_channels} channel(s) but the array needs its sensors on channels "
+            f"{list(g.channels)}; a tetrahedral array needs 4 channels (or 3 for the degraded "
+            "mode)"
+        )
+    nyq = fs / 2
+    if options.band_hz is not None and options.band_hz[1] > nyq:
+        raise LocateError(
+            f"band {options.band_hz[0]:g}:{options.band_hz[1]:g} Hz reaches above the Nyquist "
+            f"frequency {nyq:g} Hz of this {fs:g} Hz capture; choose HI below {nyq:g}"
+        )
+    four = g.n_sensors == 4
+    names: list[str | int] = [solver.VERTEX_NAMES[k] if k < 4 and four else k for k in range(len(sensor_channel))]
+    return CoreSetup(options, fs, sensor_channel, available, g.centred_m, g.max_transit_s(options.speed_m_s),
+                     dsp.HealthLimits(), names)
+
+
+def assess_channels(setup: CoreSetup, x: NDArray):
+    """The health of a block's channels and the sensors to use.
+
+    Returns ``(records, any_nonfinite, all_dead, use, why)``: one record (dict)
+    per sensor for the estimate's ``channels``; whether an available channel
+    has NaN or inf samples; whether every available channel is dead (silence);
+    the sensors to use (bool (M,)): the healthy ones, else, when fewer than
+    three are, also the clipped ones (clipping alone does not stop delay
+    estimation); ``why`` says why there are too few (else None).
+    """
+    f = setup.limits.figures(x)
+    rms, clip, bad, dead, clipped, good = f.rms, f.clip_fraction, f.n_nonfinite, f.dead, f.clipped, f.ok
+    names = setup.sensor_names
+    records = []
+    ok = []
+    usable = []
+    any_bad = False
+    all_dead = True
+    for k, c in enumerate(setup.sensor_channel):
+        a = c >= 0
+        r = rms[k]
+        ok.append(good[k] and a)
+        usable.append(not dead[k] and bad[k] == 0 and a)
+        if a and bad[k] > 0:
+            any_bad = True
+        if a and not dead[k]:
+            all_dead = False
+        records.append(
+            {
+                "sensor": names[k],
+                "channel": c if a else None,
+                "rms_dbfs": num(20 * math.log10(r)) if a and r > 0 else None,
+                "clip_fraction": num(clip[k]) if a else None,
+                "nonfinite": bad[k] if a else 0,
+                "ok": bool(good[k] and a),
+                "state": "missing" if not a else (
+                    "nonfinite" if bad[k] else "dead" if dead[k] else
+                    "clipped" if clipped[k] else "ok"),
+            }
+        )
+    if sum(ok) >= 3:
+        use, why = np.array(ok), None
+    elif sum(usable) >= 3:
+        use, why = np.array(usable), None
+    else:
+        use, why = np.array(ok), f"only {sum(usable)} working channel(s); at least 3 are needed"
+    return records, any_bad, all_dead, use, why
+
+
+def condition(setup: CoreSetup, x: NDArray, band: tuple[float, float], *, dc: bool = True) -> NDArray:
+    """Mean removed (``dc``), band-passed where ``band`` is narrower than the capture, limited (option)."""
+    y = dsp.remove_dc(x) if dc else x
+    lo, hi = band
+    if lo > 0 or hi < 0.98 * setup.fs / 2:
+        y = dsp.bandpass(y, setup.fs, lo if lo > 0 else None, hi if hi < 0.98 * setup.fs / 2 else None)
+    if setup.o.limiter:
+        y = dsp.limit(y, setup.o.limiter)
+    return y
+
+
+def solve(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s: float, est: Estimate) -> Estimate:
+    """Per-channel delays of the sensors ``use`` -> a direction, filled into ``est``."""
+    o = setup.o
+    c = o.speed_m_s
+    idx = np.nonzero(use)[0]
+    if len(idx) >= 4:
+        method, s = solve_full(setup, delays_s, use, sigma_s)
+        return fill_full(est, method, s, None)
+    else:
+        d = solver.solve_degraded(delays_s * c, o.geometry, tuple(int(i) for i in idx),
+                                  height_sign=o.height_sign)
+        est.mode = "degraded"
+        est.method = "face"
+        names = [solver.VERTEX_NAMES[int(i)] if o.geometry.n_sensors == 4 else str(int(i)) for i in idx]
+        est.reason = (f"degraded 3-sensor mode on sensors {', '.join(names)} (the others are dead, "
+                      "clipped or missing): the source is this direction or its mirror in their face "
+                      "plane (mirror_*); height_sign picks one")
+        est.azimuth_deg = math.degrees(float(d.azimuth))
+        est.elevation_deg = math.degrees(float(d.elevation))
+        m = d.mirror
+        est.mirror_azimuth_deg = math.degrees(float(np.mod(np.arctan2(m[1], m[0]), 2 * np.pi)))
+        est.mirror_elevation_deg = math.degrees(float(np.arctan2(m[2], np.hypot(m[0], m[1]))))
+        est.flags = solver.flag_names(d.flags)
+        if not np.all(np.isfinite(d.direction)):
+            est.status = "no_source"
+            est.reason = "the three working channels give no direction"
+    return est
+
+
+def solve_full(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s):
+    """The solver on four or more sensors ``use``: (method, Solution); delays (M,) or (N, M)."""
+    o = setup.o
+    idx = np.nonzero(use)[0]
+    g = o.geometry if len(idx) == o.geometry.n_sensors else o.geometry.subset(idx)
+    method = o.method if (o.method != "simplex" or g.is_regular_tetrahedron) else "farfield"
+    s = solver.solve_delays(delays_s, g, o.speed_m_s, method, sigma_s=sigma_s, min_range_m=o.min_range_m,
+                            max_range_m=o.max_range_m)
+    return method, s
+
+
+def fill_full(est: Estimate, method: str, s, i: int | None) -> Estimate:
+    """Fill ``est`` from a solution (row ``i`` of a batch, or the single one for None)."""
+    def at(v):
+        return v if i is None else v[i]
+
+    est.mode = "full"
+    est.method = method
+    flags = solver.flag_names(at(s.flags))
+    if not bool(at(s.ok)):
+        est.status = "no_source"
+        est.reason = "the delays give no direction (" + ", ".join(flags) + ")"
+        est.flags = flags
+        return est
+    est.azimuth_deg = math.degrees(float(at(s.azimuth)))
+    est.elevation_deg = math.degrees(float(at(s.elevation)))
+    est.range_m = float(at(s.range_m))
+    est.azimuth_std_deg = math.degrees(float(at(s.azimuth_std)))
+    est.elevation_std_deg = math.degrees(float(at(s.elevation_std)))
+    est.consistency = float(at(s.consistency))
+    est.flags = flags
+    return est
+
+
+#: Scale of the coherence-based GCC delay noise of PHAT, measured: over 120 blocks each of
+#: broadband captures (tetra:0.1, 48 kHz, -4 to 30 dB) PHAT's errors over the unscaled
+#: figure had an RMS of 0.56-0.69. SCOT (and the other weightings, which also weight a bin
+#: by its power) need no scale: 0.81-1.01 in azimuth, 0.69-0.85 in elevation.
+_GCC_SIGMA_CAL_PHAT = 0.65
+
+
+def gcc_channel_sigma_s(peak: NDArray, n: int, band: tuple[float, float], fs: float,
+                         residual_s: float, weighting: str) -> float:
+    """Per-channel delay noise of GCC delays, seconds, from the pairs' peaks (coherence).
+
+    The normalised peak ``rho`` estimates the coherence of the pair's channels
+    over the band (PHAT: the mean over the band of ``cos(theta_k)``, theta_k
+    the residual cross-spectral phase of bin k at the delay found; SCOT: the
+    same mean weighted by the bins' power). Carter's bound for a pair's delay,
+    ``1 / (2 T int w^2 g^2 / (1 - g^2))`` with coherence ``g`` flat over the
+    band, is ``var = (1 - rho^2) / (rho^2 sum w_k^2)`` over the block's
+    independent frequencies (``n * B / fs`` of them, ``w_k`` in rad/sample);
+    at high SNR it is the linearised refinement's ``var(theta) / sum w_k^2``
+    with ``1 - rho = var(theta) / 2``. Each pair's error is the difference of
+    two channels' errors: a channel has half the pair variance. The fusion
+    residual is a floor (it sees what is not a per-channel error). PHAT's
+    ``1 - rho`` is dominated by the weak bins, which it weights as much as
+    the strong ones: :data:`_GCC_SIGMA_CAL_PHAT` scales its figure to the
+    errors measured over simulated captures.
+    """
+    rho = float(np.clip(np.mean(peak), 1e-3, 1.0 - 1e-6))
+    lo, hi = band[0] / fs, band[1] / fs
+    sum_w2 = max(n * (2.0 * math.pi) ** 2 * (hi**3 - lo**3) / 3.0, 1e-12)
+    var_pair = (1.0 - rho * rho) / (rho * rho * sum_w2)  # samples^2
+    cal = _GCC_SIGMA_CAL_PHAT if weighting == "phat" else 1.0
+    return max(cal * math.sqrt(var_pair / 2.0) / fs, residual_s, 1e-6 / fs)
+
+
+def consistency_factor(est: Estimate) -> float:
+    """Quality factor from the far-field consistency ratio (1 for a plane wave).
+
+    A near source that the exact solver located with a range departs from far-field
+    consistency by its curvature, not by an error: no penalty then.
+    """
+    if est.consistency is None or (est.range_m is not None and math.isfinite(est.range_m)):
+        return 1.0
+    return math.exp(-abs(est.consistency - 1.0) / 0.2)
+
+
+@functools.lru_cache(maxsize=16)
+def hann(n: int) -> NDArray:
+    """A read-only Hann window of n points (cached)."""
+    w = np.hanning(n)
+    w.flags.writeable = False
+    return w
