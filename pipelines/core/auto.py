@@ -109,9 +109,9 @@ class CoreStarter:
         held = np.concatenate(self._pending) if len(self._pending) > 1 else self._pending[0]
         self._pending.clear()
         self._pending_n = 0
-        self._build(decide_mode(held[: self.decide_n].astype(np.float64), self.fs))
-        return self.core.feed(held)
+        return self._build(decide_mode(held[: self.decide_n].astype(np.float64), self.fs)).feed(held)
 
-    def _build(self, mode: str) -> None:
-        self.core = BlockCore(self.options, self.fs, self.n_channels, mode)
+    def _build(self, mode: str) -> BlockCore:
+        core = self.core = BlockCore(self.options, self.fs, self.n_channels, mode)
         self.mode = mode
+        return core

@@ -13,7 +13,10 @@ from .shared import make_setup
 
 __all__ = ["BlockCore"]
 
-_ESTIMATORS = {"continuous": ContinuousEstimator, "ping": PingEstimator}
+_ESTIMATORS: dict[str, type[ContinuousEstimator] | type[PingEstimator]] = {
+    "continuous": ContinuousEstimator,
+    "ping": PingEstimator,
+}
 
 
 class BlockCore:
@@ -52,7 +55,7 @@ class BlockCore:
         self.fs = self.setup.fs
         self.mode = mode
         self.buffer = SampleBuffer(self.setup.sensor_channel, n_channels)
-        self.estimator = _ESTIMATORS[mode](self.setup)
+        self.estimator: ContinuousEstimator | PingEstimator = _ESTIMATORS[mode](self.setup)
         # the estimator's drain, bound once: feed calls it for every piece of input
         self._drain = self.estimator.drain
 
