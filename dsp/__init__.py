@@ -13,7 +13,7 @@ positive when channel i receives *later* than channel j. Pairs come in
 ``numpy.triu_indices(M, 1)`` order: (0,1), (0,2), (0,3), (1,2), (1,3), (2,3).
 For a far source in direction u, ``tau_k = -(u . s_k) / c + const``.
 
-The customer's chain (SPEC 4) and the functions for each step
+The front-end chain (docs/method.md section 8) and the functions for each step
 --------------------------------------------------------------
 Health      :func:`channel_health` -- RMS, clipping, dead and non-finite
             channels (choose the 3-sensor mode from ``ok``);
@@ -46,7 +46,7 @@ Narrowband  :func:`pinger_delays` -- carrier phase on the leading edge with
 Fusion      :func:`fuse_pair_delays` -- six pair delays to four channel
             delays, with residual RMS and loop closures;
             :func:`fuse_complete_pairs` (one complete set, no closures);
-            :func:`far_field_consistency` (SPEC 3.6);
+            :func:`far_field_consistency` (docs/method.md section 7.1);
             :func:`channel_pairs`, :func:`loop_closures`.
 
 A broadband block, end to end::

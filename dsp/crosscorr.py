@@ -385,8 +385,8 @@ def pair_delays(
         within 2 % of the delay CRLB for a broadband source in white noise.
         PHAT divides every bin by its own magnitude (phase only); on a single
         block of a random source that gives weak bins as much weight as strong
-        ones and costs 1.5-1.6x in delay error (measured: ``python -m
-        benchmarks``). HT weights by the smoothed coherence; Roth divides by
+        ones, a constant loss of efficiency (``python -m benchmarks`` measures
+        both against the bound). HT weights by the smoothed coherence; Roth divides by
         the auto-spectrum of channel j.
     band_hz : (low_hz, high_hz), optional
         Use only the bins of this band (recommended with the whitening
@@ -435,8 +435,8 @@ def _block_spectrum(x, taper=0.1, nfft=None):
     transforms (nfft >= 2n - 1 by default); x (n, M) float64, checked by the caller.
 
     A shorter ``nfft >= n + L + 2`` keeps the lags ``|l| <= L`` wrap-free (the search
-    reads the bounded lags and their neighbours) at about half the work, but PHAT on its
-    coarser grid gave ~7 % larger delay errors than 2n - 1 points (measured)."""
+    reads the bounded lags and their neighbours) at about half the work, but its coarser
+    frequency grid loses accuracy with a whitening weighting."""
     n = x.shape[0]
     if nfft is None:
         nfft = _gcc_nfft(n)

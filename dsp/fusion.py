@@ -2,7 +2,7 @@
 
 With ``tau_ij = tau_i - tau_j`` for pairs (i, j) in :func:`dsp.channel_pairs`
 order, the per-channel delays minimise ``sum_p w_p (d_p - (tau_i - tau_j))^2``
-subject to ``sum_k tau_k = 0`` (the common offset is not observable; SPEC 2
+subject to ``sum_k tau_k = 0`` (the common offset is not observable; docs/conventions.md section 4.1
 lets the solvers take any offset). For four channels there are 3 unknowns and
 6 measurements, so the residual has 3 degrees of freedom: it and the loop
 closures ``d_ij + d_jk - d_ik`` of the four triangles are zero for consistent
@@ -251,7 +251,7 @@ def fuse_complete_pairs(pair_delays_s: NDArray[np.float64]) -> tuple[NDArray[np.
 def far_field_consistency(
     delays_s: ArrayLike, positions_m: ArrayLike, speed_m_s: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """SPEC 3.6 far-field consistency of per-channel delays.
+    """Far-field consistency (docs/method.md section 7.1) of per-channel delays.
 
     For a plane wave, ``tau_k = (g . s_k) + const`` with slowness ``g = -u / c``,
     ``|g| = 1 / c``. The least-squares slowness of the (mean-removed) delays is

@@ -21,7 +21,7 @@ come out as ``bad_block`` with a reason saying so, and the stream goes on.
 A device that goes away (unplugged, its JACK server stopped) ends the stream
 with :class:`DeviceLostError` after ``watchdog_s`` without samples. PortAudio's
 ``stop()``/``close()`` can hang on such a stream, so it is abandoned instead
-(see shared/notes/audio-server.md) and sounddevice's exit handler, which would
+(see docs/audio-server.md section 4) and sounddevice's exit handler, which would
 hang the same way, is unregistered.
 
 sounddevice is imported only when a stream or the device list is first

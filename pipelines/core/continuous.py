@@ -130,8 +130,8 @@ class ContinuousEstimator:
         """The GCC plan of an n-sample block on the sensors ``use``, and their columns (cached).
 
         The transform has the default 2n - 1 points: one only as long as the bounded lags
-        need (n + L + 2, wrap-free there) halves the work, but its coarser PHAT grid costs
-        ~7 % in direction error (measured).
+        need (n + L + 2, wrap-free there) would halve the work, but its coarser frequency
+        grid samples a whitened cross-spectrum too sparsely and loses accuracy.
         """
         key = (n, use.tobytes())
         p = self._plans.get(key)

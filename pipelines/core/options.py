@@ -35,10 +35,9 @@ class LocateOptions:
     weighting : str
         GCC weighting ("scot", default; "phat", "roth", "ht", "none"). SCOT
         whitens by the smoothed auto-spectra, so the bins where this block's
-        signal is strong count more: within 2 % of the delay CRLB for a
-        broadband source in white noise, where PHAT (every bin alike) is
-        1.5-1.6x the bound, and as good or better in the reverberant-room
-        benchmarks (``python -m benchmarks``).
+        signal is strong count more: near the delay bound for a broadband
+        source in white noise, where PHAT (every bin alike) loses efficiency
+        (``python -m benchmarks`` measures both against the bound).
     limiter : {None, "hard", "soft"}
         Limit each channel before the delay estimation (impulsive noise,
         strong amplitude-modulated interference: FM capture).

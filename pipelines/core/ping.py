@@ -38,9 +38,10 @@ _DET_NOISE_PERCENTILE = 25.0
 
 def segment_band(setup: CoreSetup, x: NDArray) -> tuple[float, float]:
     """The band of a segment x (n, M): ``dsp.spectrum_band`` of its Hann-windowed
-    spectrum, the 30 dB rule only (the segment's reverberation is coherent mostly at
-    low frequencies: measured in the room tests, the coherence rule narrowed the band
-    to them and cost degrees). The option's band when given."""
+    spectrum, the 30 dB rule only: a pulse's segment holds its reverberation, which is
+    coherent mostly at low frequencies, so a coherence rule would narrow the band to
+    them and lose the high frequencies that carry the delay. The option's band when
+    given."""
     if setup.o.band_hz is not None:
         return setup.o.band_hz
     n = x.shape[0]

@@ -213,10 +213,11 @@ def fill_full(est: Estimate, method: str, s, i: int | None) -> Estimate:
     return est
 
 
-#: Scale of the coherence-based GCC delay noise of PHAT, measured: over 120 blocks each of
-#: broadband captures (tetra:0.1, 48 kHz, -4 to 30 dB) PHAT's errors over the unscaled
-#: figure had an RMS of 0.56-0.69. SCOT (and the other weightings, which also weight a bin
-#: by its power) need no scale: 0.81-1.01 in azimuth, 0.69-0.85 in elevation.
+#: Scale of the coherence-based GCC delay noise of PHAT: PHAT weights every bin alike, so
+#: its peak's shortfall ``1 - rho`` is set by the weak bins and overstates its errors by
+#: about this factor (calibrated on simulated broadband captures; the error/std ratio is
+#: measured by ``python -m benchmarks``). SCOT and the other weightings, which weight a bin
+#: by its power, need no scale.
 _GCC_SIGMA_CAL_PHAT = 0.65
 
 
