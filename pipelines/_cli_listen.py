@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 
 from .cli import positive_number
-from ._cli_locate import add_common, format_row, options_from_args, print_table_header
+from ._cli_locate import CSV_FIELDS, add_common, csv_row, format_row, options_from_args, print_table_header
 
 __all__ = ["add_listen", "add_devices"]
 
@@ -30,8 +31,12 @@ def add_listen(sub) -> None:
                    help="sampling rate (default: the device's default rate)")
     p.add_argument("--blocksize", type=positive_number("frames", int), default=1024,
                    help="frames per audio callback (default 1024)")
-    p.add_argument("--duration", type=positive_number("seconds"), metavar="S",
+    p.add_argument("--duration-s", dest="duration", type=positive_number("seconds"), metavar="S",
                    help="stop after S seconds of input (default: until Ctrl-C)")
+    p.add_argument("--duration", dest="duration", type=positive_number("seconds"), help=argparse.SUPPRESS,
+                   default=argparse.SUPPRESS)
+    p.add_argument("--fs", dest="samplerate_hz", type=positive_number("Hz"), help=argparse.SUPPRESS,
+                   default=argparse.SUPPRESS)
     p.add_argument("--watchdog-s", type=positive_number("seconds"), default=1.0,
                    help="end with an error when the device delivers nothing for this long (default 1)")
     p.set_defaults(func=_cmd_listen)
@@ -45,7 +50,9 @@ def add_devices(sub) -> None:
                     "inputs, the default rate and the standard rates each accepts. `tetraloc listen "
                     "--device` takes the index or the name.",
     )
-    p.add_argument("--json", action="store_true", help="one JSON object per device per line")
+    p.add_argument("--format", choices=("table", "jsonl"), default="table",
+                   help="table (default) or jsonl: one JSON object per device per line (--json is short for it)")
+    p.add_argument("--json", dest="format", action="store_const", const="jsonl", help=argparse.SUPPRESS)
     p.set_defaults(func=_cmd_devices)
 
 
@@ -54,7 +61,7 @@ def _cmd_devices(args) -> int:
     from .stream import input_devices
 
     devs = input_devices()
-    if args.json:
+    if args.format == "jsonl":
         for d in devs:
             print(dump_json(d.to_dict()))
         return 0
@@ -107,7 +114,14 @@ def _cmd_listen(args) -> int:
     from .stream import LiveStream
 
     opts = options_from_args(args)
-    live = None if args.json or not sys.stdout.isatty() else _LiveLine(sys.stdout)
+    import csv
+    import os
+
+    live = None if args.format != "table" or not sys.stdout.isatty() else _LiveLine(sys.stdout)
+    writer = None
+    if args.format == "csv":
+        writer = csv.DictWriter(sys.stdout, fieldnames=(*CSV_FIELDS, "overflows", "latency_s"),
+                                lineterminator=os.linesep)
     stream = LiveStream(opts, args.device, samplerate_hz=args.samplerate_hz, blocksize=args.blocksize,
                         duration_s=args.duration, watchdog_s=args.watchdog_s)
     n = ok = 0
@@ -118,13 +132,19 @@ def _cmd_listen(args) -> int:
         print(f"listening to {d.index} {d.name!r} ({stream.n_channels} of {d.max_input_channels} inputs, "
               f"{stream.fs_hz:g} Hz, {args.blocksize}-frame blocks)"
               + (f" for {args.duration:g} s" if args.duration else "; Ctrl-C stops"), file=sys.stderr)
-        if not args.json and live is None:
+        if args.format == "table" and live is None:
             print_table_header(extra=f" {'overflows':>9} {'latency_s':>9}")
+        if writer is not None:
+            writer.writeheader()
         for e in stream:
             n += 1
             ok += e.status == "ok"
-            if args.json:
+            if args.format == "jsonl":
                 print(dump_json(e.to_dict()), flush=True)
+            elif writer is not None:
+                writer.writerow({**csv_row(e), "overflows": e.overflows,
+                                 "latency_s": "" if e.latency_s is None else e.latency_s})
+                sys.stdout.flush()
             elif live is not None:
                 live.show(e)
             else:

@@ -11,7 +11,16 @@ from tetraloc import solver
 from .files import locate_file
 from .locate import Estimate, LocateError, LocateOptions
 
-__all__ = ["add_locate", "parse_band", "print_table_header", "format_row", "plot_estimates"]
+__all__ = ["add_locate", "add_common", "options_from_args", "parse_band", "parse_channels", "check_plot_path",
+           "print_table_header", "format_row", "clip_note", "plot_estimates", "CSV_FIELDS", "csv_row",
+           "run_warnings"]
+
+#: ``--format`` choices of locate and listen: a table for people, JSON lines or CSV for programs
+FORMATS = ("table", "jsonl", "csv")
+#: the columns of ``--format csv`` (the scalar fields of an estimate's JSON line; flags joined by ';')
+CSV_FIELDS = ("time_s", "status", "mode", "kind", "method", "azimuth_deg", "elevation_deg", "range_m",
+              "azimuth_std_deg", "elevation_std_deg", "quality", "consistency", "flags", "reason",
+              "mirror_azimuth_deg", "mirror_elevation_deg", "clipped_channels")
 
 
 def parse_band(text: str) -> tuple[float, float]:
@@ -33,6 +42,46 @@ def _speed(text: str) -> float:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def parse_channels(text: str) -> tuple[int, ...]:
+    """``"4,5,6,7"`` or ``"4-7"`` -> capture channels (0-based) of sensors a, b, c, d in order."""
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, sep, hi = part.strip().partition("-")
+            out += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"channels must be 0-based channel numbers, e.g. 0,1,2,3 or 4-7; got {text!r}") from None
+    if not out or min(out) < 0 or len(set(out)) != len(out):
+        raise argparse.ArgumentTypeError(
+            f"channels must be distinct channel numbers >= 0, e.g. 0,1,2,3 or 4-7; got {text!r}")
+    return tuple(out)
+
+
+def check_plot_path(path: str | None) -> None:
+    """Fail before the analysis when ``--plot PATH`` cannot be written (no folder, no matplotlib)."""
+    import os
+
+    from .cli import CliError
+
+    if not path:
+        return
+    parent = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(parent):
+        raise CliError(f"--plot {path!r}: folder {parent!r} does not exist; create it or plot elsewhere")
+    if os.path.isdir(path):
+        raise CliError(f"--plot {path!r} is a folder; give a file name such as {os.path.join(path, 'plot.png')!r}")
+    import importlib.util
+
+    if importlib.util.find_spec("matplotlib") is None:
+        raise CliError(f"--plot {path!r} needs matplotlib: pip install 'tetraloc[plot]' (or leave out --plot)")
+
+
+def _hidden(p: argparse.ArgumentParser, *flags: str, **kw) -> None:
+    """An old spelling that still works but is not shown in --help."""
+    p.add_argument(*flags, help=argparse.SUPPRESS, default=argparse.SUPPRESS, **kw)
+
+
 def add_common(p: argparse.ArgumentParser) -> None:
     """Options shared by ``locate`` and ``listen``."""
     p.add_argument("--array", required=True,
@@ -44,8 +93,12 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=("auto", "ping", "continuous"), default="auto",
                    help="ping: one estimate per detected pulse; continuous: one per analysis block; "
                         "auto (default): decide from the first 2 s")
-    p.add_argument("--band", type=parse_band, metavar="LO:HI",
-                   help="analysis band in Hz (default: from the signal's spectrum)")
+    p.add_argument("--band-hz", dest="band", type=parse_band, metavar="LO:HI",
+                   help="analysis band in Hz, e.g. 300:12000 (default: from the signal's spectrum)")
+    _hidden(p, "--band", dest="band", type=parse_band)
+    p.add_argument("--channels", type=parse_channels, metavar="LIST",
+                   help="capture channels (0-based) of sensors a, b, c, d, e.g. 4,5,6,7 or 4-7 (default: the "
+                        "array's channel map; a preset uses 0-3)")
     p.add_argument("--method", choices=solver.METHODS, default="farfield",
                    help="solver: farfield least squares (default), the paper's simplex method, or "
                         "exact (near field, gives range where observable)")
@@ -73,13 +126,36 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height-sign", type=int, choices=(-1, 1),
                    help="degraded (3-channel) mode: +1 if the source is above the array, -1 below; "
                         "picks one of the two mirror solutions")
-    p.add_argument("--json", action="store_true",
-                   help="print one JSON object per line per estimate instead of a table")
+    p.add_argument("--format", choices=FORMATS, default="table",
+                   help="table (default), jsonl (one JSON object per estimate per line; --json is short for "
+                        "it) or csv (one header line, one row per estimate, for spreadsheets)")
+    p.add_argument("--json", dest="format", action="store_const", const="jsonl", help=argparse.SUPPRESS)
+    p.add_argument("--csv", dest="format", action="store_const", const="csv", help=argparse.SUPPRESS)
 
 
-def options_from_args(args) -> LocateOptions:
+def geometry_from_args(args, n_channels: int | None = None) -> solver.ArrayGeometry:
+    """The array of ``--array``, its channel map replaced by ``--channels`` if given.
+
+    ``n_channels`` (the capture's channel count, when known) is checked against the map.
+    """
+    from .cli import CliError
+
+    g = solver.load_array(args.array)
+    chans = getattr(args, "channels", None)
+    if chans is not None:
+        if len(chans) != g.n_sensors:
+            raise CliError(f"--channels {','.join(map(str, chans))} names {len(chans)} channel(s) but the array "
+                           f"has {g.n_sensors} sensors; give one channel per sensor, in sensor order")
+        g = solver.ArrayGeometry(g.positions_m, channels=chans, name=g.name)
+    if n_channels is not None and chans is not None and max(chans) >= n_channels:
+        raise CliError(f"--channels {','.join(map(str, chans))}: the capture has only {n_channels} channel(s), "
+                       f"numbered 0-{n_channels - 1}")
+    return g
+
+
+def options_from_args(args, geometry: solver.ArrayGeometry | None = None) -> LocateOptions:
     return LocateOptions(
-        geometry=solver.load_array(args.array),
+        geometry=geometry_from_args(args) if geometry is None else geometry,
         speed_m_s=args.speed_m_s,
         mode=args.mode,
         band_hz=args.band,
@@ -123,70 +199,180 @@ def _f(v, fmt: str, width: int) -> str:
     return f"{v:{width}{fmt}}" if v is not None and math.isfinite(v) else f"{'-':>{width}}"
 
 
+def clip_note(e: Estimate) -> str:
+    """``"clipped: a 76%, b 75%"`` for the sensors whose channel clipped in this estimate, or ``""``."""
+    parts = [f"{ch.get('sensor', '?')} {100 * (ch.get('clip_fraction') or 0):.0f}%"
+             for ch in e.channels if ch.get("state") == "clipped"]
+    return "clipped: " + ", ".join(parts) if parts else ""
+
+
 def format_row(e: Estimate, extra: str = "") -> str:
     notes = e.reason or ", ".join(e.flags)
     if e.mode == "degraded" and e.mirror_azimuth_deg is not None:
         notes = (notes + "; " if notes else "") + (
             f"mirror az {e.mirror_azimuth_deg:.2f} el {e.mirror_elevation_deg:.2f}")
+    clip = clip_note(e)
+    if clip:
+        notes = (notes + "; " if notes else "") + clip
     return (f"{e.time_s:10.4f} {_f(e.azimuth_deg, '.2f', 8)} {_f(e.elevation_deg, '.2f', 7)} "
             f"{_f(e.range_m, '.3f', 9)} {_f(e.azimuth_std_deg, '.3f', 7)} {_f(e.elevation_std_deg, '.3f', 7)} "
-            f"{_f(e.quality, '.2f', 7)} {(e.mode or e.status):>8}{extra}  {notes}")
+            f"{_f(e.quality, '.2f', 7)} {(e.mode or e.status):>8}{extra}  {notes}").rstrip()
 
 
-def _progress_bar(total: int, fs: float | None):
-    """A tqdm bar on a terminal for long files; None otherwise."""
+def csv_row(e: Estimate) -> dict:
+    """The :data:`CSV_FIELDS` of one estimate (numbers as in its JSON line, empty where none)."""
+    from ._json import json_safe
+
+    d = json_safe(e.to_dict())
+    d["flags"] = ";".join(d.get("flags") or ())
+    d["clipped_channels"] = ";".join(str(ch.get("channel")) for ch in e.channels if ch.get("state") == "clipped")
+    return {k: ("" if d.get(k) is None else d[k]) for k in CSV_FIELDS}
+
+
+def _progress_bar(total_s: float):
+    """A tqdm bar (seconds of audio) on stderr when it is a terminal; None otherwise."""
     if not sys.stderr.isatty():
         return None
     try:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover
         return None
-    return tqdm(total=total, unit="frame", unit_scale=True, desc="locating", file=sys.stderr, leave=False)
+    return tqdm(total=total_s, unit="s", desc="locating", file=sys.stderr, leave=False,
+                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} s of audio "
+                           "[{elapsed}<{remaining}]")
+
+
+def _sensor_names(n: int) -> str:
+    return "abcdefghijklmnopqrstuvwxyz"[:n]
+
+
+def run_warnings(estimates: list[Estimate], speed_m_s: float) -> list[str]:
+    """What the rows say together that no single row says: clipping, a misfit of speed or array."""
+    out = []
+    clipped: dict[int, float] = {}
+    n_clip_rows = 0
+    for e in estimates:
+        hit = False
+        for ch in e.channels:
+            if ch.get("state") == "clipped" and ch.get("channel") is not None:
+                clipped[ch["channel"]] = max(clipped.get(ch["channel"], 0.0), ch.get("clip_fraction") or 0.0)
+                hit = True
+        n_clip_rows += hit
+    if clipped:
+        chans = ", ".join(str(c) for c in sorted(clipped))
+        out.append(f"channel(s) {chans} clipped in {n_clip_rows} of {len(estimates)} estimates (up to "
+                   f"{100 * max(clipped.values()):.0f} % of samples at full scale): delays and quality are "
+                   "unreliable there; lower the input gain and record again")
+    ok = [e for e in estimates if e.status == "ok"]
+    bad = [e for e in ok if "inconsistent" in e.flags]
+    if ok and 2 * len(bad) > len(ok):
+        msg = (f"{len(bad)} of {len(ok)} located estimates are flagged inconsistent: the delays do not fit one "
+               f"direction for this array at --speed-m-s {speed_m_s:g}")
+        cons = sorted(e.consistency for e in bad if e.consistency is not None and "delay_at_bound" not in e.flags)
+        if cons:
+            med = cons[len(cons) // 2]
+            if med > 0:
+                msg += (f" (median consistency {med:.2f}, 1 when they fit; the delays suggest a speed near "
+                        f"{speed_m_s / math.sqrt(med):.0f} m/s)")
+        msg += "; check --speed-m-s, the array's size (--array) and its channel order (--channels)"
+        out.append(msg)
+    return out
+
+
+def _why_none(summary: dict, opts: LocateOptions) -> str:
+    """Why a run made no estimate at all, for the summary line."""
+    fs = summary.get("fs_hz") or 0.0
+    frames = summary.get("frames_read", 0)
+    dur = f"{frames} frames, {1e3 * frames / fs:.3g} ms" if fs else f"{frames} frames"
+    if summary.get("mode") == "continuous":
+        need = int(round(opts.block_s * fs))
+        if frames < need:
+            return (f"the capture ({dur}) is shorter than one analysis block of {opts.block_s:g} s "
+                    f"({need} frames); give a longer capture or a smaller --block-s")
+        return f"no analysis block of the capture ({dur}) could be used"
+    return (f"no pulse was detected in the capture ({dur}); for a continuous source use --mode continuous, "
+            "for a pinger check --band-hz and --period-s")
 
 
 def _cmd_locate(args) -> int:
-    from .cli import dump_json
+    import csv
+    import os
 
-    opts = options_from_args(args)
+    from .cli import dump_json
+    from .files import open_capture
+
+    check_plot_path(args.plot)
+    with open_capture(args.capture) as f:  # fails early and clearly for a missing or unreadable file
+        fs, n_channels = float(f.samplerate), f.channels
+    geometry = geometry_from_args(args, n_channels)
+    opts = options_from_args(args, geometry)
+    chans = list(geometry.channels)
+    if n_channels > len(chans) or args.channels is not None:
+        names = ", ".join(f"{s}={c}" for s, c in zip(_sensor_names(len(chans)), chans, strict=True))
+        print(f"tetraloc: using channels {names} of the capture's {n_channels}"
+              + ("" if args.channels is not None else " (--channels picks others)"), file=sys.stderr)
     summary: dict = {}
     bar = None
     state = {"last": 0}
+    show_bar = not args.no_progress
 
     def progress(done: int, total: int) -> None:
-        nonlocal bar
-        if args.no_progress:
+        nonlocal bar, show_bar
+        if not show_bar:
             return
         if bar is None:
-            bar = _progress_bar(total, None)
+            bar = _progress_bar(round(total / fs, 2))
             if bar is None:
-                args.no_progress = True
+                show_bar = False
                 return
-        bar.update(done - state["last"])
+        bar.update((done - state["last"]) / fs)
         state["last"] = done
 
+    def emit(line: str) -> None:
+        if bar is not None:
+            bar.write(line, file=sys.stdout)  # clears the bar, prints the row, redraws the bar below
+            sys.stdout.flush()
+        else:
+            print(line, flush=True)
+
+    writer = None
+    if args.format == "csv":
+        writer = csv.DictWriter(sys.stdout, fieldnames=CSV_FIELDS, lineterminator=os.linesep)
     estimates = []
     try:
         for e in locate_file(args.capture, opts, progress=progress, summary=summary):
-            if not args.json and not estimates:
+            if args.format == "table" and not estimates:
                 print_table_header()
+            if writer is not None and not estimates:
+                writer.writeheader()
             estimates.append(e)
-            if args.json:
-                print(dump_json(e.to_dict()), flush=True)
+            if args.format == "jsonl":
+                emit(dump_json(e.to_dict()))
+            elif writer is not None:
+                if bar is not None:
+                    bar.clear()
+                writer.writerow(csv_row(e))
+                sys.stdout.flush()
+                if bar is not None:
+                    bar.refresh()
             else:
-                print(format_row(e), flush=True)
-    except LocateError:
-        raise
+                emit(format_row(e))
     finally:
         if bar is not None:
             bar.close()
+        sys.stdout.flush()  # every row is out before the summary starts its own line
     ok = sum(e.status == "ok" for e in estimates)
     msg = (f"{summary.get('mode', '?')} mode, {summary.get('duration_s', 0):.2f} s at "
            f"{summary.get('fs_hz', 0):g} Hz: {ok} of {len(estimates)} estimates located")
+    if not estimates:
+        msg += ": " + _why_none(summary, opts)
     if summary.get("skipped_nonfinite"):
         msg += f"; {summary['skipped_nonfinite']} skipped for NaN/inf samples"
     if summary.get("frames_read", 0) < summary.get("frames_expected", 0):
         msg += f"; the file ended after {summary['frames_read']} of {summary['frames_expected']} frames"
     print(msg, file=sys.stderr)
+    for w in run_warnings(estimates, args.speed_m_s):
+        print(f"tetraloc: warning: {w}", file=sys.stderr)
     if args.plot:
         plot_estimates(estimates, args.plot, title=f"{args.capture}")
         print(f"wrote {args.plot}", file=sys.stderr)

@@ -73,6 +73,14 @@ def _add_sweep(sub) -> None:
 def _cmd_sweep(args) -> int:
     from .sweep import PAPER_DISTANCES_M, format_table, plot_sweep, run_sweep
 
+    if args.plot:  # before the sweep, not after it
+        if os.path.exists(args.plot) and not os.path.isdir(args.plot):
+            raise CliError(f"--plot {args.plot!r} is a file; give a folder for the figures")
+        import importlib.util
+
+        if importlib.util.find_spec("matplotlib") is None:
+            raise CliError("--plot needs matplotlib: pip install 'tetraloc[plot]' (or leave out --plot)")
+
     res = run_sweep(
         args.method,
         args.edge_m,
@@ -80,7 +88,10 @@ def _cmd_sweep(args) -> int:
         up_vertex="best" if args.best_vertex else 3,
     )
     if args.json:
-        print(dump_json(res.to_dict()))
+        d = res.to_dict()
+        if res.up_vertex.isdigit():  # the vertex by name, as the table and --help call it
+            d["up_vertex"] = "abcd"[int(res.up_vertex)]
+        print(dump_json(d))
     else:
         print(format_table(res))
     if args.plot:
@@ -163,6 +174,7 @@ def _cmd_demo(args) -> int:
 
 
 def _add_synth(sub) -> None:
+    from ._cli_locate import parse_band
     from .simulate import SIGNAL_KINDS, SUBTYPES, WINDOWS
 
     def number(unit: str) -> Callable[[str], float]:
@@ -194,7 +206,7 @@ def _add_synth(sub) -> None:
             "source's mean square at the centroid (direct path, gain 1) over its on-time in the capture "
             "(pulses for ping/chirp, whole capture for noise). Example: tetraloc synth ping.flac --array "
             "tetra:0.05 --speed-m-s 1482 --azimuth-deg 60 --elevation-deg -5 --range-m 30 --signal ping "
-            "--f0-hz 37500 --fs 192000 --period-s 0.25 --snr-db 20 --surface-m 2"
+            "--f0-hz 37500 --samplerate-hz 192000 --period-s 0.25 --snr-db 20 --surface-m 2"
         ),
     )
     acts = [
@@ -216,8 +228,8 @@ def _add_synth(sub) -> None:
                        help="ping: carrier frequency in Hz (required); chirp: start frequency in Hz (required)"),
         p.add_argument("--f1-hz", type=number("Hz"),
                        help="chirp: end frequency in Hz (required for chirp)"),
-        p.add_argument("--band-hz", type=number("Hz"), nargs=2, metavar=("LO", "HI"),
-                       help="noise: band edges in Hz (default 100 Hz to 0.45 fs)"),
+        p.add_argument("--band-hz", type=parse_band, metavar="LO:HI",
+                       help="noise: band edges in Hz, e.g. 100:20000 (default 100 Hz to 0.45 x the rate)"),
         p.add_argument("--pulse-s", type=number("seconds"),
                        help="ping/chirp: pulse length in seconds, window included (default 0.004 ping, 0.01 chirp)"),
         p.add_argument("--period-s", type=number("seconds"), default=1.0,
@@ -233,7 +245,7 @@ def _add_synth(sub) -> None:
                        help="wav: mono sound file used as the source waveform (resampled to --fs, peak 1)"),
         p.add_argument("--snr-db", type=number("dB"),
                        help="signal-to-noise ratio in dB (definition below; default: no noise)"),
-        p.add_argument("--fs", type=number("Hz"), default=48000.0,
+        p.add_argument("--samplerate-hz", dest="fs", type=number("Hz"), default=48000.0,
                        help="sampling rate in Hz (default 48000)"),
         p.add_argument("--duration-s", type=number("seconds"), default=1.0,
                        help="capture length in seconds (default 1)"),
@@ -266,6 +278,8 @@ def _add_synth(sub) -> None:
                        help="sample format (default PCM_24; FLAC: PCM_16 or PCM_24). Integer formats are "
                             "peak-normalised to -1 dBFS; the scale is in OUT.json"),
     ]
+    p.add_argument("--force", action="store_true", help="overwrite OUT and OUT.json if they exist")
+    p.add_argument("--fs", dest="fs", type=number("Hz"), help=argparse.SUPPRESS, default=argparse.SUPPRESS)
     p.set_defaults(func=_cmd_synth, synth_actions=acts)
 
 
@@ -277,8 +291,12 @@ def _cmd_synth(args) -> int:
     fs = args.fs
     first = args.first_s
     if not (math.isfinite(fs) and fs > 0):
-        raise CliError(f"--fs must be a positive sampling rate in Hz; got {fs:g}")
+        raise CliError(f"--samplerate-hz must be a positive sampling rate in Hz; got {fs:g}")
     S.check_output(args.out, args.subtype)
+    if not args.force:
+        for path in (args.out, S.truth_path(args.out)):
+            if os.path.exists(path):
+                raise CliError(f"{path!r} exists; add --force to overwrite it (and its truth JSON)")
     if args.signal not in S.SIGNAL_KINDS:
         raise CliError(f"unknown --signal {args.signal!r}; choose one of {', '.join(S.SIGNAL_KINDS)}")
     for opt, v in (("--surface-m", args.surface_m), ("--floor-m", args.floor_m)):
@@ -330,6 +348,8 @@ def _cmd_synth(args) -> int:
         v = getattr(args, act.dest)
         if v is None:
             continue
+        if act.dest == "band_hz":  # LO:HI, as --band-hz is spelled everywhere
+            v = f"{v[0]!r}:{v[1]!r}"
         fmt = [repr(x) if isinstance(x, float) else str(x) for x in (v if isinstance(v, list) else [v])]
         if isinstance(v, list) and act.nargs is None:  # a repeatable option (--plane)
             for item in fmt:
@@ -388,16 +408,108 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for add in _COMMANDS:
         add(sub)
+    parser.set_defaults(_subparsers=sub.choices)
     return parser
+
+
+def _legacy_band(argv: list[str]) -> list[str]:
+    """``synth --band-hz LO HI`` (the old two-number form) -> ``--band-hz LO:HI``."""
+
+    def num(t: str) -> bool:
+        try:
+            float(t)
+        except ValueError:
+            return False
+        return True
+
+    if argv[:1] != ["synth"]:
+        return argv
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] == "--band-hz" and i + 2 < len(argv) and num(argv[i + 1]) and num(argv[i + 2]):
+            out += ["--band-hz", f"{argv[i + 1]}:{argv[i + 2]}"]
+            i += 3
+            continue
+        out.append(argv[i])
+        i += 1
+    return out
+
+
+#: subcommands that run numba kernels (the first run compiles them)
+_COMPILING = {"demo", "listen", "locate", "sonar", "sweep", "synth"}
+
+
+def kernels_cached() -> bool:
+    """Whether numba's on-disk cache holds up-to-date kernels of tetraloc.dsp and tetraloc.solver.
+
+    Looks for each kernel module's index files (``_kernels.*.nbi``) in the cache folder numba
+    uses for it, newer than the module's source. A guess from file names and times: a kernel
+    that was never called before may still compile.
+    """
+    import glob
+    import hashlib
+    import importlib.util
+
+    from tetraloc import _numba
+
+    if not _numba.CACHE:
+        return False
+    from numba.core import config
+
+    base = config.CACHE_DIR or _numba.cache_dir()
+    for pkg in ("tetraloc.dsp", "tetraloc.solver"):
+        spec = importlib.util.find_spec(pkg)
+        if spec is None or not spec.submodule_search_locations:
+            return False
+        folder = os.path.abspath(list(spec.submodule_search_locations)[0])
+        cache = os.path.join(base, f"{os.path.basename(folder)}_{hashlib.sha1(folder.encode()).hexdigest()}")
+        for src in glob.glob(os.path.join(folder, "_kernels*.py")):
+            stem = os.path.splitext(os.path.basename(src))[0]
+            idx = glob.glob(os.path.join(cache, f"{stem}.*.nbi"))
+            if not idx or min(os.path.getmtime(i) for i in idx) < os.path.getmtime(src):
+                return False
+    return True
+
+
+def _say_if_compiling(command: str | None) -> None:
+    if command not in _COMPILING:
+        return
+    try:
+        cached = kernels_cached()
+    except (OSError, ImportError):  # pragma: no cover - a guess only; never stop a run for it
+        return
+    if not cached:
+        from tetraloc import _numba
+
+        how = ("once; later runs start at once" if _numba.CACHE else
+               "on every run, as TETRALOC_NUMBA_CACHE=0 turns the cache off")
+        print(f"tetraloc: compiling kernels, {how} (about a minute)", file=sys.stderr, flush=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = _legacy_band(list(sys.argv[1:] if argv is None else argv))
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # the subcommand's usage, not the top level's, with a guess at the intended flag
+        import difflib
+
+        subp = args._subparsers.get(args.command) if args.command else None
+        target = subp or parser
+        known = [o for a in target._actions for o in a.option_strings if a.help != argparse.SUPPRESS]
+        hints = []
+        for word in extra:
+            close = difflib.get_close_matches(word.split("=")[0], known, n=1) if word.startswith("-") else []
+            if close:
+                hints.append(f"{word} (did you mean {close[0]}?)")
+            else:
+                hints.append(word)
+        target.error(f"unrecognized arguments: {' '.join(hints)}")
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE
     try:
+        _say_if_compiling(args.command)
         return int(args.func(args) or 0)
     except BrokenPipeError:  # e.g. `tetraloc locate ... | head`: the reader left, not an error
         try:

@@ -325,7 +325,12 @@ def load_array(spec: str | os.PathLike | ArrayGeometry) -> ArrayGeometry:
         return spec
     s = os.fspath(spec)
     if s.startswith("tetra:") or s == "tetra":
-        edge = s.partition(":")[2] or "0.5"
+        edge = s.partition(":")[2]
+        if not edge.strip():
+            raise GeometryError(
+                f"array preset {s!r} needs its edge length: write 'tetra:EDGE_M' with the edge in "
+                "metres, e.g. 'tetra:0.5'"
+            )
         try:
             e = float(edge)
         except ValueError:

@@ -92,7 +92,9 @@ def test_json_loading_without_and_with_channels(tmp_path):
 def test_presets():
     g = load_array("tetra:0.25")
     assert abs(g.edge_m - 0.25) <= COORD_TOL
-    assert abs(load_array("tetra").edge_m - 0.5) <= COORD_TOL
+    for bare in ("tetra", "tetra:"):  # the edge is required: no silent 0.5 m
+        with pytest.raises(GeometryError, match="tetra:EDGE_M"):
+            load_array(bare)
     assert load_array(g) is g
 
 
