@@ -46,7 +46,7 @@ def add_pulse(sub) -> None:
                     "Prints the compressed pulse width (what sets the range resolution and the association "
                     "check against the receiver spacing).",
         epilog="Example: tetraloc pulse chirp.wav --kind chirp --f0-hz 20000 --f1-hz 60000 --duration-s 0.002 "
-               "--fs 192000",
+               "--samplerate-hz 192000",
     )
     p.add_argument("out", metavar="OUT", help="output sound file (.wav, or .flac with --subtype PCM_24)")
     p.add_argument("--kind", choices=PULSE_KINDS, default="chirp",
@@ -56,8 +56,10 @@ def add_pulse(sub) -> None:
     p.add_argument("--f1-hz", type=_number("Hz", positive=True), help="end frequency of a chirp, Hz")
     p.add_argument("--duration-s", type=_number("seconds", positive=True), required=True,
                    help="pulse length, seconds")
-    p.add_argument("--fs", type=_number("Hz", positive=True), required=True,
-                   help="sampling rate, Hz: the capture's rate")
+    p.add_argument("--samplerate-hz", dest="fs", type=_number("Hz", positive=True),
+                   help="sampling rate, Hz: the capture's rate (required)")
+    p.add_argument("--fs", dest="fs", type=_number("Hz", positive=True), help=argparse.SUPPRESS,
+                   default=argparse.SUPPRESS)
     p.add_argument("--window", choices=WINDOWS, default="tukey", help="envelope (default tukey)")
     p.add_argument("--taper", type=_number("fraction", nonneg=True), default=0.2,
                    help="Tukey taper fraction 0..1 (default 0.2): lower range sidelobes")
@@ -70,6 +72,10 @@ def add_pulse(sub) -> None:
 
 def _cmd_pulse(args) -> int:
     from tetraloc import dsp
+    from .cli import CliError
+
+    if args.fs is None:
+        raise CliError("pulse needs --samplerate-hz HZ, the rate of the capture it is matched against")
 
     from .sonar import make_pulse, write_pulse
 
