@@ -487,24 +487,33 @@ def _say_if_compiling(command: str | None) -> None:
         print(f"tetraloc: compiling kernels, {how} (about a minute)", file=sys.stderr, flush=True)
 
 
+def _unknown_flags(p: argparse.ArgumentParser, words: list[str], always: bool = False) -> None:
+    """Exit with ``p``'s usage if any of ``words`` is no flag of ``p`` (a prefix of one is fine)."""
+    import difflib
+
+    known = [o for a in p._actions for o in a.option_strings]
+    shown = [o for a in p._actions for o in a.option_strings if a.help != argparse.SUPPRESS]
+    bad = [w for w in words if always or not any(k.startswith(w.split("=")[0]) for k in known)]
+    if not bad:
+        return
+    hints = []
+    for w in bad:
+        close = difflib.get_close_matches(w.split("=")[0], shown, n=1) if w.startswith("-") else []
+        hints.append(f"{w} (did you mean {close[0]}?)" if close else w)
+    p.error(f"unrecognized arguments: {' '.join(hints)}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     argv = _legacy_band(list(sys.argv[1:] if argv is None else argv))
+    subs = parser.parse_args([])._subparsers
+    sub = subs.get(argv[0]) if argv else None
+    if sub is not None:  # unknown flags first, before "required" complaints, with the subcommand's usage
+        _unknown_flags(sub, [w for w in argv[1:argv.index("--") if "--" in argv else len(argv)]
+                             if w.startswith("--")])
     args, extra = parser.parse_known_args(argv)
-    if extra:  # the subcommand's usage, not the top level's, with a guess at the intended flag
-        import difflib
-
-        subp = args._subparsers.get(args.command) if args.command else None
-        target = subp or parser
-        known = [o for a in target._actions for o in a.option_strings if a.help != argparse.SUPPRESS]
-        hints = []
-        for word in extra:
-            close = difflib.get_close_matches(word.split("=")[0], known, n=1) if word.startswith("-") else []
-            if close:
-                hints.append(f"{word} (did you mean {close[0]}?)")
-            else:
-                hints.append(word)
-        target.error(f"unrecognized arguments: {' '.join(hints)}")
+    if extra:
+        _unknown_flags(subs.get(args.command) or parser, extra, always=True)
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE

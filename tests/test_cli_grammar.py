@@ -1,0 +1,241 @@
+"""The command-line grammar: usage per subcommand, one spelling per idea, checks before the work,
+summaries that say what the rows say together, and one line per error."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import shlex
+from pathlib import Path
+
+import numpy as np
+import pytest
+import soundfile as sf
+
+from tetraloc.pipelines import cli
+
+ROOT = Path(__file__).resolve().parent.parent
+AIR = str(ROOT / "data" / "noise_air.flac")
+GOLD = ROOT / "tests" / "golden" / "captures"
+LOC = ["--array", "tetra:0.1", "--speed-m-s", "343", "--no-progress"]
+
+
+def _run(capsys, *argv):
+    code = cli.main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _one_error(err: str, *parts: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("tetraloc: error: "), err
+    for p in parts:
+        assert p in lines[0], err
+    return lines[0]
+
+
+def _noise(tmp_path, name="cap.wav", scale=1.0):
+    x, fs = sf.read(AIR, dtype="float64")
+    p = tmp_path / name
+    sf.write(p, np.clip(x * scale, -1.0, 1.0), fs, subtype="FLOAT")
+    return str(p)
+
+
+# -- usage ---------------------------------------------------------------------------------
+def test_unknown_flag_prints_the_subcommands_usage(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["locate", "x.wav", "--methd", "exact"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: tetraloc locate "), err
+    assert "--methd" in err and "did you mean --method?" in err
+
+
+def test_unknown_flag_of_sweep_prints_sweeps_usage(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["sweep", "--edges-m", "0.5"])
+    assert capsys.readouterr().err.startswith("usage: tetraloc sweep ")
+
+
+def test_bare_tetra_preset_needs_the_edge(capsys):
+    code, _, err = _run(capsys, "locate", AIR, "--array", "tetra", "--speed-m-s", "343", "--no-progress")
+    assert code == 2
+    _one_error(err, "tetra:EDGE_M", "'tetra'")
+
+
+# -- one spelling per idea -----------------------------------------------------------------
+def test_band_is_lo_hi_everywhere_old_spellings_hidden(capsys, tmp_path):
+    parser = cli.build_parser()
+    helps = {name: p.format_help() for name, p in parser.parse_args([])._subparsers.items()}
+    for name in ("locate", "listen", "synth"):
+        assert "--band-hz LO:HI" in helps[name], name
+    for name in ("synth", "pulse", "listen"):
+        assert "--samplerate-hz" in helps[name] and "--fs " not in helps[name], name
+    assert "--duration-s" in helps["listen"] and "--duration " not in helps["listen"]
+    assert "--band " not in helps["locate"] and "--json" not in helps["locate"].split("--format")[0]
+    # the old spellings still parse to the same values
+    a = parser.parse_args(["locate", "x", "--array", "tetra:0.1", "--speed-m-s", "343", "--band", "200:900"])
+    b = parser.parse_args(["locate", "x", "--array", "tetra:0.1", "--speed-m-s", "343", "--band-hz", "200:900"])
+    assert a.band == b.band == (200.0, 900.0)
+    old = ["synth", str(tmp_path / "o.wav"), "--array", "tetra:0.1", "--speed-m-s", "343", "--azimuth-deg", "0",
+           "--elevation-deg", "0", "--signal", "noise", "--duration-s", "0.05", "--seed", "4"]
+    assert cli.main([*old, "--fs", "16000", "--band-hz", "300", "3000"]) == 0
+    first = sf.read(tmp_path / "o.wav")[0]
+    cmd = json.loads((tmp_path / "o.json").read_text())["command"]
+    assert "--band-hz 300.0:3000.0" in cmd and "--samplerate-hz 16000.0" in cmd and "--fs" not in cmd
+    words = shlex.split(cmd)[1:]
+    assert cli.main([*words, "--force"]) == 0  # the stored command re-makes the same samples
+    assert np.array_equal(sf.read(tmp_path / "o.wav")[0], first)
+
+
+def test_bundled_commands_use_todays_spelling():
+    for name in ("noise_air", "pinger_water", "near_source"):
+        cmd = json.loads((ROOT / "data" / f"{name}.json").read_text())["command"]
+        words = shlex.split(cmd)
+        assert "--samplerate-hz" in words and "--fs" not in words
+        cli.build_parser().parse_args(words[1:])
+
+
+def test_synth_refuses_to_overwrite(capsys, tmp_path):
+    out = tmp_path / "s.wav"
+    argv = ["synth", str(out), "--array", "tetra:0.1", "--speed-m-s", "343", "--azimuth-deg", "10",
+            "--elevation-deg", "0", "--signal", "noise", "--duration-s", "0.02"]
+    assert _run(capsys, *argv)[0] == 0
+    before = out.read_bytes()
+    code, _, err = _run(capsys, *argv, "--seed", "9")
+    assert code == 2
+    _one_error(err, str(out), "--force")
+    assert out.read_bytes() == before
+    assert _run(capsys, *argv, "--seed", "9", "--force")[0] == 0
+    assert out.read_bytes() != before
+
+
+def test_sweep_json_names_the_up_vertex(capsys):
+    code, out, _ = _run(capsys, "sweep", "--distances-m", "10", "--json")
+    assert code == 0 and json.loads(out)["up_vertex"] == "d"
+
+
+# -- checks before the analysis ------------------------------------------------------------
+def test_plot_to_a_missing_folder_fails_first(capsys, tmp_path, monkeypatch):
+    called = []
+    monkeypatch.setattr("tetraloc.pipelines._cli_locate.locate_file", lambda *a, **k: called.append(1) or iter(()))
+    code, out, err = _run(capsys, "locate", AIR, *LOC, "--plot", str(tmp_path / "nope" / "p.png"))
+    assert code == 2 and not called and out == ""
+    _one_error(err, "nope", "does not exist")
+
+
+def test_plot_without_matplotlib_fails_first(capsys, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n == "matplotlib" else real(n, *a))
+    code, out, err = _run(capsys, "locate", AIR, *LOC, "--plot", "p.png")
+    assert code == 2 and out == ""
+    _one_error(err, "matplotlib")
+
+
+# -- summaries -----------------------------------------------------------------------------
+def test_summary_starts_its_own_line_and_rows_end_clean(capsys):
+    code, out, err = _run(capsys, "locate", AIR, *LOC)
+    assert code == 0
+    assert out.endswith("\n") and all(ln == ln.rstrip() for ln in out.splitlines())
+    assert err.splitlines()[-1].startswith("continuous mode, 1.00 s at 48000 Hz: 10 of 10 estimates located")
+
+
+def test_heavy_clipping_is_noted_and_warned(capsys, tmp_path):
+    p = _noise(tmp_path, scale=200.0)
+    code, out, err = _run(capsys, "locate", p, *LOC)
+    assert code == 0
+    rows = out.splitlines()[1:]
+    assert rows and all("clipped: a " in r and "d " in r for r in rows)
+    warn = [ln for ln in err.splitlines() if ln.startswith("tetraloc: warning:")]
+    assert len(warn) == 1 and "channel(s) 0, 1, 2, 3 clipped" in warn[0] and "lower the input gain" in warn[0]
+
+
+def test_extra_channels_are_named_and_chosen(capsys, tmp_path):
+    x, fs = sf.read(AIR, dtype="float64")
+    y = np.zeros((x.shape[0], 8))
+    y[:, 4:] = x
+    p = str(tmp_path / "eight.wav")
+    sf.write(p, y, fs, subtype="FLOAT")
+    code, out, err = _run(capsys, "locate", p, *LOC, "--format", "jsonl")
+    assert code == 0 and "using channels a=0, b=1, c=2, d=3 of the capture's 8" in err
+    assert "--channels" in err
+    code, out2, err2 = _run(capsys, "locate", p, *LOC, "--format", "jsonl", "--channels", "4-7")
+    assert code == 0 and "using channels a=4, b=5, c=6, d=7 of the capture's 8" in err2
+    want = [json.loads(ln) for ln in _run(capsys, "locate", AIR, *LOC, "--json")[1].splitlines()]
+    got = [json.loads(ln) for ln in out2.splitlines()]
+    assert [g["azimuth_deg"] for g in got] == [w["azimuth_deg"] for w in want]
+    assert [ch["channel"] for ch in got[0]["channels"]] == [4, 5, 6, 7]
+    code, _, err3 = _run(capsys, "locate", p, *LOC, "--channels", "5-8")
+    assert code == 2
+    _one_error(err3, "only 8 channel(s)")
+    code, _, err4 = _run(capsys, "locate", p, *LOC, "--channels", "4,5")
+    assert code == 2
+    _one_error(err4, "4 sensors")
+
+
+def test_short_file_says_why_nothing_was_located(capsys, tmp_path):
+    x, fs = sf.read(AIR, dtype="float64")
+    p = str(tmp_path / "short.wav")
+    sf.write(p, x[:100], fs, subtype="FLOAT")
+    code, out, err = _run(capsys, "locate", p, *LOC, "--mode", "continuous")
+    assert code == 0
+    assert "0 of 0 estimates located: the capture (100 frames" in err and "--block-s" in err
+
+
+def test_wrong_speed_is_said_in_the_summary(capsys):
+    code, out, err = _run(capsys, "locate", str(GOLD / "noise_far.flac"), "--array", "tetra:0.1",
+                          "--speed-m-s", "250", "--no-progress")
+    assert code == 0
+    summary, warn = err.splitlines()[-2:]
+    assert "estimates located" in summary
+    assert warn.startswith("tetraloc: warning: ") and "flagged inconsistent" in warn and "--speed-m-s 250" in warn
+    assert "near 34" in warn  # the delays point at about 343 m/s
+
+
+# -- formats -------------------------------------------------------------------------------
+def test_csv_and_jsonl_carry_the_same_numbers(capsys):
+    _, js, _ = _run(capsys, "locate", AIR, *LOC, "--json")
+    _, cs, _ = _run(capsys, "locate", AIR, *LOC, "--format", "csv")
+    _, cs2, _ = _run(capsys, "locate", AIR, *LOC, "--csv")
+    assert cs == cs2
+    recs = [json.loads(ln) for ln in js.splitlines()]
+    rows = list(csv.DictReader(io.StringIO(cs)))
+    assert len(rows) == len(recs) == 10
+    for r, j in zip(rows, recs, strict=True):
+        assert float(r["azimuth_deg"]) == j["azimuth_deg"] and r["status"] == j["status"]
+        assert r["range_m"] == "" and r["flags"] == ";".join(j["flags"])
+
+
+# -- errors --------------------------------------------------------------------------------
+@pytest.mark.parametrize("argv, part", [
+    (["locate", "missing.wav", *LOC], "does not exist"),
+    (["locate", AIR, "--array", "tetra:x", "--speed-m-s", "343"], "tetra:"),
+    (["locate", AIR, *LOC, "--band-hz", "100:30000"], "Nyquist"),
+    (["sonar", AIR, "--pulse", AIR, "--array", "tetra:0.1", "--speed-m-s", "1482", "--out", "p.txt"], ".csv"),
+    (["pulse", "p.wav", "--f0-hz", "1000", "--duration-s", "0.01"], "--samplerate-hz"),
+])
+def test_every_error_is_one_line_exit_2(capsys, argv, part):
+    code, _, err = _run(capsys, *argv)
+    assert code == 2
+    _one_error(err, part)
+
+
+# -- the first compile is announced --------------------------------------------------------
+def test_compile_notice_only_without_a_cache(capsys, tmp_path, monkeypatch):
+    cli.main(["locate", AIR, *LOC])  # the kernels are in the cache now
+    capsys.readouterr()
+    assert cli.kernels_cached()
+    code, _, err = _run(capsys, "locate", AIR, *LOC)
+    assert code == 0 and "compiling" not in err
+    monkeypatch.setenv("TETRALOC_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        pytest.skip("NUMBA_CACHE_DIR set")
+    assert not cli.kernels_cached()
+    code, _, err = _run(capsys, "locate", AIR, *LOC)
+    assert code == 0 and err.startswith("tetraloc: compiling kernels, once")
+    assert err.count("compiling") == 1
