@@ -278,7 +278,7 @@ def _add_synth(sub) -> None:
                        help="sample format (default PCM_24; FLAC: PCM_16 or PCM_24). Integer formats are "
                             "peak-normalised to -1 dBFS; the scale is in OUT.json"),
     ]
-    p.add_argument("--force", action="store_true", help="overwrite OUT and OUT.json if they exist")
+    p.add_argument("--force", action="store_true", help="overwrite OUT (and its truth JSON) if it exists")
     p.add_argument("--fs", dest="fs", type=number("Hz"), help=argparse.SUPPRESS, default=argparse.SUPPRESS)
     p.set_defaults(func=_cmd_synth, synth_actions=acts)
 
@@ -293,10 +293,8 @@ def _cmd_synth(args) -> int:
     if not (math.isfinite(fs) and fs > 0):
         raise CliError(f"--samplerate-hz must be a positive sampling rate in Hz; got {fs:g}")
     S.check_output(args.out, args.subtype)
-    if not args.force:
-        for path in (args.out, S.truth_path(args.out)):
-            if os.path.exists(path):
-                raise CliError(f"{path!r} exists; add --force to overwrite it (and its truth JSON)")
+    if not args.force and os.path.exists(args.out):
+        raise CliError(f"{args.out!r} exists; add --force to overwrite it and {S.truth_path(args.out)!r}")
     if args.signal not in S.SIGNAL_KINDS:
         raise CliError(f"unknown --signal {args.signal!r}; choose one of {', '.join(S.SIGNAL_KINDS)}")
     for opt, v in (("--surface-m", args.surface_m), ("--floor-m", args.floor_m)):
