@@ -438,51 +438,46 @@ def _legacy_band(argv: list[str]) -> list[str]:
 _COMPILING = {"demo", "listen", "locate", "sonar", "sweep", "synth"}
 
 
-def kernels_cached() -> bool:
-    """Whether numba's on-disk cache holds up-to-date kernels of tetraloc.dsp and tetraloc.solver.
+class _CompileNotice:
+    """Says once per process, on stderr, that numba is compiling (the first run's silence explained).
 
-    Looks for each kernel module's index files (``_kernels.*.nbi``) in the cache folder numba
-    uses for it, newer than the module's source. A guess from file names and times: a kernel
-    that was never called before may still compile.
+    A listener of numba's ``numba:compile`` event, which fires only when a kernel is not
+    in the on-disk cache and really compiles; printed through tqdm so that a progress bar
+    on the terminal is cleared first and redrawn after.
     """
-    import glob
-    import hashlib
-    import importlib.util
 
-    from tetraloc import _numba
+    registered = False
+    said = False
 
-    if not _numba.CACHE:
-        return False
-    from numba.core import config
+    @classmethod
+    def register(cls) -> None:
+        if cls.registered:
+            return
+        from numba.core import event
 
-    base = config.CACHE_DIR or _numba.cache_dir()
-    for pkg in ("tetraloc.dsp", "tetraloc.solver"):
-        spec = importlib.util.find_spec(pkg)
-        if spec is None or not spec.submodule_search_locations:
-            return False
-        folder = os.path.abspath(list(spec.submodule_search_locations)[0])
-        cache = os.path.join(base, f"{os.path.basename(folder)}_{hashlib.sha1(folder.encode()).hexdigest()}")
-        for src in glob.glob(os.path.join(folder, "_kernels*.py")):
-            stem = os.path.splitext(os.path.basename(src))[0]
-            idx = glob.glob(os.path.join(cache, f"{stem}.*.nbi"))
-            if not idx or min(os.path.getmtime(i) for i in idx) < os.path.getmtime(src):
-                return False
-    return True
+        class Listener(event.Listener):
+            def on_start(self, ev: event.Event) -> None:
+                cls.say()
 
+            def on_end(self, ev: event.Event) -> None:
+                pass
 
-def _say_if_compiling(command: str | None) -> None:
-    if command not in _COMPILING:
-        return
-    try:
-        cached = kernels_cached()
-    except (OSError, ImportError):  # pragma: no cover - a guess only; never stop a run for it
-        return
-    if not cached:
+        event.register("numba:compile", Listener())
+        cls.registered = True
+
+    @classmethod
+    def say(cls) -> None:
+        if cls.said:
+            return
+        cls.said = True
+        from tqdm import tqdm
+
         from tetraloc import _numba
 
-        how = ("once; later runs start at once" if _numba.CACHE else
+        how = ("once; later runs load them from the cache" if _numba.CACHE else
                "on every run, as TETRALOC_NUMBA_CACHE=0 turns the cache off")
-        print(f"tetraloc: compiling kernels, {how} (about a minute)", file=sys.stderr, flush=True)
+        tqdm.write(f"tetraloc: compiling kernels, {how} (about a minute)", file=sys.stderr)
+        sys.stderr.flush()
 
 
 def _unknown_flags(p: argparse.ArgumentParser, words: list[str], always: bool = False) -> None:
@@ -516,7 +511,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return EXIT_USAGE
     try:
-        _say_if_compiling(args.command)
+        if args.command in _COMPILING:
+            _CompileNotice.register()
         return int(args.func(args) or 0)
     except BrokenPipeError:  # e.g. `tetraloc locate ... | head`: the reader left, not an error
         try:

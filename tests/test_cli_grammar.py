@@ -6,7 +6,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import shlex
 from pathlib import Path
 
@@ -225,17 +224,18 @@ def test_every_error_is_one_line_exit_2(capsys, argv, part):
 
 
 # -- the first compile is announced --------------------------------------------------------
-def test_compile_notice_only_without_a_cache(capsys, tmp_path, monkeypatch):
-    cli.main(["locate", AIR, *LOC])  # the kernels are in the cache now
+def test_compile_notice_once_and_only_when_numba_compiles(capsys, monkeypatch):
+    import numba
+
+    cli.main(["locate", AIR, *LOC])  # every kernel locate needs is compiled (or loaded) now
     capsys.readouterr()
-    assert cli.kernels_cached()
+    monkeypatch.setattr(cli._CompileNotice, "said", False)
     code, _, err = _run(capsys, "locate", AIR, *LOC)
-    assert code == 0 and "compiling" not in err
-    monkeypatch.setenv("TETRALOC_CACHE_DIR", str(tmp_path))
-    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        pytest.skip("NUMBA_CACHE_DIR set")
-    assert not cli.kernels_cached()
-    code, _, err = _run(capsys, "locate", AIR, *LOC)
-    assert code == 0 and err.startswith("tetraloc: compiling kernels, once")
-    assert err.count("compiling") == 1
+    assert code == 0 and "compiling" not in err, err  # nothing compiled: nothing said
+    numba.njit(lambda v: v + 1)(1)  # a real compile: numba's compile event fires
+    err = capsys.readouterr().err
+    assert err.startswith("tetraloc: compiling kernels, once"), err
+    numba.njit(lambda v: v + 2)(1)  # said once per process
+    assert "compiling" not in capsys.readouterr().err
+
+
