@@ -129,6 +129,7 @@ def _cmd_listen(args) -> int:
     try:
         stream.start()
         d = stream.device_info
+        assert d is not None  # start() found the device or raised
         print(f"listening to {d.index} {d.name!r} ({stream.n_channels} of {d.max_input_channels} inputs, "
               f"{stream.fs_hz:g} Hz, {args.blocksize}-frame blocks)"
               + (f" for {args.duration:g} s" if args.duration else "; Ctrl-C stops"), file=sys.stderr)

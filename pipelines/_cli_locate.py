@@ -5,11 +5,15 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from typing import TYPE_CHECKING, cast
 
 from tetraloc import solver
 
 from .files import locate_file
 from .locate import Estimate, LocateError, LocateOptions
+
+if TYPE_CHECKING:
+    from matplotlib.projections.polar import PolarAxes
 
 __all__ = ["add_locate", "add_common", "options_from_args", "parse_band", "parse_channels", "check_plot_path",
            "print_table_header", "format_row", "clip_note", "plot_estimates", "CSV_FIELDS", "csv_row",
@@ -338,7 +342,7 @@ def _cmd_locate(args) -> int:
     writer = None
     if args.format == "csv":
         writer = csv.DictWriter(sys.stdout, fieldnames=CSV_FIELDS, lineterminator=os.linesep)
-    estimates = []
+    estimates: list[Estimate] = []
     try:
         for e in locate_file(args.capture, opts, progress=progress, summary=summary):
             if args.format == "table" and not estimates:
@@ -399,7 +403,7 @@ def plot_estimates(estimates: list[Estimate], path: str, title: str = "") -> Non
     gs = fig.add_gridspec(2, 2, width_ratios=[1.6, 1])
     a1 = fig.add_subplot(gs[0, 0])
     a2 = fig.add_subplot(gs[1, 0], sharex=a1)
-    a3 = fig.add_subplot(gs[:, 1], projection="polar")
+    a3 = cast("PolarAxes", fig.add_subplot(gs[:, 1], projection="polar"))
     sc = a1.scatter(t, az, c=q, cmap="viridis", vmin=0, vmax=1, s=12)
     a1.set_ylabel("bearing (deg)")
     a1.set_ylim(0, 360)

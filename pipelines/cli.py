@@ -114,7 +114,7 @@ def _add_demo(sub) -> None:
 
 
 #: bundled capture -> (array, speed m/s, method) it is located with
-_DEMO_CAPTURES = {
+_DEMO_CAPTURES: dict[str, tuple[str, float, solver.Method]] = {
     "noise_air": ("tetra:0.1", 343.0, "farfield"),
     "pinger_water": ("tetra:0.05", 1482.0, "farfield"),
     "near_source": ("tetra:0.5", 343.0, "exact"),
@@ -145,6 +145,8 @@ def _cmd_demo(args) -> int:
         ok = [e for e in ests if e.status == "ok"]
         errs = []
         for e in ok:
+            if e.azimuth_deg is None or e.elevation_deg is None:  # an ok estimate has both
+                continue
             v = solver.direction_vector(math.radians(e.azimuth_deg), math.radians(e.elevation_deg))
             errs.append(math.degrees(math.acos(min(1.0, float(np.dot(u, v))))))
         rng = truth.get("range_m")
@@ -167,7 +169,8 @@ def _cmd_demo(args) -> int:
         print()
     if not args.no_sweep:
         print("The paper's simulation protocol (Section 8): positional error (Eq. 16) in cm per distance.\n")
-        for method in ("simplex", "exact"):
+        sweeps: tuple[solver.Method, ...] = ("simplex", "exact")
+        for method in sweeps:
             print(format_table(run_sweep(method)))
             print()
     return 0
@@ -305,6 +308,7 @@ def _cmd_synth(args) -> int:
     if args.signal in ("ping", "chirp") and args.f0_hz is None:
         raise CliError(f"--signal {args.signal} needs --f0-hz (the {'carrier' if args.signal == 'ping' else 'start'} "
                        "frequency in Hz)")
+    sig: S.SourceSignal
     if args.signal == "ping":
         sig = S.Ping(f0_hz=args.f0_hz, **gate)
     elif args.signal == "chirp":

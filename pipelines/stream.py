@@ -411,16 +411,17 @@ class LiveStream:
         self._frames_limit = None if self.duration_s is None else int(round(self.duration_s * fs))
         self._worker = threading.Thread(target=self._work, name="tetraloc-live-worker", daemon=True)
         try:
-            self._stream = sd.InputStream(device=info.index, channels=self.n_channels, samplerate=fs,
-                                          blocksize=self.blocksize, dtype="float32",
-                                          callback=self._audio_callback)
+            stream = sd.InputStream(device=info.index, channels=self.n_channels, samplerate=fs,
+                                    blocksize=self.blocksize, dtype="float32",
+                                    callback=self._audio_callback)
+            self._stream = stream
         except Exception as exc:  # noqa: BLE001 - PortAudioError and friends
             self._stream = None
             raise StreamError(f"could not open input device {info.index} {info.name!r} at {fs:g} Hz: {exc}") from None
         self._started_at = self._last_cb = time.monotonic()
         self._worker.start()
         try:
-            self._stream.start()
+            stream.start()
         except Exception as exc:  # noqa: BLE001
             self._stop.set()
             raise StreamError(f"could not start input device {info.index} {info.name!r}: {exc}") from None
@@ -525,6 +526,7 @@ class LiveStream:
 
     def _work(self) -> None:
         fs = self.fs_hz
+        assert fs is not None  # start() sets the rate before it starts this worker
         starter = CoreStarter(self.options, fs, self.n_channels)  # auto: decides from the first seconds
         next_frame = 0  # stream index of the next frame the core gets
         arrivals: collections.deque = collections.deque(maxlen=4096)  # (end frame, arrival time)

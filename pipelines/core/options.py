@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 from tetraloc import dsp, solver
 from tetraloc.errors import InputError
 
-__all__ = ["LocateOptions", "Estimate", "LocateError", "num"]
+#: How a capture is cut into estimates (``auto`` decides from its first seconds).
+Mode = Literal["auto", "ping", "continuous"]
+
+__all__ = ["LocateOptions", "Estimate", "LocateError", "Mode", "num"]
 
 
 class LocateError(InputError):
@@ -71,12 +75,12 @@ class LocateOptions:
 
     geometry: solver.ArrayGeometry
     speed_m_s: float
-    mode: str = "auto"
+    mode: Mode = "auto"
     band_hz: tuple[float, float] | None = None
-    method: str = "farfield"
+    method: solver.Method = "farfield"
     block_s: float = 0.1
-    weighting: str = "scot"
-    limiter: str | None = None
+    weighting: dsp.Weighting = "scot"
+    limiter: dsp.LimiterMode | None = None
     period_s: float | None = None
     carrier_hz: float | None = None
     edge_window_s: float = 3e-4

@@ -159,7 +159,7 @@ def solve(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s: float, est
         method, s = solve_full(setup, delays_s, use, sigma_s)
         return fill_full(est, method, s, None)
     else:
-        d = solver.solve_degraded(delays_s * c, o.geometry, tuple(int(i) for i in idx),
+        d = solver.solve_degraded(delays_s * c, o.geometry, (int(idx[0]), int(idx[1]), int(idx[2])),
                                   height_sign=o.height_sign)
         est.mode = "degraded"
         est.method = "face"
@@ -172,7 +172,7 @@ def solve(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s: float, est
         m = d.mirror
         est.mirror_azimuth_deg = math.degrees(float(np.mod(np.arctan2(m[1], m[0]), 2 * np.pi)))
         est.mirror_elevation_deg = math.degrees(float(np.arctan2(m[2], np.hypot(m[0], m[1]))))
-        est.flags = solver.flag_names(d.flags)
+        est.flags = solver.flag_names(int(d.flags))
         if not np.all(np.isfinite(d.direction)):
             est.status = "no_source"
             est.reason = "the three working channels give no direction"
@@ -183,8 +183,8 @@ def solve_full(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s):
     """The solver on four or more sensors ``use``: (method, Solution); delays (M,) or (N, M)."""
     o = setup.o
     idx = np.nonzero(use)[0]
-    g = o.geometry if len(idx) == o.geometry.n_sensors else o.geometry.subset(idx)
-    method = o.method if (o.method != "simplex" or g.is_regular_tetrahedron) else "farfield"
+    g = o.geometry if len(idx) == o.geometry.n_sensors else o.geometry.subset(idx.tolist())
+    method: solver.Method = o.method if (o.method != "simplex" or g.is_regular_tetrahedron) else "farfield"
     s = solver.solve_delays(delays_s, g, o.speed_m_s, method, sigma_s=sigma_s, min_range_m=o.min_range_m,
                             max_range_m=o.max_range_m)
     return method, s
