@@ -88,10 +88,7 @@ def _cmd_sweep(args) -> int:
         up_vertex="best" if args.best_vertex else 3,
     )
     if args.json:
-        d = res.to_dict()
-        if res.up_vertex.isdigit():  # the vertex by name, as the table and --help call it
-            d["up_vertex"] = "abcd"[int(res.up_vertex)]
-        print(dump_json(d))
+        print(dump_json(res.to_dict()))
     else:
         print(format_table(res))
     if args.plot:

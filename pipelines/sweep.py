@@ -59,7 +59,7 @@ class SweepRow:
 class SweepResult:
     method: str
     edge_m: float
-    up_vertex: str
+    up_vertex: str  # the simplex method's up vertex by name ("d"), or "best"
     bearings_deg: NDArray[np.float64]
     elevations_deg: NDArray[np.float64]
     rows: list[SweepRow]
@@ -152,7 +152,8 @@ def run_sweep(
                 elevation_error_deg=np.degrees(ee).reshape(az0.shape),
             )
         )
-    return SweepResult(method, float(edge_m), str(up_vertex), bearings, elevations, rows)
+    up_name = "best" if up_vertex == "best" else solver.VERTEX_NAMES[int(up_vertex)]  # "d", as the docs name it
+    return SweepResult(method, float(edge_m), up_name, bearings, elevations, rows)
 
 
 def format_table(res: SweepResult) -> str:
