@@ -26,7 +26,6 @@ coarse-grid figures are kept in ``coarse_grid``.
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 import time
@@ -49,27 +48,11 @@ def _peer(name, x, g, grid_deg, fs, refine_deg=0.25):
     1.5 coarse steps of the coarse peak (the STFT is reused), so the peers are not
     held to their coarse grid's quantisation.
     """
-    import pyroomacoustics as pra
-
-    def locate(X, az, col):
-        algo = pra.doa.algorithms[name](g.centred_m.T, fs, NFFT, c=343.0, num_src=1, dim=3,
-                                        azimuth=az, colatitude=col)
-        algo.locate_sources(X, freq_range=list(FREQ_RANGE))
-        return float(algo.azimuth_recon[0]), float(algo.colatitude_recon[0])
+    from benchmarks.rooms import grid_doa, stft
 
     t = time.perf_counter()
-    X = np.array([pra.transform.stft.analysis(x[:, k], NFFT, NFFT // 2).T for k in range(x.shape[1])])
-    a, c = locate(X, np.radians(np.arange(0.0, 360.0, grid_deg)),
-                  np.radians(np.arange(0.0, 180.0 + grid_deg / 2, grid_deg)))
-    t1 = time.perf_counter() - t
-    half = 1.5 * grid_deg
-    cd = math.degrees(c)
-    col = np.arange(max(0.0, cd - half), min(180.0, cd + half) + 1e-9, refine_deg)
-    az_half = min(180.0, half / max(math.sin(math.radians(cd)), 1e-3))
-    az = (math.degrees(a) + np.arange(-az_half, az_half + 1e-9, refine_deg)) % 360.0
-    a2, c2 = locate(X, np.radians(az), np.radians(col))
-    t2 = time.perf_counter() - t
-    return ((math.degrees(a), 90.0 - math.degrees(c), t1), (math.degrees(a2), 90.0 - math.degrees(c2), t2))
+    return grid_doa(name, stft(x, NFFT), g.centred_m, fs, grid_deg, refine_deg, t0=t, nfft=NFFT,
+                    freq_range=FREQ_RANGE)
 
 
 def locate_continuous(x, g, fs):
