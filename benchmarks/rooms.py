@@ -32,7 +32,16 @@ benchmarks/peers.py), and GCC-PHAT of the six pairs (16x interpolated, parabolic
 peak) with a least-squares far-field fit (:func:`gcc_phat_ls`). They always
 return a direction; being slow, they run on at most ``peer_blocks`` evenly
 spaced evaluated blocks of a scene, and each comparison with tetraloc uses only
-the blocks where both gave a direction.
+the blocks where both gave a direction. tetraloc *wins* a scene against a peer
+when its median error there is below the peer's and its availability is on the
+issue's target (95 %, 90 % for voiced blocks); the median-only count is shown in
+brackets. Reported-std honesty: RMS over located blocks of (error / reported
+std), azimuth (wrapped) and elevation apart (``zaz``, ``zel``).
+
+Truth is the direction of the source from the array centroid; a far-field
+estimator (tetraloc's default method and every peer) carries the wavefront
+curvature bias of a source only a few tens of edges away, so small errors are
+floored by it where ``edge / dist`` is large.
 
 Run: python benchmarks/rooms.py [--quick] [--json OUT]
 """
