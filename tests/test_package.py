@@ -92,3 +92,13 @@ def test_metadata_is_complete():
     assert any(c.startswith("Programming Language :: Python :: 3.1") for c in classifiers), classifiers
     assert md["License-Expression"] == "BSD-3-Clause" or md["License"], md
     assert md["Summary"] and md["Author"]
+
+
+def test_a_checkout_behaves_as_installed_from_its_root():
+    # ``python -m tetraloc`` in the repository root finds the root's tetraloc/ folder first
+    # (cwd is on sys.path); its subpackages are beside it there, and must still be found
+    root = Path(__file__).resolve().parent.parent
+    p = subprocess.run([sys.executable, "-m", "tetraloc", "sweep", "--distances-m", "10", "--json"],
+                       capture_output=True, text=True, cwd=root)
+    assert p.returncode == 0, p.stderr
+    assert '"up_vertex": "d"' in p.stdout

@@ -29,9 +29,21 @@ so ``import tetraloc.solver`` loads neither ``dsp`` nor ``pipelines``. Conventio
 from __future__ import annotations
 
 import importlib
+import os
 from typing import TYPE_CHECKING, Any
 
-from .errors import DeviceError, InputError, TetralocError
+# Installed, the subpackages sit inside this folder. In a source checkout they are its
+# siblings (setuptools maps them in with package-dir), and a plain ``python -m tetraloc`` or
+# ``import tetraloc`` run from the checkout's root finds this folder before the installed
+# package: let the package look beside itself too, so the checkout behaves as installed.
+_here = os.path.dirname(os.path.abspath(__file__))
+_root = os.path.dirname(_here)
+if not os.path.isdir(os.path.join(_here, "solver")) and all(
+    os.path.isfile(os.path.join(_root, sub, "__init__.py")) for sub in ("solver", "dsp", "pipelines", "data")
+):
+    __path__.append(_root)
+
+from .errors import DeviceError, InputError, TetralocError  # noqa: E402 (after the path set-up)
 
 __version__ = "0.1.0"
 
