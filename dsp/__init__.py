@@ -67,6 +67,7 @@ import numpy as np
 
 from .filters import StreamingBandpass, bandpass, design_bandpass, remove_dc
 from .band import spectrum_band
+from .detection import effective_frequencies, peak_false_alarm, peak_threshold
 from .fusion import FusedDelays, far_field_consistency, fuse_complete_pairs, fuse_pair_delays, loop_closures
 from .gating import (
     BlockOnsets,
@@ -106,6 +107,10 @@ from .phase import (
 )
 
 __all__ = [
+    # detection
+    "peak_threshold",
+    "peak_false_alarm",
+    "effective_frequencies",
     # health
     "ChannelHealth",
     "channel_health",

@@ -26,7 +26,7 @@ from __future__ import annotations
 from .core import (
     AUTO_DECIDE_S,
     ECHO_CHI2,
-    PEAK_OVER_NOISE,
+    MIN_CONSISTENCY,
     PING_THRESHOLD_DB,
     BlockCore,
     CoreStarter,
@@ -44,7 +44,7 @@ __all__ = [
     "decide_mode",
     "AUTO_DECIDE_S",
     "LocateError",
-    "PEAK_OVER_NOISE",
+    "MIN_CONSISTENCY",
     "PING_THRESHOLD_DB",
     "ECHO_CHI2",
 ]

@@ -14,7 +14,7 @@
 from .auto import AUTO_DECIDE_S, CoreStarter, decide_mode
 from .block import BlockCore
 from .buffer import SampleBuffer
-from .continuous import PEAK_OVER_NOISE, ContinuousEstimator
+from .continuous import MIN_CONSISTENCY, ContinuousEstimator
 from .options import Estimate, LocateError, LocateOptions
 from .ping import PING_THRESHOLD_DB, PingEstimator
 from .pinger import ECHO_CHI2, PingerPhase
@@ -33,7 +33,7 @@ __all__ = [
     "LocateOptions",
     "Estimate",
     "LocateError",
-    "PEAK_OVER_NOISE",
+    "MIN_CONSISTENCY",
     "PING_THRESHOLD_DB",
     "ECHO_CHI2",
 ]

@@ -16,16 +16,29 @@ from tetraloc import dsp
 
 from .block import BlockCore
 from .options import Estimate, LocateOptions
-from .ping import PING_THRESHOLD_DB
+from .ping import PING_THRESHOLD_DB, narrowband_carrier
 
-__all__ = ["AUTO_DECIDE_S", "decide_mode", "CoreStarter"]
+__all__ = ["AUTO_DECIDE_S", "REPEAT_MIN_ONSETS", "REPEAT_TOLERANCE", "decide_mode", "CoreStarter"]
 
 #: ``auto`` mode: seconds of input looked at before the mode is chosen.
 AUTO_DECIDE_S = 2.0
 
 
+#: ``auto`` mode: pulses repeat when at least this many onsets come at intervals that
+#: agree within :data:`REPEAT_TOLERANCE` of their median.
+REPEAT_MIN_ONSETS = 3
+REPEAT_TOLERANCE = 0.1
+
+
 def decide_mode(x: NDArray, fs_hz: float) -> str:
-    """``ping`` when the capture is pulsed (short loud events over a quiet floor), else ``continuous``."""
+    """``ping`` for pulses -- short loud events over a quiet floor that repeat at a steady
+    period or are tone bursts -- else ``continuous``.
+
+    Coughs, claps, door slams and speech are short loud events too, but they neither
+    repeat at a period nor share a carrier; they go the continuous way, whose blocks
+    hold them whole. A pinger's tone burst is recognised from a single pulse (a beacon
+    may ping less often than once in the seconds looked at).
+    """
     y = dsp.remove_dc(np.where(np.isfinite(x), x, 0.0))
     env = dsp.energy_envelope(y, fs_hz, smooth_s=1e-3)
     if not np.any(env > 0):
@@ -33,11 +46,33 @@ def decide_mode(x: NDArray, fs_hz: float) -> str:
     floor = np.percentile(env, 20)
     loud = env > max(floor, 1e-30) * 10 ** (PING_THRESHOLD_DB / 10)
     duty = float(np.mean(loud))
-    if 0 < duty < 0.3:
-        onsets = dsp.detect_pings(y, fs_hz, threshold_db=PING_THRESHOLD_DB)
-        if len(onsets) >= 1:
+    if not 0 < duty < 0.3:
+        return "continuous"
+    onsets = _event_starts(loud, fs_hz)
+    if onsets.size >= REPEAT_MIN_ONSETS:
+        gaps = np.diff(onsets.astype(np.float64))
+        if np.ptp(gaps) <= REPEAT_TOLERANCE * np.median(gaps):
+            return "ping"
+    for o in onsets[:4]:  # a tone burst: most of the pulse's energy near one frequency
+        if narrowband_carrier(y[int(o):], fs_hz) > 0:
             return "ping"
     return "continuous"
+
+
+#: Loud stretches closer than this (s) are one event (a decaying sound dips and rises).
+_EVENT_GAP_S = 0.02
+
+
+def _event_starts(loud: NDArray, fs_hz: float) -> NDArray:
+    """Sample indices where loud events start: one per event, however long it rings."""
+    rises = np.flatnonzero(np.diff(loud.astype(np.int8), prepend=np.int8(0)) == 1)
+    falls = np.flatnonzero(np.diff(loud.astype(np.int8), append=np.int8(0)) == -1)
+    if rises.size == 0:
+        return rises
+    gap = int(round(_EVENT_GAP_S * fs_hz))
+    keep = np.ones(rises.size, dtype=bool)
+    keep[1:] = rises[1:] - falls[:-1] > gap
+    return rises[keep]
 
 
 class CoreStarter:

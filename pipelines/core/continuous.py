@@ -2,13 +2,14 @@
 
 Each block: the channels' health, the band where the signal is (from the GCC's
 own spectrum), GCC on all pairs of the sensors used, a detection test (the mean
-GCC peak against what noise alone reaches), least-squares fusion and the
-solver -- once for every block that is complete, their rows stacked.
+GCC peak against the level independent noise exceeds with probability ``pfa``,
+:func:`tetraloc.dsp.peak_threshold`), least-squares fusion and the solver -- once
+for every block that is complete, their rows stacked -- and a test that the delays
+fit one direction (a diffuse field's do not).
 """
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,23 +30,13 @@ from .shared import (
     solve_full,
 )
 
-__all__ = ["ContinuousEstimator", "PEAK_OVER_NOISE"]
+__all__ = ["ContinuousEstimator", "MIN_CONSISTENCY"]
 
-#: Least mean GCC peak (about the channels' coherence) for a located source, as a
-#: multiple of the peak that noise alone reaches over the band's bins
-#: (:func:`_noise_peak_scale`).
-PEAK_OVER_NOISE = 4.0
-
-
-def _noise_peak_scale(weighting: str) -> float:
-    """Noise-only GCC peak of a weighting relative to PHAT's.
-
-    The normalised peak is a weighted mean of the bins' cosines. PHAT weights
-    every bin alike; the others weight by |X_i| |X_j| over a smooth level, which
-    for noise (|X|^2 exponential) has E[w^2] / E[w]^2 = 16 / pi^2: the mean's
-    standard deviation is 4 / pi times PHAT's.
-    """
-    return 1.0 if weighting == "phat" else 4.0 / math.pi
+#: Least far-field consistency (docs/method.md section 7.1) of a located block's delays.
+#: A source gives about 1 (a near one within its curvature, ~R / r); a diffuse field,
+#: coherent at low frequencies, peaks every pair near lag 0, which fits no direction
+#: (consistency near 0), and so do several sources of similar strength.
+MIN_CONSISTENCY = 0.5
 
 
 class ContinuousEstimator:
@@ -65,7 +56,7 @@ class ContinuousEstimator:
         self.skipped_nonfinite = 0
         self._plans: dict = {}
         self._lags: dict = {}
-        self._noise_scale = _noise_peak_scale(setup.o.weighting)
+        self._thresholds: dict = {}
 
     def drain(self, buf: SampleBuffer, final: bool) -> list[Estimate]:
         """Estimates of every block complete in ``buf`` (and of the last partial one when ``final``)."""
@@ -142,6 +133,19 @@ class ContinuousEstimator:
             p = self._plans[key] = (plan, cols)
         return p
 
+    def threshold(self, n: int, use: NDArray, band: tuple[float, float]) -> float:
+        """The detection threshold of an n-sample block's mean GCC peak in ``band`` (cached)."""
+        key = (n, use.tobytes(), round(band[0]), round(band[1]))
+        t = self._thresholds.get(key)
+        if t is None:
+            s = self.setup
+            if len(self._thresholds) > 4096:
+                self._thresholds.clear()
+            t = self._thresholds[key] = dsp.peak_threshold(
+                n, s.fs, (max(0.0, key[2]), min(s.fs / 2, max(key[3], key[2] + 1))),
+                self.max_lags_s(use) * s.fs, weighting=s.o.weighting, pfa=s.o.pfa)
+        return t
+
     def band(self, X: NDArray, nfft: int) -> tuple[float, float]:
         """The analysis band of a block from its GCC spectrum X (the option's band when given)."""
         s = self.setup
@@ -181,13 +185,12 @@ class ContinuousEstimator:
         # else no time-domain band-pass: GCC uses only the band's bins, and a filter that is
         # the same on every channel cancels in the whitened cross-spectrum
         pd = plan.pair_delays(X, band)
-        bins = max(1.0, n * (band[1] - band[0]) / fs)
-        lags = max(2.0, 2 * (s.transit_s + 2.0 / fs) * fs)
-        noise_peak = math.sqrt(2.0 * math.log(lags) / bins) * self._noise_scale
         peak = float(np.mean(pd.peak))
-        if not peak > PEAK_OVER_NOISE * noise_peak:
+        threshold = self.threshold(n, use, band)
+        if not peak > threshold:
             est.status = "no_source"
-            est.reason = f"no coherent source (mean GCC peak {peak:.3f}, noise level {noise_peak:.3f})"
+            est.reason = (f"no coherent source (mean GCC peak {peak:.3f}; noise alone exceeds "
+                          f"{threshold:.3f} in {s.o.pfa:g} of blocks)")
             return none
         d = pd.delays_s
         if np.isfinite(d).all():
@@ -200,6 +203,14 @@ class ContinuousEstimator:
 
 
 def _finish(est: Estimate, peak: float, at_bound: NDArray) -> None:
+    if est.status == "ok" and est.mode == "full" and est.consistency is not None \
+            and est.consistency < MIN_CONSISTENCY:
+        est.status = "no_source"
+        est.reason = (f"the delays fit no single direction (far-field consistency {est.consistency:.2f}, "
+                      "1 for one source): a diffuse field, or several sources")
+        est.azimuth_deg = est.elevation_deg = est.range_m = None
+        est.azimuth_std_deg = est.elevation_std_deg = None
+        return
     if est.status == "ok":
         est.quality = min(1.0, peak) * consistency_factor(est)
         if np.any(at_bound):

@@ -71,6 +71,9 @@ class LocateOptions:
     height_sign : {None, +1, -1}
         Degraded (three-sensor) mode: the source is above (+1) or below (-1)
         the array; picks one of the two mirror solutions.
+    pfa : float in (0, 0.5)
+        Continuous mode: the probability that a block of independent noise passes
+        the detection test (:func:`tetraloc.dsp.peak_threshold`), per block.
     """
 
     geometry: solver.ArrayGeometry
@@ -89,6 +92,7 @@ class LocateOptions:
     min_range_m: float = 0.0
     max_range_m: float = math.inf
     height_sign: int | None = None
+    pfa: float = 1e-3
 
     def __post_init__(self):
         solver.check_speed(self.speed_m_s)
@@ -109,6 +113,8 @@ class LocateOptions:
         if not (self.min_range_m >= 0 and self.max_range_m > self.min_range_m):
             raise LocateError(f"ranges must be 0 <= --min-range-m < --max-range-m (metres); got "
                               f"{self.min_range_m:g} and {self.max_range_m:g}")
+        if not (isinstance(self.pfa, (int, float)) and 0 < self.pfa < 0.5):
+            raise LocateError(f"pfa must be a false-alarm probability per block in (0, 0.5); got {self.pfa!r}")
 
 
 @dataclass

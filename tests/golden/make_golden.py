@@ -4,7 +4,7 @@ Run once, with the code whose estimates are the reference::
 
     python tests/golden/make_golden.py
 
-It writes ``tests/golden/captures/*`` (short simulated captures, each beside the
+It writes ``tests/golden/captures/*`` once (short simulated captures, each beside the
 ``tetraloc synth`` command that made it, some post-processed: a dead channel,
 non-finite samples, clipping, an 8-channel file) and ``tests/golden/cases.json``:
 per case, the capture, the ``locate`` options and the JSON lines they gave.
@@ -142,9 +142,10 @@ def _locate(capture: str, args: str) -> list[dict]:
 
 def main() -> None:
     CAP.mkdir(parents=True, exist_ok=True)
-    for name, args in SYNTH.items():
-        _synth(name, args)
-    _derived()
+    if not all((CAP / f"{name}.flac").exists() for name in SYNTH):  # the captures are kept once made
+        for name, args in SYNTH.items():
+            _synth(name, args)
+        _derived()
     cases = []
     for name, capture, args in CASES:
         rows = _locate(capture, args)
