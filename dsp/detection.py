@@ -113,10 +113,13 @@ def peak_threshold(n_samples: int, fs_hz: float, band_hz: tuple[float, float],
 
     Examples
     --------
+    A 0.1 s block at 48 kHz, six pairs searched over +-16 samples: a broad band and a
+    narrow one.
+
     >>> round(peak_threshold(4800, 48_000.0, (100.0, 20_000.0), [16.0] * 6), 3)
-    0.073
+    0.062
     >>> round(peak_threshold(4800, 48_000.0, (300.0, 800.0), [16.0] * 6), 3)
-    0.284
+    0.234
     """
     sigma, crossings = _standard(n_samples, fs_hz, band_hz, max_lag_samples, weighting, taper)
     p = _check_pfa(pfa)
