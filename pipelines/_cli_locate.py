@@ -127,6 +127,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-range-m", type=float, default=math.inf,
                    help="exact method: the source is within this many metres (a room, a tank): the far "
                         "field is ruled out, so a near source is never taken for a plane wave (default: no limit)")
+    p.add_argument("--pfa", type=float, default=1e-3,
+                   help="continuous mode: the fraction of blocks of noise alone that may pass the detection "
+                        "test (default 0.001); lower answers less often in noise, higher finds weaker sources")
     p.add_argument("--height-sign", type=int, choices=(-1, 1),
                    help="degraded (3-channel) mode: +1 if the source is above the array, -1 below; "
                         "picks one of the two mirror solutions")
@@ -173,6 +176,7 @@ def options_from_args(args, geometry: solver.ArrayGeometry | None = None) -> Loc
         min_range_m=args.min_range_m,
         max_range_m=args.max_range_m,
         height_sign=args.height_sign,
+        pfa=args.pfa,
     )
 
 

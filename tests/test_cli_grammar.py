@@ -214,6 +214,7 @@ def test_csv_and_jsonl_carry_the_same_numbers(capsys):
     (["locate", "missing.wav", *LOC], "does not exist"),
     (["locate", AIR, "--array", "tetra:x", "--speed-m-s", "343"], "tetra:"),
     (["locate", AIR, *LOC, "--band-hz", "100:30000"], "Nyquist"),
+    (["locate", AIR, *LOC, "--pfa", "0.7"], "pfa must be a false-alarm probability"),
     (["sonar", AIR, "--pulse", AIR, "--array", "tetra:0.1", "--speed-m-s", "1482", "--out", "p.txt"], ".csv"),
     (["pulse", "p.wav", "--f0-hz", "1000", "--duration-s", "0.01"], "--samplerate-hz"),
 ])
