@@ -40,12 +40,16 @@ def spectrum_band(
     """The band (low_hz, high_hz) where a block's signal is, from its spectrum.
 
     The bins where the channels' summed power, smoothed over nfft / 256 bins,
-    is within 30 dB of its peak (at or above ``min_hz``); within those, from
-    the first to the last bin where neighbouring channels are coherent, so
-    that noise-only bins within 30 dB of the peak do not get a whitening
-    weighting's full weight. The coherence window keeps a pair delay's phase
-    turn across it below ~1 rad; when that leaves fewer than 8 bins, or no bin
-    is coherent, or ``coherent`` is False, the 30 dB rule alone decides.
+    is within 30 dB of its peak (at or above ``min_hz``); within those, up to
+    the last bin where neighbouring channels are coherent (and from the first,
+    when that lies well above the bins examined), so that noise-only bins
+    within 30 dB of the peak do not get a whitening weighting's full weight.
+    Coherence is examined only above ``1 / (2 max_delay_s)``, the first zero of
+    a diffuse field's coherence: below it a reverberant room's diffuse sound is
+    coherent as well and would draw the band to it. The coherence window keeps
+    a pair delay's phase turn across it below ~1 rad; when that leaves fewer
+    than 8 bins, or no bin is coherent, or ``coherent`` is False, the 30 dB
+    rule alone decides.
 
     Parameters
     ----------
@@ -90,10 +94,17 @@ def spectrum_band(
     k_lo, k_hi = out[1], out[2]
     wc = min(nfft // 256, int(nfft / (2.0 * math.pi * max(1.0, transit * fs))))
     if coherent and wc >= _COH_MIN_BINS and X.shape[1] >= 2:
+        # below the first zero of a diffuse field's coherence for the widest pair,
+        # sin(kd) / (kd) at kd = pi (f = 1 / (2 max_delay)), a reverberant room's diffuse
+        # sound is coherent too: coherence there tells nothing about where the source is,
+        # so the rule looks above it only, and the power rule keeps the bins below
+        k_dc = int(math.ceil(1.0 / (2.0 * transit) / df)) if transit > 0 else 0
         coh = np.empty(3)
-        K.coherent_band(X, wc, cut, _COH_RELATIVE, _COH_NOISE_MULTIPLE / wc, coh)
+        K.coherent_band(X, wc, max(cut, k_dc), _COH_RELATIVE, _COH_NOISE_MULTIPLE / wc, coh)
         if coh[0] >= 0 and coh[1] > coh[0]:
-            k_lo, k_hi = max(k_lo, coh[0]), min(k_hi, coh[1])
+            k_hi = min(k_hi, coh[1])
+            if coh[0] > max(cut, k_dc) + wc:  # the coherent part starts well above: nothing below
+                k_lo = max(k_lo, coh[0])
     lo = float(k_lo * df)
     hi = float(min(k_hi * df, 0.98 * fs / 2))
     return (lo, hi) if hi > lo else (0.0, fs / 2)
