@@ -67,7 +67,7 @@ import numpy as np
 
 from .filters import StreamingBandpass, bandpass, design_bandpass, remove_dc
 from .band import spectrum_band
-from .detection import effective_frequencies, peak_false_alarm, peak_threshold
+from .detection import diffuse_peak, effective_frequencies, peak_false_alarm, peak_threshold
 from .fusion import FusedDelays, far_field_consistency, fuse_complete_pairs, fuse_pair_delays, loop_closures
 from .gating import (
     BlockOnsets,
@@ -111,6 +111,7 @@ __all__ = [
     "peak_threshold",
     "peak_false_alarm",
     "effective_frequencies",
+    "diffuse_peak",
     # health
     "ChannelHealth",
     "channel_health",

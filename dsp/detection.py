@@ -29,8 +29,8 @@ a stated false-alarm probability at any band width (docs/method.md section 8.6):
 
 The threshold for ``pfa`` is where the statistic's tail falls to ``pfa``. A real
 field is not always independent noise: a diffuse noise field is coherent at low
-frequencies (``sin(kd) / (kd)``), which this test does not model; its delays do not
-fit one direction, which the far-field consistency of the fused delays shows.
+frequencies (``sin(kd) / (kd)``): :func:`diffuse_peak` is what such a field adds to
+the statistic, and the continuous estimator adds it to the threshold.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ from .._validate import check_fs, check_positive
 from ..errors import InputError
 from .crosscorr import WEIGHTINGS
 
-__all__ = ["peak_threshold", "peak_false_alarm", "effective_frequencies"]
+__all__ = ["peak_threshold", "peak_false_alarm", "effective_frequencies", "diffuse_peak"]
 
 #: Grid of the standardised pair maximum (units of sigma) for the numerical convolution.
 _GRID_STEP = 0.02
@@ -138,6 +138,70 @@ def peak_false_alarm(statistic: float, n_samples: int, fs_hz: float, band_hz: tu
     v, tail = _mean_max_tail(crossings)
     x = float(statistic) / sigma
     return float(max(1e-12, np.interp(x, v, tail, left=1.0, right=1e-12)))
+
+
+def diffuse_peak(band_hz: tuple[float, float], distances_m: ArrayLike, speed_m_s: float,
+                 max_lag_s: ArrayLike | None = None) -> float:
+    """The largest GCC value that a spherically diffuse field alone gives, mean over the pairs.
+
+    A diffuse field's coherence between two sensors ``d`` apart is ``sin(kd) / (kd)``,
+    real; over a band (bins weighted alike) its cross-correlation is
+    ``r(t) = (1 / B) int_band sin(2 pi f d / c) / (2 pi f d / c) cos(2 pi f t) df``, a
+    box on ``|t| < d / c`` smoothed by the band: it peaks at lag 0 for a low band and
+    at the box's edges, ``t = +-d / c``, for a high one -- where a source at endfire
+    would put its delay. Added to :func:`peak_threshold`, the test holds its
+    false-alarm rate in a field of reverberation or of many distant sources too (a
+    field fully diffuse, the worst case).
+
+    Parameters
+    ----------
+    band_hz : (low_hz, high_hz)
+        The band the GCC uses, Hz.
+    distances_m : array_like, shape (P,)
+        Each pair's sensor spacing, metres.
+    speed_m_s : float > 0
+        Propagation speed, m/s.
+    max_lag_s : array_like, shape (P,), optional
+        Each pair's lag bound, seconds (default ``d / c`` plus 5 %).
+
+    Returns
+    -------
+    float
+        ``mean_p max_{|t| <= max_lag_p} r_p(t)``, at least 0.
+
+    Examples
+    --------
+    >>> round(diffuse_peak((100.0, 20_000.0), [0.1] * 6, 343.0), 3)
+    0.042
+    >>> round(diffuse_peak((100.0, 1_000.0), [0.1] * 6, 343.0), 3)
+    0.813
+    """
+    from .._validate import check_speed
+
+    try:
+        lo, hi = (float(b) for b in band_hz)
+    except (TypeError, ValueError):
+        raise InputError(f"band_hz must be (low_hz, high_hz); got {band_hz!r}") from None
+    if not (0.0 <= lo < hi and math.isfinite(hi)):
+        raise InputError(f"band_hz must satisfy 0 <= low < high; got {band_hz!r}")
+    d = np.asarray(distances_m, dtype=np.float64).reshape(-1)
+    if d.size == 0 or not np.all(np.isfinite(d)) or np.any(d <= 0):
+        raise InputError(f"distances_m must be one positive spacing per pair, in metres; got {d!r}")
+    c = check_speed(speed_m_s)
+    bound = 1.05 * d / c if max_lag_s is None else np.asarray(max_lag_s, dtype=np.float64).reshape(-1)
+    if bound.shape != d.shape or not np.all(np.isfinite(bound)) or np.any(bound < 0):
+        raise InputError(f"max_lag_s must be one lag bound >= 0 per pair, in seconds; got {max_lag_s!r}")
+    # sin(a f) / (a f) cos(b f) = (sin((a + b) f) + sin((a - b) f)) / (2 a f), a = 2 pi d / c,
+    # b = 2 pi t: its integral is (Si((a + b) f) + Si((a - b) f)) / (2 a)
+    t = np.linspace(0.0, 1.0, 65)[None, :] * bound[:, None]
+    a = (2.0 * math.pi * d / c)[:, None]
+    b = 2.0 * math.pi * t
+
+    def antiderivative(f: float) -> NDArray[np.float64]:
+        return (special.sici((a + b) * f)[0] + special.sici((a - b) * f)[0]) / (2.0 * a)
+
+    r = (antiderivative(hi) - antiderivative(lo)) / (hi - lo)
+    return float(max(0.0, np.mean(np.max(r, axis=1))))
 
 
 # -- the derivation ------------------------------------------------------------------------------

@@ -69,3 +69,16 @@ def test_bad_arguments_say_what_is_wrong():
         dsp.peak_threshold(N, FS, (100.0, 1000.0), [16.0] * 6, weighting="fancy")
     with pytest.raises(InputError, match="max_lag_samples"):
         dsp.peak_threshold(N, FS, (100.0, 1000.0), [np.nan] * 6)
+
+
+def test_diffuse_peak_is_the_band_average_of_the_diffuse_coherence():
+    # reference: the cross-correlation of the coherence sin(kd) / (kd) integrated numerically
+    d, c = 0.1, 343.0
+    for band in [(100.0, 1000.0), (100.0, 20_000.0), (3000.0, 12_000.0)]:
+        f = np.linspace(*band, 200_001)
+        coh = np.sinc(2.0 * f * d / c)  # numpy's sinc(x) = sin(pi x) / (pi x)
+        lags = np.linspace(0.0, 1.05 * d / c, 65)
+        r = [np.trapezoid(coh * np.cos(2.0 * np.pi * f * t), f) / (band[1] - band[0]) for t in lags]
+        assert dsp.diffuse_peak(band, [d] * 6, c) == pytest.approx(max(0.0, max(r)), abs=1e-6)
+    with pytest.raises(InputError, match="distances_m"):
+        dsp.diffuse_peak((100.0, 1000.0), [0.0] * 6, c)

@@ -141,9 +141,14 @@ class ContinuousEstimator:
             s = self.setup
             if len(self._thresholds) > 4096:
                 self._thresholds.clear()
+            band = (max(0.0, key[2]), min(s.fs / 2, max(key[3], key[2] + 1)))
+            # independent noise, plus what a diffuse field (reverberation) adds at lag 0
+            pos = s.pos[use]
+            pairs = dsp.channel_pairs(pos.shape[0])
+            spacing = np.linalg.norm(pos[pairs[:, 0]] - pos[pairs[:, 1]], axis=1)
             t = self._thresholds[key] = dsp.peak_threshold(
-                n, s.fs, (max(0.0, key[2]), min(s.fs / 2, max(key[3], key[2] + 1))),
-                self.max_lags_s(use) * s.fs, weighting=s.o.weighting, pfa=s.o.pfa)
+                n, s.fs, band, self.max_lags_s(use) * s.fs, weighting=s.o.weighting, pfa=s.o.pfa,
+            ) + dsp.diffuse_peak(band, spacing, s.o.speed_m_s, self.max_lags_s(use))
         return t
 
     def band(self, X: NDArray, nfft: int) -> tuple[float, float]:
@@ -189,7 +194,7 @@ class ContinuousEstimator:
         threshold = self.threshold(n, use, band)
         if not peak > threshold:
             est.status = "no_source"
-            est.reason = (f"no coherent source (mean GCC peak {peak:.3f}; noise alone exceeds "
+            est.reason = (f"no coherent source (mean GCC peak {peak:.3f}; noise or a diffuse field alone exceeds "
                           f"{threshold:.3f} in {s.o.pfa:g} of blocks)")
             return none
         d = pd.delays_s
