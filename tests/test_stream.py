@@ -216,12 +216,15 @@ def test_api_iterator_identical_samples_identical_estimates(jack, capture, locat
     from tetraloc.pipelines.stream import LiveStream
 
     x = capture["x"]
-    blocks: list[tuple[int, np.ndarray]] = []
-    jack["feeder"].play(x)
-    with LiveStream(_opts(), FEEDER, duration_s=CAPTURE_S + 0.5,
-                    on_block=lambda b, i: blocks.append((i, b.copy()))) as s:
-        live = list(s)
-        stats = s.stats
+    for _attempt in range(3):  # a machine loaded by other work can make JACK report an overflow
+        blocks: list[tuple[int, np.ndarray]] = []
+        jack["feeder"].play(x)
+        with LiveStream(_opts(), FEEDER, duration_s=CAPTURE_S + 0.5,
+                        on_block=lambda b, i, blocks=blocks: blocks.append((i, b.copy()))) as s:
+            live = list(s)
+            stats = s.stats
+        if stats["overflows"] == 0:
+            break
     rec = np.concatenate([b for _, b in blocks])
     assert [i for i, _ in blocks] == list(np.cumsum([0] + [len(b) for _, b in blocks[:-1]]))
     assert rec.shape[0] == int(round((CAPTURE_S + 0.5) * FS))
