@@ -5,7 +5,7 @@ pair's normalised GCC peak (the largest value of its weighted cross-correlation
 within the pair's geometric lag bound; :class:`~tetraloc.dsp.PairDelays` ``peak``).
 Without a source -- independent noise on the channels -- its distribution follows
 from the band, the block length and the lag bounds, so a threshold can be set for
-a stated false-alarm probability at any band width (docs/method.md section 8.6):
+a stated false-alarm probability at any band width (docs/method.md section 8.8):
 
 - At one lag, a pair's normalised correlation is a weighted mean of the cosines of
   ``K`` independent random phases (the block's independent frequencies in the band,
