@@ -239,16 +239,20 @@ def tables(res: dict) -> dict[str, str]:
         t["pipeline"] = "\n".join(lines)
     q = res.get("peers")
     if q:
+        from benchmarks.peers import burst_figures
+
         lines = ["| method | estimates | median (deg) | p95 (deg) | max (deg) | s per audio s | "
                  + " | ".join(f"median RT60 {rt:g} s" for rt in q["rt60_s"]) + " |",
                  "|---|---|---|---|---|---|" + "---|" * len(q["rt60_s"])]
         for k in ("tetraloc", "tetraloc_continuous", "SRP", "MUSIC", "NormMUSIC", "TOPS"):
-            r = q[k]
+            r = burst_figures(q, k)
             lines.append(f"| {k} | {r['n']} | {_f(r['median_deg'])} | {_f(r['p95_deg'])} | {_f(r['max_deg'])} | "
                          f"{_f(r['seconds_per_audio_second'])} | "
                          + " | ".join(_f(r["by_rt60"].get(f"{rt:g}", {}).get("median_deg")) for rt in q["rt60_s"])
                          + " |")
         t["peers"] = "\n".join(lines)
+        if "continuous" in q:
+            t["peers_continuous"] = _continuous_table(q)
     s = res.get("speed")
     if s:
         lines = []
@@ -279,6 +283,26 @@ def tables(res: dict) -> dict[str, str]:
                 lines.append(f"\n{k}: failed ({s[k]['error']})")
         t["speed"] = "\n".join(lines)
     return t
+
+
+def _continuous_table(q: dict) -> str:
+    """The peers part's continuous-source table (benchmarks/peers.py's ``run_continuous``)."""
+    from benchmarks.peers import CONT_PEERS
+
+    rts = q["continuous"]["rt60_s"]
+    lines = ["| method | located fraction | median (deg) | p95 (deg) | s per audio s | "
+             + " | ".join(f"median RT60 {rt:g} s" for rt in rts) + " | "
+             + " | ".join(f"wins vs {p}" for p in CONT_PEERS) + " |",
+             "|---|---|---|---|---|" + "---|" * (len(rts) + len(CONT_PEERS))]
+    rows = [("tetraloc (auto)", q["tetraloc"]["continuous"]), ("tetraloc_continuous", q["tetraloc_continuous"]),
+            *((p, q[p]["continuous"]) for p in CONT_PEERS)]
+    for name, r in rows:
+        wins = [f"{r['wins'][p]:.0%} ({r['wins_median'][p]:.0%})" if "wins" in r else "-" for p in CONT_PEERS]
+        lines.append(f"| {name} | {_f(r['located_fraction'])} | {_f(r['median_deg'])} | {_f(r['p95_deg'])} | "
+                     f"{_f(r['seconds_per_audio_second'])} | "
+                     + " | ".join(_f(r["by_rt60"].get(f"{rt:g}", {}).get("median_deg")) for rt in rts) + " | "
+                     + " | ".join(wins) + " |")
+    return "\n".join(lines)
 
 
 def write_report(res: dict, out: str) -> None:
@@ -324,6 +348,8 @@ def write_report(res: dict, out: str) -> None:
     if "peers" in t:
         md += ["## 3. Against pyroomacoustics' DOA algorithms", "", res["peers"]["note"] + ".", "",
                t["peers"], "", "![peers](peers.png)", ""]
+        if "peers_continuous" in t:
+            md += ["Continuous sources: " + res["peers"]["continuous"]["note"] + ".", "", t["peers_continuous"], ""]
     if "speed" in t:
         md += ["## 4. Speed", "", t["speed"], ""]
     if res.get("findings"):
@@ -334,7 +360,9 @@ def write_report(res: dict, out: str) -> None:
             head, "Full report: [benchmarks/results/report.md](benchmarks/results/report.md).", ""]
     for key, title in (("crlb", "Solvers: RMS error / Cramer-Rao bound (0.5 m tetrahedron)"),
                        ("pipeline", "Whole pipeline against the bound"),
-                       ("peers", "Reverberant rooms: tetraloc vs pyroomacoustics DOA"), ("speed", "Speed")):
+                       ("peers", "Reverberant rooms: tetraloc vs pyroomacoustics DOA"),
+                       ("peers_continuous", "Reverberant rooms, continuous sources (0.1 s blocks)"),
+                       ("speed", "Speed")):
         if key in t:
             perf += [f"**{title}**", "", t[key], ""]
     perf += ["![pipeline vs CRLB](benchmarks/results/pipeline.png)", "",
@@ -428,7 +456,9 @@ def findings(res: dict) -> list[str]:
                     wins.append(f"{k} in scene {sc['seed']} ({sc[k]:.2f} vs {tm:.2f} deg)")
         f.append("A peer beat tetraloc's per-scene median error in " + (
             f"{len(wins)} case(s): " + "; ".join(wins) if wins else "no scene") + ".")
-        tc = q.get("tetraloc_continuous")
+        from benchmarks.peers import burst_figures
+
+        tc = burst_figures(q, "tetraloc_continuous")
         if tc:
             n_blocks = tc["n"] + tc["blocks_without_estimate"]
             f.append(f"Without the ping gate (continuous mode, 0.1 s blocks, the same burst captures) tetraloc "
@@ -438,6 +468,23 @@ def findings(res: dict) -> list[str]:
                      + ". Elsewhere its coherence test declines to answer, where every peer still returns a "
                      "direction (SRP: median " + _f(q["SRP"]["median_deg"]) + " deg): in reverberation without "
                      "an echo-free onset to gate on, a peer wins on availability.")
+        qc = q.get("continuous")
+        if qc:
+            from benchmarks.peers import CONT_PEERS
+
+            a, c = q["tetraloc"]["continuous"], q["tetraloc_continuous"]
+            best = min(CONT_PEERS, key=lambda k: q[k]["continuous"]["median_deg"] or math.inf)
+            b = q[best]["continuous"]
+            f.append(f"Continuous sources ({qc['n_scenes']} scenes, white/pink noise and speech-like, RT60 "
+                     f"{', '.join(f'{v:g}' for v in qc['rt60_s'])} s): tetraloc (default options; auto mode picked "
+                     + ", ".join(f"{m} in {n}" for m, n in a["resolved"].items())
+                     + f") located {_f(a['located_fraction'])} of the evaluated blocks, median "
+                     f"{_f(a['median_deg'])} deg, p95 {_f(a['p95_deg'])} deg; continuous mode "
+                     f"{_f(c['located_fraction'])}, median {_f(c['median_deg'])}, p95 {_f(c['p95_deg'])}; best peer "
+                     f"{best} median {_f(b['median_deg'])} deg, p95 {_f(b['p95_deg'])} deg at "
+                     f"{_f(b['seconds_per_audio_second'])} s per audio s against tetraloc's "
+                     f"{_f(a['seconds_per_audio_second'])}. tetraloc's median error is below the peer's in "
+                     + ", ".join(f"{a['wins_median'][p]:.0%} of the scenes against {p}" for p in CONT_PEERS) + ".")
     return f
 
 
