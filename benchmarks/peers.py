@@ -9,7 +9,9 @@ RT60 cycling over :data:`RT60_S` and the sensor SNR over :data:`SNR_DB`.
 - tetraloc_continuous: the same captures in continuous mode (0.1 s blocks, no
   onset gating, so the blocks' reverberation is in the GCC), exact solver, one
   estimate per block where a source is found -- what tetraloc does without the
-  ping gate that keeps echoes out;
+  ping gate that keeps echoes out (in the results under
+  ``tetraloc_continuous.burst``: the key's top level holds the continuous-source
+  figures below);
 - pyroomacoustics 0.10 ``pra.doa.algorithms[name]`` with the four microphone
   positions in the array's own frame, ``dim=3``, an azimuth x colatitude grid
   of ``grid_deg`` steps, on the STFT (``pra.transform.stft.analysis``, 512
@@ -97,14 +99,16 @@ def locate_continuous(x, g, fs):
 def continuous_design(n_scenes: int) -> list[tuple]:
     """(seed, source, rt60_s, edge_m, dist_m) of the continuous-source scenes.
 
-    Every 27 scenes cover each (RT60, source, edge) once, the distance chosen
-    Latin-square fashion (each pair of factors balanced); the next 27 shift the
-    distance by one, and so on.
+    Every 9 scenes are a Graeco-Latin square: each (RT60, source) once, and each
+    pair of the four factors once (so a short run still spans every edge and
+    distance); every 27 cover each (RT60, source, edge) once; the next 27 repeat
+    them at another distance.
     """
     out = []
     for i in range(n_scenes):
-        a, b, c, rep = i % 3, (i // 3) % 3, (i // 9) % 3, i // 27
-        out.append((5000 + i, CONT_SOURCES[b], CONT_RT60_S[a], CONT_EDGE_M[c], CONT_DIST_M[(a + b + c + rep) % 3]))
+        a, b, k = i % 3, (i // 3) % 3, i // 9
+        c, d = (a + b + k) % 3, (a + 2 * b + 2 * k + k // 3) % 3
+        out.append((5000 + i, CONT_SOURCES[b], CONT_RT60_S[a], CONT_EDGE_M[c], CONT_DIST_M[d]))
     return out
 
 

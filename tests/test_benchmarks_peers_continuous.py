@@ -22,11 +22,13 @@ METHODS = ("tetraloc", "tetraloc_continuous", *peers.CONT_PEERS)
 def test_design_balances_the_factors():
     d = peers.continuous_design(54)
     assert len({s for s, *_ in d}) == 54
-    for i, j in ((1, 2), (1, 3), (1, 4), (2, 3), (2, 4), (3, 4)):
-        pairs = [(r[i], r[j]) for r in d[:27]]
-        assert len(set(pairs)) == 9 and all(pairs.count(p) == 3 for p in set(pairs)), (i, j)
-    assert {r[1:4] for r in d[:27]} == {r[1:4] for r in d[27:]}
-    assert all(a[4] != b[4] for a, b in zip(d[:27], d[27:], strict=True))
+    for k in range(6):  # every 9 scenes: each pair of (source, RT60, edge, distance) once
+        for i, j in ((1, 2), (1, 3), (1, 4), (2, 3), (2, 4), (3, 4)):
+            assert len({(r[i], r[j]) for r in d[9 * k:9 * k + 9]}) == 9, (k, i, j)
+    for half in (d[:27], d[27:]):  # each (source, RT60, edge) once
+        assert len({r[1:4] for r in half}) == 27
+    first = {r[1:4]: r[4] for r in d[:27]}
+    assert all(first[r[1:4]] != r[4] for r in d[27:])  # repeated at another distance
 
 
 @pytest.fixture(scope="module")
