@@ -483,8 +483,11 @@ def findings(res: dict) -> list[str]:
                      f"{_f(c['located_fraction'])}, median {_f(c['median_deg'])}, p95 {_f(c['p95_deg'])}; best peer "
                      f"{best} median {_f(b['median_deg'])} deg, p95 {_f(b['p95_deg'])} deg at "
                      f"{_f(b['seconds_per_audio_second'])} s per audio s against tetraloc's "
-                     f"{_f(a['seconds_per_audio_second'])}. tetraloc's median error is below the peer's in "
-                     + ", ".join(f"{a['wins_median'][p]:.0%} of the scenes against {p}" for p in CONT_PEERS) + ".")
+                     f"{_f(a['seconds_per_audio_second'])}. On a peer's blocks that it located, tetraloc's median "
+                     "error is below the peer's in "
+                     + ", ".join(f"{a['wins_median'][p]:.0%} of the scenes against {p}" for p in CONT_PEERS)
+                     + "; with its located fraction on target too in "
+                     + ", ".join(f"{a['wins'][p]:.0%}" for p in CONT_PEERS) + ".")
     return f
 
 
