@@ -5,7 +5,17 @@ receiver k at s_k after the round-trip time
 
     c t_k = |p - q| + |p - s_k|
 
-(one way out, one way back). :func:`round_trip_times` is this forward model;
+(one way out, one way back): the ``point`` model. A flat surface returns the
+pulse as from the transmitter's mirror image 2f - q, f being the specular
+reflection point (the foot of the perpendicular from q to the surface):
+
+    c t_k = |2 f - q - s_k|
+
+the ``mirror`` model, parametrised by that reflection point so that both
+models give the point where the echo was reflected. The two differ only in
+the wavefront's curvature across the array (about |s_perp|^2 / 4 r), which
+at close range is well above the timing noise: the residual tells a point
+reflector from a surface. :func:`round_trip_times` is the forward model;
 :func:`solve_round_trip` inverts it for p from the M >= 4 times by damped
 Gauss-Newton on the exact geometry (no far-field shortcut), started from the
 direction :func:`solve_delays` gives for the arrival differences -- which are
@@ -16,6 +26,8 @@ exactly the one-way range differences of a source at p -- and the range
 
 from __future__ import annotations
 
+from typing import Literal, get_args
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -24,10 +36,23 @@ from ._solve import Method, _check_method, _check_rows, solve_delays
 from .geometry import ArrayGeometry, GeometryError, check_speed
 
 __all__ = [
+    "EchoModel",
+    "ECHO_MODELS",
     "transmitter_position",
     "round_trip_times",
     "solve_round_trip",
 ]
+
+
+EchoModel = Literal["point", "mirror"]
+#: Echo models: a point reflector (out and back), a flat surface (the transmitter's mirror image).
+ECHO_MODELS: tuple[str, ...] = get_args(EchoModel)
+
+
+def _check_model(model: str) -> EchoModel:
+    if model not in ECHO_MODELS:
+        raise InputError(f"model must be one of {', '.join(ECHO_MODELS)}; got {model!r}")
+    return model  # type: ignore[return-value]
 
 
 def _check_geometry(geometry: ArrayGeometry) -> ArrayGeometry:
@@ -80,8 +105,13 @@ def round_trip_times(
     speed_m_s: float,
     *,
     transmitter_m: ArrayLike | None = None,
+    model: EchoModel = "point",
 ) -> NDArray[np.float64]:
     """Round-trip times ``(|p - q| + |p - s_k|) / c`` of reflectors p via the receivers s_k of the array.
+
+    With ``model="mirror"`` p is a specular reflection point on a flat
+    surface and the times are ``|2 p - q - s_k| / c`` (the echo comes from the
+    transmitter's mirror image).
 
     Parameters
     ----------
@@ -93,6 +123,8 @@ def round_trip_times(
         Speed of propagation, m/s.
     transmitter_m : 3 floats, optional
         Transmitter position q, metres (default: the array centroid).
+    model : {"point", "mirror"}
+        Point reflector, or reflection point of a flat surface.
 
     Returns
     -------
@@ -106,8 +138,11 @@ def round_trip_times(
     """
     c = check_speed(speed_m_s)
     q = transmitter_position(geometry, transmitter_m)
+    mdl = _check_model(model)
     p, _ = _check_rows(points_m, 3, "points_m", "metres")
     s = geometry.positions_m
+    if mdl == "mirror":
+        return np.linalg.norm((2.0 * p - q)[:, None, :] - s[None], axis=-1) / c
     return (np.linalg.norm(p - q, axis=1)[:, None] + np.linalg.norm(p[:, None, :] - s[None], axis=-1)) / c
 
 
@@ -119,6 +154,7 @@ def solve_round_trip(
     transmitter_m: ArrayLike | None = None,
     method: Method = "farfield",
     iterations: int = 12,
+    model: EchoModel = "point",
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Reflector positions from per-receiver round-trip times, on the exact round-trip geometry.
 
@@ -145,13 +181,17 @@ def solve_round_trip(
         point is the exact round-trip solve whichever is chosen.
     iterations : int >= 1
         Most Gauss-Newton steps.
+    model : {"point", "mirror"}
+        ``point``: a point reflector, ``c t_k = |p - q| + |p - s_k|``;
+        ``mirror``: p is the specular reflection point on a flat surface,
+        ``c t_k = |2 p - q - s_k|`` (see the module docstring).
 
     Returns
     -------
     points_m : ndarray of float64, shape (N, 3)
-        Reflector positions in the array frame, metres.
+        Reflector (or reflection) positions in the array frame, metres.
     residual_m : ndarray of float64, shape (N,)
-        RMS of ``|p - q| + |p - s_k| - c t_k`` over the receivers at the solution, metres.
+        RMS of the model's path minus ``c t_k`` over the receivers at the solution, metres.
 
     Raises
     ------
@@ -163,6 +203,7 @@ def solve_round_trip(
     c = check_speed(speed_m_s)
     q = transmitter_position(geometry, transmitter_m)
     _check_method(method, geometry)
+    mirror = _check_model(model) == "mirror"
     try:
         n_iter = int(iterations)
     except (TypeError, ValueError):
@@ -188,6 +229,9 @@ def solve_round_trip(
 
     def cost(pp):
         d0 = np.linalg.norm(pp, axis=1)
+        if mirror:
+            dk = np.linalg.norm(2.0 * pp[:, None, :] - s[None], axis=-1)
+            return dk - L, d0, dk
         dk = np.linalg.norm(pp[:, None, :] - s[None], axis=-1)
         f = d0[:, None] + dk - L
         return f, d0, dk
@@ -198,8 +242,11 @@ def solve_round_trip(
     eye = np.eye(3)
     scale = max(float(np.max(np.linalg.norm(s, axis=1))), 1e-12)
     for _ in range(n_iter):
-        J = (p / np.maximum(d0, 1e-300)[:, None])[:, None, :] + (p[:, None, :] - s[None]) / np.maximum(
-            dk, 1e-300)[..., None]
+        if mirror:
+            J = 2.0 * (2.0 * p[:, None, :] - s[None]) / np.maximum(dk, 1e-300)[..., None]
+        else:
+            J = (p / np.maximum(d0, 1e-300)[:, None])[:, None, :] + (p[:, None, :] - s[None]) / np.maximum(
+                dk, 1e-300)[..., None]
         JtJ = np.einsum("nki,nkj->nij", J, J)
         Jtf = np.einsum("nki,nk->ni", J, f)
         diag = np.einsum("nii->ni", JtJ)

@@ -9,11 +9,11 @@ window; :func:`sonar_capture` (samples in memory) and :func:`sonar_file`
 
 from __future__ import annotations
 
-import itertools
 import math
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -29,6 +29,8 @@ from .points import PointMap
 from .pulses import PulseCheck, check_pulse, load_pulse
 
 __all__ = [
+    "CFAR_CHOICES",
+    "SonarCfar",
     "SonarOptions",
     "PingMap",
     "SonarResult",
@@ -36,6 +38,11 @@ __all__ = [
     "sonar_capture",
     "sonar_file",
 ]
+
+
+#: Detection thresholds: the noise floor alone (``off``), or a CFAR estimator of :func:`dsp.cfar_threshold` on top.
+CFAR_CHOICES: tuple[str, ...] = ("off", *dsp.CFAR_MODES)
+SonarCfar = Literal["off", "ca", "go", "so"]
 
 
 # -- options and results ----------------------------------------------------------------------
@@ -61,9 +68,16 @@ class SonarOptions:
     period_s : float, optional
         Ping repetition period: pings at ``t0_s + m * period_s`` while they fit.
     pfa : float
-        CFAR false-alarm probability per independent cell.
-    cfar : {"ca", "go", "so"}
-        CFAR noise estimator (:func:`dsp.cfar_threshold`).
+        False-alarm probability per independent cell of the per-receiver
+        detection (noise floor and, if on, CFAR). The detections are only
+        candidates: an echo must be found on every receiver with arrivals that
+        fit the round-trip geometry, which is what keeps noise out of the map.
+    cfar : {"off", "ca", "go", "so"}
+        ``off`` (default): the threshold is ``-ln(pfa)`` times the channel's
+        noise power (from its median). A CFAR estimator
+        (:func:`dsp.cfar_threshold`) on top adapts to clutter, but in a room
+        or tank its training cells hold the other walls' echoes, which then
+        mask each other.
     train_widths, guard_widths : float
         CFAR training and guard cells on each side, in compressed widths.
     dynamic_range_db : float
@@ -81,8 +95,8 @@ class SonarOptions:
     transmitter_m : 3 floats, optional
         Transmitter position in the array frame (default: the array centroid).
     residual_tol_m : float, optional
-        Largest RMS round-trip residual of an accepted point, metres (default:
-        ``max(4 c / fs, c * compressed width / 2)``).
+        Largest RMS round-trip residual of an accepted echo, metres (default:
+        a quarter of the compressed pulse in space, ``c * width / 4``).
     """
 
     geometry: ArrayGeometry
@@ -92,7 +106,7 @@ class SonarOptions:
     t0_s: float = 0.0
     period_s: float | None = None
     pfa: float = 1e-6
-    cfar: dsp.CfarMode = "ca"
+    cfar: SonarCfar = "off"
     train_widths: float = 16.0
     guard_widths: float = 2.0
     dynamic_range_db: float = 60.0
@@ -186,8 +200,8 @@ class SonarProcessor:
         self.pulse = p = np.ascontiguousarray(pulse, dtype=np.float64)
         if p.ndim != 1 or p.size < 2 or not np.all(np.isfinite(p)) or not np.any(p):
             raise SonarError("the pulse must be one channel of at least 2 finite, not all zero, samples")
-        if o.cfar not in dsp.CFAR_MODES:
-            raise SonarError(f"unknown CFAR mode {o.cfar!r}; choose one of {', '.join(dsp.CFAR_MODES)}")
+        if o.cfar not in CFAR_CHOICES:
+            raise SonarError(f"unknown CFAR mode {o.cfar!r}; choose one of {', '.join(CFAR_CHOICES)}")
         if not (0.0 < float(o.pfa) < 1.0):
             raise SonarError(f"pfa must be a probability in (0, 1); got {o.pfa!r}")
         self.options = o
@@ -226,7 +240,9 @@ class SonarProcessor:
         self.bound_s = np.linalg.norm(pos[:, None] - pos[None, :], axis=-1) / c + self.margin_s
         self.pinv = np.linalg.pinv(g.centred_m)  # (3, M)
         self.residual_tol_m = (float(o.residual_tol_m) if o.residual_tol_m is not None
-                               else max(4.0 * c / fs, 0.5 * c * self.width_s))
+                               else 0.25 * c * self.width_s)
+        self.max_candidates = 2_000_000
+        self.share_cost = 0.5
         self.sidelobe_factor = 10.0 ** (float(o.sidelobe_margin_db) / 20.0)
         self.floor_factor = 10.0 ** (-float(o.dynamic_range_db) / 10.0)
         self._lags = np.arange(self.n)
@@ -256,10 +272,13 @@ class SonarProcessor:
         pv = pw[valid]
         noise = np.median(pv, axis=0) / math.log(2.0)  # mean of exponential noise from its median
         floor = np.maximum(-math.log(self.options.pfa) * noise, self.floor_factor * pv.max(axis=0))
-        thr = dsp.cfar_threshold(pw, self.n_train, self.n_guard, pfa=self.options.pfa, mode=self.options.cfar,
-                                 valid=np.broadcast_to(valid[:, None], pw.shape),
-                                 cells_per_independent=self.width_n, censor_passes=self.options.censor_passes)
-        thr = np.maximum(thr, floor[None, :])
+        if self.options.cfar == "off":
+            thr = np.broadcast_to(floor[None, :], pw.shape)
+        else:
+            thr = dsp.cfar_threshold(pw, self.n_train, self.n_guard, pfa=self.options.pfa, mode=self.options.cfar,
+                                     valid=np.broadcast_to(valid[:, None], pw.shape),
+                                     cells_per_independent=self.width_n, censor_passes=self.options.censor_passes)
+            thr = np.maximum(thr, floor[None, :])
         dist = max(1, int(round(self.width_n)))
         idx_all, ch_all = [], []
         for k in range(m):
@@ -299,49 +318,120 @@ class SonarProcessor:
                 keep[j] = False
         return pos[keep], h[keep]
 
-    def associate(self, times, amps) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """One arrival per receiver for each echo: (G, M) times and amplitudes."""
+    def candidates(self, times) -> NDArray[np.int64]:
+        """Every combination of one detection per receiver that obeys the pairwise transit bounds: (N, M) indices.
+
+        Built receiver by receiver: a partial combination admits on receiver k
+        only the detections inside the intersection of its members' windows
+        ``t_i +- bound[i, k]``, so the result is exactly the set of admissible
+        combinations, however the echoes of different reflectors interleave.
+        """
         m = len(times)
-        used = [np.zeros(t.size, dtype=bool) for t in times]
-        seeds = sorted(((float(a), k, i) for k in range(m) for i, a in enumerate(amps[k])), reverse=True)
-        groups_t, groups_a = [], []
         B = self.bound_s
-        for _, k0, i0 in seeds:
-            if used[k0][i0]:
-                continue
-            t0 = times[k0][i0]
-            cands = []
-            for k in range(m):
-                if k == k0:
-                    cands.append([i0])
-                    continue
-                lo = int(np.searchsorted(times[k], t0 - B[k0, k], "left"))
-                hi = int(np.searchsorted(times[k], t0 + B[k0, k], "right"))
-                idx = [j for j in range(lo, hi) if not used[k][j]]
-                if not idx:
-                    break
-                if len(idx) > 4:  # keep the strongest few; the product stays small
-                    idx = sorted(idx, key=amps[k].__getitem__, reverse=True)[:4]  # stable: ties keep their order
-                cands.append(idx)
-            else:
-                best, best_score = None, math.inf
-                for combo in itertools.product(*cands):
-                    t = np.array([times[k][j] for k, j in enumerate(combo)])
-                    if np.any(np.abs(t[:, None] - t[None, :]) > B):
-                        continue
-                    r = self.c * (t - t.mean())
-                    score = abs(float(np.linalg.norm(self.pinv @ r)) - 1.0)
-                    if score < best_score:
-                        best, best_score = combo, score
-                if best is None:
-                    continue
-                for k, j in enumerate(best):
-                    used[k][j] = True
-                groups_t.append([times[k][j] for k, j in enumerate(best)])
-                groups_a.append([amps[k][j] for k, j in enumerate(best)])
-        if not groups_t:
-            return np.zeros((0, m)), np.zeros((0, m))
-        return np.array(groups_t), np.array(groups_a)
+        cur = np.arange(times[0].size, dtype=np.int64)[:, None]
+        for k in range(1, m):
+            tk = times[k]
+            if cur.shape[0] == 0 or tk.size == 0:
+                return np.zeros((0, m), dtype=np.int64)
+            tt = np.stack([times[i][cur[:, i]] for i in range(k)], axis=1)  # (P, k)
+            lo = np.max(tt - B[:k, k][None, :], axis=1)
+            hi = np.min(tt + B[:k, k][None, :], axis=1)
+            a = np.searchsorted(tk, lo, "left")
+            b = np.searchsorted(tk, hi, "right")
+            cnt = np.maximum(b - a, 0)
+            if cnt.sum() > self.max_candidates:
+                raise SonarError(
+                    f"{int(cnt.sum())} admissible echo combinations in one ping (more than {self.max_candidates}): "
+                    "the detections are too dense; raise --pfa's strictness (a smaller --pfa) or lower "
+                    "--dynamic-range-db")
+            rep = np.repeat(np.arange(cur.shape[0]), cnt)
+            off = np.arange(rep.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            cur = np.hstack([cur[rep], (a[rep] + off)[:, None]])
+        return cur
+
+    def associate(self, times, amps):
+        """Echoes of one ping from the per-receiver detections.
+
+        Every admissible combination (:meth:`candidates`) is solved on both
+        echo models (a flat surface's mirror image, a point reflector;
+        :func:`solver.solve_round_trip`) and kept while the better model's RMS
+        residual is within ``residual_tol_m``. The kept combinations are then
+        taken best first (smallest residual), each only if its detections are
+        still free: an echo is the one explanation of its four arrivals, and a
+        combination that mixes the arrivals of two reflectors (a point that is
+        neither) must fit the round-trip geometry to the timing noise to
+        compete at all. A detection may serve a second echo only where the
+        two echoes coincide on that receiver (the other three arrivals free).
+
+        Returns
+        -------
+        T, A : (G, M) arrival times (s) and amplitudes
+        points : (G, 3) reflection points (array frame, m)
+        residual : (G,) RMS residual of the chosen model, m
+        mirror : (G,) bool, True where the flat-surface (mirror) model fits better
+        """
+        m = len(times)
+        empty = (np.zeros((0, m)), np.zeros((0, m)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=bool))
+        idx = self.candidates(times)
+        if idx.shape[0] == 0:
+            return empty
+        T = np.stack([times[k][idx[:, k]] for k in range(m)], axis=1)
+        A = np.stack([amps[k][idx[:, k]] for k in range(m)], axis=1)
+        kw = dict(transmitter_m=self.q, method=self.options.method)
+        p_m, r_m = solve_round_trip(T, self.geometry, self.c, model="mirror", **kw)  # type: ignore[arg-type]
+        p_p, r_p = solve_round_trip(T, self.geometry, self.c, model="point", **kw)  # type: ignore[arg-type]
+        r_m = np.where(np.isfinite(r_m), r_m, np.inf)
+        r_p = np.where(np.isfinite(r_p), r_p, np.inf)
+        mirror = r_m <= r_p
+        res = np.where(mirror, r_m, r_p)
+        pts = np.where(mirror[:, None], p_m, p_p)
+        ok = np.flatnonzero(res <= self.residual_tol_m)
+        if ok.size == 0:
+            return empty
+        pick = self._select(idx[ok], res[ok], [t.size for t in times])
+        pick_a = ok[pick]
+        return T[pick_a], A[pick_a], pts[pick_a], res[pick_a], mirror[pick_a]
+
+    def _select(self, idx: NDArray[np.int64], res: NDArray[np.float64], sizes: list[int]) -> NDArray[np.int64]:
+        """The set of combinations that explains the detections best: a weighted set packing.
+
+        Each combination is worth ``1 - residual / tol``; a detection
+        serves at most one combination, or two at a cost of ``share_cost``
+        (two echoes that coincide on one receiver leave one peak there). The
+        packing is solved exactly as a small integer programme (HiGHS through
+        :func:`scipy.optimize.milp`); should that fail, greedily by residual.
+        """
+        from scipy.optimize import Bounds, LinearConstraint, milp
+        from scipy.sparse import coo_matrix
+
+        g, m = idx.shape
+        w = 1.0 - res / self.residual_tol_m
+        base = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        det = (idx + base[None, :]).ravel()  # global detection ids, row-major (g, m)
+        uniq, col = np.unique(det, return_inverse=True)
+        d = uniq.size
+        rows = np.concatenate([col, np.arange(d)])
+        cols = np.concatenate([np.repeat(np.arange(g), m), g + np.arange(d)])
+        vals = np.concatenate([np.ones(g * m), -np.ones(d)])
+        A = coo_matrix((vals, (rows, cols)), shape=(d, g + d)).tocsr()
+        cost = np.concatenate([-w, np.full(d, self.share_cost)])
+        try:
+            r = milp(cost, constraints=LinearConstraint(A, -np.inf, 1.0), integrality=np.ones(g + d),
+                     bounds=Bounds(0.0, 1.0), options={"time_limit": 5.0})
+            ok = r.x is not None
+        except (ValueError, RuntimeError):  # pragma: no cover - a solver failure
+            ok = False
+        if ok:
+            return np.flatnonzero(r.x[:g] > 0.5)
+        order = np.argsort(res, kind="stable")
+        used: set[int] = set()
+        pick = []
+        for j in order:
+            ids = set(det[j * m:(j + 1) * m].tolist())
+            if not ids & used:
+                pick.append(j)
+                used |= ids
+        return np.array(pick, dtype=np.int64)
 
     def process(self, window: ArrayLike, transmit_s: float = 0.0, *, frac: float = 0.0,
                 n_data: int | None = None, ping: int = 0) -> tuple[PointMap, tuple[int, ...]]:
@@ -359,14 +449,10 @@ class SonarProcessor:
         """
         times, amps = self.detect(window, frac, n_data)
         det = tuple(int(t.size) for t in times)
-        T, A = self.associate(times, amps)
+        T, A, pts, res, mirror = self.associate(times, amps)
         m = self.geometry.n_sensors
         if T.shape[0] == 0:
             return PointMap.empty(m), det
-        pts, res = solve_round_trip(T, self.geometry, self.c, transmitter_m=self.q,
-                                    method=self.options.method)  # type: ignore[arg-type]
-        ok = np.all(np.isfinite(pts), axis=1) & (res <= self.residual_tol_m)
-        pts, res, T, A = pts[ok], res[ok], T[ok], A[ok]
         v = pts - self.q
         rng = np.linalg.norm(v, axis=1)
         az = np.degrees(np.arctan2(v[:, 1], v[:, 0])) % 360.0
