@@ -303,7 +303,7 @@ def test_cli_sonar_csv_ply_json_plot(files):
     code, out, err = _run(*base, "--out", str(d / "pts.csv"), "--plot", str(d / "map.png"))
     assert code == 0, err
     with open(d / "pts.csv") as fh:
-        assert fh.readline().strip() == ",".join(S.POINT_COLUMNS)
+        assert fh.readline().strip() == ",".join(["id", *S.POINT_COLUMNS, "kind", "surfaces"])
     csv = S.read_points(d / "pts.csv")
     assert len(csv["x_m"]) == 2 * len(truth)
     for k in (0, 1):
@@ -312,7 +312,7 @@ def test_cli_sonar_csv_ply_json_plot(files):
     assert (d / "map.png").stat().st_size > 10_000
     code, _, err = _run(*base, "--out", str(d / "pts.ply"), "--json")
     ply = S.read_points(d / "pts.ply")
-    assert list(ply) == ["x", "y", "z", *S.POINT_COLUMNS]
+    assert list(ply)[:6] == ["x", "y", "z", "nx", "ny", "nz"] and set(S.POINT_COLUMNS) <= set(ply)
     for k in S.POINT_COLUMNS:
         assert np.allclose(ply[k], csv[k], atol=1e-6)
     assert np.array_equal(ply["x"], ply["x_m"])

@@ -74,13 +74,26 @@ from tetraloc.solver import round_trip_times, solve_round_trip
 from ..simulate import simulate_echoes
 from .errors import SonarError
 from .plots import plot_points
-from .points import POINT_COLUMNS, PointMap, read_points, write_points
-from .processor import PingMap, SonarOptions, SonarProcessor, SonarResult, sonar_capture, sonar_file
+from .points import POINT_COLUMNS, POINT_KINDS, PointMap, read_points, write_points
+from .poses import POSE_COLUMNS, Poses, load_poses, quaternion_matrix
+from .processor import (
+    CFAR_CHOICES,
+    PingMap,
+    SonarOptions,
+    SonarProcessor,
+    SonarResult,
+    sonar_capture,
+    sonar_file,
+)
+from .surfaces import Plane, classify_echoes, fit_planes, write_planes
 from .pulses import PULSE_KINDS, PulseCheck, check_pulse, load_pulse, make_pulse, write_pulse
 
 __all__ = [
     "PULSE_KINDS",
     "POINT_COLUMNS",
+    "POINT_KINDS",
+    "POSE_COLUMNS",
+    "CFAR_CHOICES",
     "SonarError",
     "make_pulse",
     "write_pulse",
@@ -100,4 +113,11 @@ __all__ = [
     "write_points",
     "read_points",
     "plot_points",
+    "Poses",
+    "load_poses",
+    "quaternion_matrix",
+    "Plane",
+    "classify_echoes",
+    "fit_planes",
+    "write_planes",
 ]

@@ -26,6 +26,8 @@ from tetraloc.solver import ArrayGeometry, solve_round_trip
 
 from .errors import SonarError
 from .points import PointMap
+from .poses import Poses
+from .surfaces import Plane, classify_echoes, fit_planes
 from .pulses import PulseCheck, check_pulse, load_pulse
 
 __all__ = [
@@ -97,6 +99,9 @@ class SonarOptions:
     residual_tol_m : float, optional
         Largest RMS round-trip residual of an accepted echo, metres (default:
         a quarter of the compressed pulse in space, ``c * width / 4``).
+    poses : Poses, optional
+        The array's pose at each ping (:func:`load_poses`): points and
+        directions are then in the world frame, all pings in one map.
     """
 
     geometry: ArrayGeometry
@@ -115,6 +120,7 @@ class SonarOptions:
     method: str = "farfield"
     transmitter_m: tuple[float, float, float] | None = None
     residual_tol_m: float | None = None
+    poses: Poses | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,9 +147,20 @@ class SonarResult:
     listen_s: float
     min_range_m: float
     max_range_m: float
+    _frame: str = "array"
+
+    @property
+    def frame(self) -> str:
+        """``world`` when poses placed the pings, else ``array``."""
+        return self._frame
+
+    def planes(self, *, include_multipath: bool = False, **kwargs) -> list[Plane]:
+        """Planes fitted to the combined map (:func:`fit_planes`); multipath echoes never make a plane."""
+        return fit_planes(self.points if include_multipath else self.points.surface_map(), **kwargs)
 
     def to_dict(self) -> dict:
         return {
+            "frame": self.frame,
             "fs_hz": self.fs_hz,
             "blank_s": self.blank_s,
             "listen_s": self.listen_s,
@@ -397,12 +414,12 @@ class SonarProcessor:
 
         Each combination is worth ``1 - residual / tol``; a detection
         serves at most one combination, or two at a cost of ``share_cost``
-        (two echoes that coincide on one receiver leave one peak there). The
-        packing is solved exactly as a small integer programme (HiGHS through
-        :func:`scipy.optimize.milp`); should that fail, greedily by residual.
+        (two echoes that coincide on one receiver leave one peak there). Each
+        group of combinations linked by shared detections is packed exactly as
+        a small integer programme (:meth:`_pack`).
         """
-        from scipy.optimize import Bounds, LinearConstraint, milp
         from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
 
         g, m = idx.shape
         w = 1.0 - res / self.residual_tol_m
@@ -410,24 +427,42 @@ class SonarProcessor:
         det = (idx + base[None, :]).ravel()  # global detection ids, row-major (g, m)
         uniq, col = np.unique(det, return_inverse=True)
         d = uniq.size
-        rows = np.concatenate([col, np.arange(d)])
-        cols = np.concatenate([np.repeat(np.arange(g), m), g + np.arange(d)])
-        vals = np.concatenate([np.ones(g * m), -np.ones(d)])
-        A = coo_matrix((vals, (rows, cols)), shape=(d, g + d)).tocsr()
+        inc = coo_matrix((np.ones(g * m), (np.repeat(np.arange(g), m), col)), shape=(g, d)).tocsr()
+        # combinations that share no detection with another are taken as they are; each group of
+        # combinations linked through shared detections is one small packing problem
+        n_comp, lab = connected_components(inc @ inc.T, directed=False)
+        picks = []
+        for c in range(n_comp):
+            mem = np.flatnonzero(lab == c)
+            if mem.size == 1:
+                picks.append(mem)
+                continue
+            picks.append(mem[self._pack(inc[mem], w[mem], res[mem])])
+        return np.sort(np.concatenate(picks)) if picks else np.zeros(0, dtype=np.int64)
+
+    def _pack(self, inc, w, res) -> NDArray[np.int64]:
+        """Exact weighted packing of one group (HiGHS through :func:`scipy.optimize.milp`); greedy if that fails."""
+        from scipy.optimize import Bounds, LinearConstraint, milp
+        from scipy.sparse import hstack, identity
+
+        keep = np.asarray(inc.sum(axis=0)).ravel() > 0
+        inc = inc[:, keep]
+        g, d = inc.shape
+        A = hstack([inc.T, -identity(d)]).tocsr()
         cost = np.concatenate([-w, np.full(d, self.share_cost)])
         try:
             r = milp(cost, constraints=LinearConstraint(A, -np.inf, 1.0), integrality=np.ones(g + d),
-                     bounds=Bounds(0.0, 1.0), options={"time_limit": 5.0})
-            ok = r.x is not None
+                     bounds=Bounds(0.0, 1.0), options={"time_limit": 0.25})
+            if r.x is not None:
+                return np.flatnonzero(r.x[:g] > 0.5)
         except (ValueError, RuntimeError):  # pragma: no cover - a solver failure
-            ok = False
-        if ok:
-            return np.flatnonzero(r.x[:g] > 0.5)
+            pass
+        det = inc.tocsr()
         order = np.argsort(res, kind="stable")
         used: set[int] = set()
         pick = []
         for j in order:
-            ids = set(det[j * m:(j + 1) * m].tolist())
+            ids = set(det[j].indices.tolist())
             if not ids & used:
                 pick.append(j)
                 used |= ids
@@ -458,8 +493,11 @@ class SonarProcessor:
         az = np.degrees(np.arctan2(v[:, 1], v[:, 0])) % 360.0
         el = np.degrees(np.arcsin(np.clip(v[:, 2] / np.maximum(rng, 1e-300), -1.0, 1.0)))
         strength = 20.0 * np.log10(np.maximum(A.mean(axis=1), 1e-300))
+        u = v / np.maximum(rng, 1e-300)[:, None]
+        kind, sur = classify_echoes(pts, mirror, self.q)
         pm = PointMap(pts[:, 0].copy(), pts[:, 1].copy(), pts[:, 2].copy(), rng, az, el, strength,
-                      transmit_s + T.mean(axis=1), np.full(rng.size, int(ping), dtype=np.int64), T, res)
+                      transmit_s + T.mean(axis=1), np.full(rng.size, int(ping), dtype=np.int64), T, res,
+                      dir_x=u[:, 0], dir_y=u[:, 1], dir_z=u[:, 2], kind=kind, surfaces=sur)
         return pm, det
 
 
@@ -544,6 +582,7 @@ def _result(proc: SonarProcessor, pings: list[PingMap], warnings: list[str], max
     return SonarResult(
         pings=pings, points=pts, check=proc.check, warnings=w, fs_hz=proc.fs, blank_s=proc.blank_s,
         listen_s=proc.listen_s, min_range_m=0.5 * proc.c * proc.blank_s, max_range_m=max_range,
+        _frame="world" if proc.options.poses is not None else "array",
     )
 
 
@@ -593,6 +632,9 @@ def _one_ping(proc: SonarProcessor, win: NDArray, m: int, t_tx: float, frac: flo
         return PingMap(m, t_tx, (0,) * proc.geometry.n_sensors, PointMap.empty(proc.geometry.n_sensors),
                        "skipped: NaN or infinite samples in the listening window")
     pts, det = proc.process(win, t_tx, frac=frac, n_data=win.shape[0], ping=m)
+    if proc.options.poses is not None:
+        R, pos = proc.options.poses.at(t_tx)
+        pts = pts.transformed(R, pos)
     return PingMap(m, t_tx, det, pts)
 
 
