@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+import scipy.fft as sfft
 from numpy.typing import ArrayLike, NDArray
 from scipy.signal import find_peaks
 
@@ -121,6 +122,7 @@ class SonarOptions:
     transmitter_m: tuple[float, float, float] | None = None
     residual_tol_m: float | None = None
     poses: Poses | None = None
+    resolve: bool = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -184,6 +186,24 @@ def _tx(geometry: ArrayGeometry, transmitter_m) -> NDArray[np.float64]:
         return solver.transmitter_position(geometry, transmitter_m)
     except InputError as exc:
         raise SonarError(str(exc)) from None
+
+
+def _shifted_acf(pulse: NDArray[np.float64], steps: int) -> tuple[int, NDArray[np.complex128]]:
+    """Analytic autocorrelation of the pulse (peak 1) at lags -L..L shifted by 0, 1/steps, .., 1 sample."""
+    L = pulse.size
+    nf = int(sfft.next_fast_len(4 * L + 4))
+    P = sfft.fft(pulse, nf)
+    H = (P * np.conj(P)).real / float(np.dot(pulse, pulse))
+    H[1:(nf + 1) // 2] *= 2.0
+    H[(nf + 1) // 2:] = 0.0
+    if nf % 2 == 0:
+        H[nf // 2] = (P[nf // 2] * np.conj(P[nf // 2])).real / float(np.dot(pulse, pulse))
+    f = sfft.fftfreq(nf)
+    tab = np.empty((steps + 1, 2 * L + 1), dtype=np.complex128)
+    for s in range(steps + 1):
+        a = sfft.ifft(H * np.exp(-2j * np.pi * f * (s / steps)))
+        tab[s] = np.concatenate([a[nf - L:], a[:L + 1]])
+    return L, tab
 
 
 # -- the processor ------------------------------------------------------------------------------
@@ -258,8 +278,17 @@ class SonarProcessor:
         self.pinv = np.linalg.pinv(g.centred_m)  # (3, M)
         self.residual_tol_m = (float(o.residual_tol_m) if o.residual_tol_m is not None
                                else 0.25 * c * self.width_s)
-        self.max_candidates = 2_000_000
-        self.share_cost = 0.5
+        self.max_candidates = 50_000
+        self.max_pack = 3_000
+        self.share_cost = 0.2
+        self.max_echoes = 400
+        self.clean_sweeps = 2
+        # what a subtraction leaves of an echo (the pulse as received is never exactly the template):
+        # nothing weaker than this beside a subtracted echo is taken for an echo
+        self.clean_floor = 10.0 ** (-14.0 / 20.0)
+        self._tab_steps = 32
+        self._tab_half, self._tab = _shifted_acf(p, self._tab_steps)
+        self._fit_half = max(1, int(math.ceil(0.5 * self.width_n)))
         self.sidelobe_factor = 10.0 ** (float(o.sidelobe_margin_db) / 20.0)
         self.floor_factor = 10.0 ** (-float(o.dynamic_range_db) / 10.0)
         self._lags = np.arange(self.n)
@@ -296,6 +325,14 @@ class SonarProcessor:
                                      valid=np.broadcast_to(valid[:, None], pw.shape),
                                      cells_per_independent=self.width_n, censor_passes=self.options.censor_passes)
             thr = np.maximum(thr, floor[None, :])
+        times, amps = [], []
+        if self.options.resolve:
+            for k in range(m):
+                t_k, a_k = self._clean(z[:, k], valid, np.sqrt(thr[:, k]), nd - self.pulse.size)
+                order = np.argsort(t_k)
+                times.append((t_k[order] - frac) / self.fs)
+                amps.append(a_k[order])
+            return times, amps
         dist = max(1, int(round(self.width_n)))
         idx_all, ch_all = [], []
         for k in range(m):
@@ -306,7 +343,6 @@ class SonarProcessor:
         idx = np.concatenate(idx_all)
         ch = np.concatenate(ch_all)
         pos, height = dsp.refine_peaks(z, idx, ch, center_cycles_per_sample=self.fc_norm)
-        times, amps = [], []
         for k in range(m):
             sel = ch == k
             t_k, a_k = self._drop_sidelobes(pos[sel], height[sel])
@@ -314,6 +350,99 @@ class SonarProcessor:
             times.append((t_k[order] - frac) / self.fs)
             amps.append(a_k[order])
         return times, amps
+
+    def _template(self, tau: float) -> tuple[int, NDArray[np.complex128]]:
+        """First lag and values of a unit echo's analytic correlation arriving at fractional sample ``tau``."""
+        n0 = int(math.floor(tau))
+        u = (tau - n0) * self._tab_steps
+        s0 = min(int(u), self._tab_steps - 1)
+        a = u - s0
+        return n0 - self._tab_half, (1.0 - a) * self._tab[s0] + a * self._tab[s0 + 1]
+
+    def _subtract(self, r: NDArray[np.complex128], tau: float, h: complex, sign: float = -1.0) -> None:
+        lo, tpl = self._template(tau)
+        a, b = max(lo, 0), min(lo + tpl.size, r.size)
+        if b > a:
+            r[a:b] += sign * h * tpl[a - lo:b - lo]
+
+    def _fit_one(self, r: NDArray[np.complex128], n0: int) -> tuple[float, complex]:
+        """Sub-sample time and complex amplitude of the echo whose envelope peaks near sample ``n0`` of ``r``."""
+        pos, _ = dsp.refine_peaks(r[:, None], [n0], [0], center_cycles_per_sample=self.fc_norm)
+        tau = float(pos[0])
+        lo, tpl = self._template(tau)
+        w = self._fit_half
+        c = int(round(tau)) - lo
+        seg_lo, seg_hi = max(c - w, 0, -lo), min(c + w + 1, tpl.size, r.size - lo)
+        t = tpl[seg_lo:seg_hi]
+        h = complex(np.vdot(t, r[lo + seg_lo:lo + seg_hi]) / max(float(np.vdot(t, t).real), 1e-300))
+        return tau, h
+
+    def _clean(self, z: NDArray[np.complex128], valid: NDArray[np.bool_], thr: NDArray[np.float64], n_full: int):
+        """Echoes of one receiver by successive subtraction (CLEAN) of the compressed pulse.
+
+        The strongest envelope peak above ``thr`` (and above ``clean_floor`` times any echo already
+        subtracted within the pulse length of it) is timed (:func:`dsp.refine_peaks`), its complex
+        amplitude fitted on the main lobe, and the whole compressed pulse (main lobe and range
+        sidelobes, at that fractional delay) subtracted; repeated until no peak is left. Then every
+        echo is timed again with all the others subtracted, so that two echoes closer than the
+        pulse's resolution do not pull each other's peaks. Sidelobes never become detections, and
+        an echo hidden beside a stronger one is found once that one is removed. Echoes that the
+        end of the data cuts (after lag ``n_full``) do not match the template: there, what is left
+        gives at most one echo per pulse length, at its envelope peak.
+        """
+        r = z.copy()
+        e_valid = valid.copy()
+        tail = valid.copy()
+        e_valid[max(n_full, 0):] = False
+        tail[:max(n_full, 0)] = False
+        lim = np.array(thr, dtype=np.float64)
+        L = self._tab_half
+        taus: list[float] = []
+        hs: list[complex] = []
+        for _ in range(self.max_echoes):
+            e = np.where(e_valid, np.abs(r), 0.0)
+            n0 = int(np.argmax(e))
+            if e[n0] <= lim[n0]:
+                break
+            tau, h = self._fit_one(r, n0)
+            if not math.isfinite(tau) or abs(h) == 0:
+                e_valid[n0] = False
+                continue
+            self._subtract(r, tau, h)
+            c = int(round(tau))
+            seg = lim[max(0, c - L):c + L + 1]
+            np.maximum(seg, self.clean_floor * abs(h), out=seg)
+            j = next((i for i, t in enumerate(taus) if abs(t - tau) < 0.5), None)
+            if j is not None:  # the remainder of an echo already taken: one echo
+                self._subtract(r, taus[j], hs[j], +1.0)
+                self._subtract(r, tau, h, +1.0)
+                tau2, h2 = self._fit_one(r, int(round(taus[j])))
+                self._subtract(r, tau2, h2)
+                taus[j], hs[j] = tau2, h2
+                e_valid[max(0, int(round(tau2)) - 1):int(round(tau2)) + 2] = False
+                continue
+            taus.append(tau)
+            hs.append(h)
+        for _ in range(self.clean_sweeps):
+            for i in np.argsort(-np.abs(np.array(hs))):
+                self._subtract(r, taus[i], hs[i], +1.0)
+                n0 = int(np.clip(round(taus[i]), 0, r.size - 1))
+                tau, h = self._fit_one(r, n0)
+                if math.isfinite(tau) and abs(tau - taus[i]) < 0.5 * self.width_n + 1.0:
+                    taus[i], hs[i] = tau, h
+                self._subtract(r, taus[i], hs[i])
+        amps = [abs(h) for h in hs]
+        if np.any(tail):
+            e = np.where(tail, np.abs(r), 0.0)
+            pk, _ = find_peaks(e, height=lim, distance=max(1, self.pulse.size))
+            if pk.size:
+                pos, hgt = dsp.refine_peaks(r[:, None], pk, np.zeros(pk.size, dtype=np.int64),
+                                            center_cycles_per_sample=self.fc_norm)
+                taus += [float(v) for v in pos]
+                amps += [float(v) for v in hgt]
+        if not taus:
+            return np.zeros(0), np.zeros(0)
+        return np.array(taus), np.array(amps)
 
     def _drop_sidelobes(self, pos, h):
         """Drop peaks that a stronger kept peak's range sidelobes explain (greedy, strongest first)."""
@@ -335,8 +464,10 @@ class SonarProcessor:
                 keep[j] = False
         return pos[keep], h[keep]
 
-    def candidates(self, times) -> NDArray[np.int64]:
+    def candidates(self, times) -> NDArray[np.int64] | None:
         """Every combination of one detection per receiver that obeys the pairwise transit bounds: (N, M) indices.
+
+        None when there would be more than ``max_candidates`` of them.
 
         Built receiver by receiver: a partial combination admits on receiver k
         only the detections inside the intersection of its members' windows
@@ -357,10 +488,7 @@ class SonarProcessor:
             b = np.searchsorted(tk, hi, "right")
             cnt = np.maximum(b - a, 0)
             if cnt.sum() > self.max_candidates:
-                raise SonarError(
-                    f"{int(cnt.sum())} admissible echo combinations in one ping (more than {self.max_candidates}): "
-                    "the detections are too dense; raise --pfa's strictness (a smaller --pfa) or lower "
-                    "--dynamic-range-db")
+                return None
             rep = np.repeat(np.arange(cur.shape[0]), cnt)
             off = np.arange(rep.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
             cur = np.hstack([cur[rep], (a[rep] + off)[:, None]])
@@ -390,6 +518,11 @@ class SonarProcessor:
         m = len(times)
         empty = (np.zeros((0, m)), np.zeros((0, m)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=bool))
         idx = self.candidates(times)
+        while idx is None:  # too dense (a wrong pulse, clutter): keep the stronger detections
+            keep = [np.sort(np.argsort(-a, kind="stable")[: max(1, int(0.8 * a.size))]) for a in amps]
+            times = [t[k] for t, k in zip(times, keep, strict=True)]
+            amps = [a[k] for a, k in zip(amps, keep, strict=True)]
+            idx = self.candidates(times)
         if idx.shape[0] == 0:
             return empty
         T = np.stack([times[k][idx[:, k]] for k in range(m)], axis=1)
@@ -430,10 +563,13 @@ class SonarProcessor:
         inc = coo_matrix((np.ones(g * m), (np.repeat(np.arange(g), m), col)), shape=(g, d)).tocsr()
         # combinations that share no detection with another are taken as they are; each group of
         # combinations linked through shared detections is one small packing problem
-        n_comp, lab = connected_components(inc @ inc.T, directed=False)
+        graph = coo_matrix((np.ones(g * m), (np.repeat(np.arange(g), m), g + col)), shape=(g + d, g + d))
+        _, lab_all = connected_components(graph, directed=False)
+        lab = lab_all[:g]
         picks = []
-        for c in range(n_comp):
-            mem = np.flatnonzero(lab == c)
+        for mem in np.split(np.argsort(lab, kind="stable"), np.flatnonzero(np.diff(np.sort(lab))) + 1):
+            if mem.size == 0:
+                continue
             if mem.size == 1:
                 picks.append(mem)
                 continue
@@ -443,12 +579,24 @@ class SonarProcessor:
     def _pack(self, inc, w, res) -> NDArray[np.int64]:
         """Exact weighted packing of one group (HiGHS through :func:`scipy.optimize.milp`); greedy if that fails."""
         from scipy.optimize import Bounds, LinearConstraint, milp
-        from scipy.sparse import hstack, identity
+        from scipy.sparse import coo_matrix, hstack, identity, vstack
 
         keep = np.asarray(inc.sum(axis=0)).ravel() > 0
         inc = inc[:, keep]
         g, d = inc.shape
+        if g > self.max_pack:
+            return self._greedy(inc, res)
         A = hstack([inc.T, -identity(d)]).tocsr()
+        # two echoes may coincide on one receiver, never on two: combinations sharing two or more
+        # detections exclude each other
+        ov = (inc @ inc.T).tocoo()
+        two = (ov.data >= 2) & (ov.row < ov.col)
+        if np.any(two):
+            k = int(two.sum())
+            pr = coo_matrix((np.ones(2 * k), (np.repeat(np.arange(k), 2),
+                                               np.column_stack([ov.row[two], ov.col[two]]).ravel())),
+                            shape=(k, g + d))
+            A = vstack([A, pr]).tocsr()
         cost = np.concatenate([-w, np.full(d, self.share_cost)])
         try:
             r = milp(cost, constraints=LinearConstraint(A, -np.inf, 1.0), integrality=np.ones(g + d),
@@ -457,6 +605,11 @@ class SonarProcessor:
                 return np.flatnonzero(r.x[:g] > 0.5)
         except (ValueError, RuntimeError):  # pragma: no cover - a solver failure
             pass
+        return self._greedy(inc, res)
+
+    @staticmethod
+    def _greedy(inc, res) -> NDArray[np.int64]:
+        """Smallest residual first, each combination only if its detections are still free."""
         det = inc.tocsr()
         order = np.argsort(res, kind="stable")
         used: set[int] = set()
