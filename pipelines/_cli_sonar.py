@@ -92,30 +92,35 @@ def _cmd_pulse(args) -> int:
 
 # -- tetraloc sonar -----------------------------------------------------------------------
 POINT_TABLE_HEADER = (f"{'ping':>4} {'time_s':>10} {'range_m':>9} {'az_deg':>8} {'el_deg':>7} {'x_m':>8} {'y_m':>8} "
-                      f"{'z_m':>8} {'dB':>7}")
+                      f"{'z_m':>8} {'dB':>7} kind")
 
 
 def format_point_row(rec: dict) -> str:
     return (f"{rec['ping']:4d} {rec['time_s']:10.6f} {rec['range_m']:9.4f} {rec['azimuth_deg']:8.2f} "
             f"{rec['elevation_deg']:7.2f} {rec['x_m']:8.3f} {rec['y_m']:8.3f} {rec['z_m']:8.3f} "
-            f"{rec['strength_db']:7.1f}")
+            f"{rec['strength_db']:7.1f}" + (f" {rec['kind']}" if "kind" in rec else "")
+            + (" via " + "+".join(str(v) for v in rec["surfaces"]) if rec.get("surfaces") else ""))
 
 
 def add_sonar(sub) -> None:
-    from tetraloc.dsp import CFAR_MODES
+    from .sonar import CFAR_CHOICES
 
     p = sub.add_parser(
         "sonar",
         help="pulse echoes of a capture into a 3D point map (spherical sonar, paper Section 3.6)",
         description="Spherical sonar: a transmitter at the array centroid sent PULSE at sample 0 of CAPTURE (or "
                     "--t0-s; every --period-s for several pings). Each receiver is matched-filtered against the "
-                    "pulse, the direct blast blanked, echoes detected with a CFAR threshold and associated across "
-                    "the four receivers within the array's transit time; the direction comes from the solver and "
-                    "the range from the exact round-trip geometry. One point per echo: CSV or PLY with x_m, y_m, "
-                    "z_m, range_m, azimuth_deg, elevation_deg, strength_db, time_s.",
+                    "pulse, the direct blast blanked, echoes found on each receiver by successive subtraction of "
+                    "the compressed pulse, and the combinations of one arrival per receiver that fit the "
+                    "round-trip geometry (a flat surface's mirror image, or a point reflector) chosen so that "
+                    "they explain the detections best, however the echoes of different walls interleave. One "
+                    "point per echo: CSV or PLY with x_m, y_m, z_m, range_m, azimuth_deg, elevation_deg, "
+                    "strength_db, time_s, ping, the echo direction, kind (surface, point, multipath) and the "
+                    "surfaces a multipath echo went over.",
         epilog="time_s is the capture time of the echo (transmit instant + mean round-trip time); strength_db "
                "the received echo amplitude in dB re the pulse file's amplitude. With several pings, --out "
-               "holds all of them and OUT_pingNNN.EXT each one.",
+               "holds all of them and OUT_pingNNN.EXT each one. With --poses the points are in the world "
+               "frame and all pings make one map; --planes fits planes to it (multipath echoes left out).",
     )
     p.add_argument("capture", metavar="CAPTURE", help="4-channel sound file (WAV, FLAC, ...)")
     p.add_argument("--pulse", required=True, metavar="PULSE.wav",
@@ -134,9 +139,18 @@ def add_sonar(sub) -> None:
     p.add_argument("--period-s", type=_number("seconds", positive=True),
                    help="ping repetition period: one map per ping and a combined one")
     p.add_argument("--pfa", type=_number("probability", positive=True), default=1e-6,
-                   help="CFAR false-alarm probability per resolution cell (default 1e-6)")
-    p.add_argument("--cfar", choices=CFAR_MODES, default="ca",
-                   help="CFAR noise estimate: cell averaging (default), greatest-of, smallest-of")
+                   help="false-alarm probability per resolution cell of each receiver's detection (default 1e-6)")
+    p.add_argument("--cfar", choices=CFAR_CHOICES, default="off",
+                   help="off (default): threshold on the noise floor; ca, go, so: a CFAR on top (cell averaging, "
+                        "greatest-of, smallest-of) for clutter; in a room its training cells hold other echoes")
+    p.add_argument("--poses", metavar="poses.csv",
+                   help="the array's pose at each ping: CSV time_s,x_m,y_m,z_m,qw,qx,qy,qz (quaternion rotating "
+                        "the array frame into the world frame); points then in the world frame, one merged map")
+    p.add_argument("--planes", metavar="planes.csv",
+                   help="fit planes to the map (from the surface points and their echo directions) and write "
+                        "them: nx,ny,nz,offset_m,rms_m,n_points,pings")
+    p.add_argument("--multipath-in-map", action="store_true",
+                   help="let multipath echoes into the plot (never into --planes); --out always holds them")
     p.add_argument("--dynamic-range-db", type=_number("dB", positive=True), default=60.0,
                    help="ignore echoes weaker than this below the strongest (default 60)")
     p.add_argument("--out", metavar="points.csv|points.ply", help="write the points as CSV or PLY")
@@ -153,7 +167,7 @@ def _ping_path(out: str, index: int) -> str:
 
 def _cmd_sonar(args) -> int:
     from .cli import CliError, dump_json
-    from .sonar import SonarOptions, plot_points, sonar_file, write_points
+    from .sonar import SonarOptions, load_poses, plot_points, sonar_file, write_planes, write_points
 
     if args.pfa >= 1:
         raise CliError(f"--pfa must be a probability below 1; got {args.pfa:g}")
@@ -164,12 +178,14 @@ def _cmd_sonar(args) -> int:
         parent = os.path.dirname(os.path.abspath(args.out))
         if not os.path.isdir(parent):
             raise CliError(f"--out {args.out!r}: directory {parent!r} does not exist")
+    poses = load_poses(args.poses) if args.poses else None
     opts = SonarOptions(
         geometry=solver.load_array(args.array), speed_m_s=args.speed_m_s, blank_s=args.blank_s,
         max_range_m=args.max_range_m, t0_s=args.t0_s, period_s=args.period_s, pfa=args.pfa, cfar=args.cfar,
-        dynamic_range_db=args.dynamic_range_db,
+        dynamic_range_db=args.dynamic_range_db, poses=poses,
     )
     res = sonar_file(args.capture, args.pulse, opts)
+    planes = res.planes() if (args.planes or args.plot) else []
     for w in res.warnings:
         print(f"tetraloc: warning: {w}", file=sys.stderr)
     recs = res.points.records()
@@ -177,6 +193,8 @@ def _cmd_sonar(args) -> int:
         d = res.to_dict()
         d["capture"] = args.capture
         d["pulse"] = args.pulse
+        if args.planes:
+            d["planes"] = [pl.to_dict() for pl in planes]
         print(dump_json(d))
     else:
         print(POINT_TABLE_HEADER)
@@ -192,9 +210,20 @@ def _cmd_sonar(args) -> int:
                 wrote.append(path)
         print(f"wrote {wrote[0]}" + (f" and {len(wrote) - 1} per-ping maps" if len(wrote) > 1 else ""),
               file=sys.stderr)
+    if args.planes:
+        write_planes(args.planes, planes)
+        print(f"wrote {args.planes}: {len(planes)} plane(s)", file=sys.stderr)
+        for pl in planes:
+            n = pl.normal
+            print(f"  plane n=({n[0]:+.3f},{n[1]:+.3f},{n[2]:+.3f}) offset {pl.offset_m:.3f} m, RMS "
+                  f"{pl.rms_m * 100:.2f} cm, {pl.n_points} point(s) from {pl.pings} ping(s)", file=sys.stderr)
     if args.plot:
-        plot_points(res.points, args.plot, opts.geometry, title=os.path.basename(args.capture))
+        shown = res.points if args.multipath_in_map else res.points.surface_map()
+        plot_points(shown, args.plot, opts.geometry if poses is None else None,
+                    title=os.path.basename(args.capture), planes=planes,
+                    poses=poses.position_m if poses is not None else None)
         print(f"wrote {args.plot}", file=sys.stderr)
+    n_mp = int((res.points.kind == "multipath").sum())
     print(f"{len(res.pings)} ping(s) at {res.fs_hz:g} Hz, ranges {res.min_range_m:.3g}..{res.max_range_m:.3g} m: "
-          f"{len(res.points)} points", file=sys.stderr)
+          f"{len(res.points)} points ({n_mp} multipath), {res.frame} frame", file=sys.stderr)
     return 0

@@ -179,7 +179,8 @@ def make_room(
     diag = float(np.linalg.norm(dims))
     listen = listen_s if listen_s is not None else min(period_s, 2.0 * diag / speed_m_s + 0.01)
     n_ping = int(round(period_s * fs_hz)) if n_p > 1 else int(round(listen * fs_hz))
-    x = np.zeros((n_ping * (n_p - 1) + int(round(listen * fs_hz)) + 200, 4))
+    # one listening window a ping, and no room for a further ping without a pose
+    x = np.zeros((n_ping * n_p if n_p > 1 else n_ping + 200, 4))
     t0 = 0.0
     for m in range(n_p):
         R = rotation(quats[m])

@@ -10,12 +10,35 @@ from tetraloc.solver import ArrayGeometry
 
 from .errors import SonarError
 from .points import PointMap
+from .surfaces import Plane
 
 __all__ = ["plot_points"]
 
 
-def plot_points(points: PointMap, path: str, geometry: ArrayGeometry | None = None, title: str = "") -> None:
-    """The points in 3D and as a top view (x-y), coloured by strength; the receivers as black triangles."""
+def _plane_patch(pl: Plane, xyz: np.ndarray) -> np.ndarray:
+    """Corners (5, 3; closed) of a rectangle of the plane around its points (at least 0.5 m a side)."""
+    n = np.asarray(pl.normal, dtype=np.float64)
+    a = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    pts = xyz if xyz.shape[0] else np.zeros((1, 3))
+    c = pts.mean(axis=0)
+    c = c - (float(n @ c) - pl.offset_m) * n
+    ua, ub = (pts - c) @ a, (pts - c) @ b
+    ha = max(0.25, 0.5 * float(np.ptp(ua)) + 0.15)
+    hb = max(0.25, 0.5 * float(np.ptp(ub)) + 0.15)
+    ca, cb = 0.5 * (ua.max() + ua.min()), 0.5 * (ub.max() + ub.min())
+    corners = [(-1, -1), (1, -1), (1, 1), (-1, 1), (-1, -1)]
+    return np.array([c + (ca + sa * ha) * a + (cb + sb * hb) * b for sa, sb in corners])
+
+
+def plot_points(points: PointMap, path: str, geometry: ArrayGeometry | None = None, title: str = "",
+                planes: list[Plane] | None = None, poses: np.ndarray | None = None) -> None:
+    """The points in 3D and as a top view (x-y), coloured by strength; the receivers as black triangles.
+
+    ``planes`` (:func:`fit_planes`) are drawn as rectangles around their points; ``poses`` (P, 3)
+    array positions (a moving array) as a black path.
+    """
     try:
         import matplotlib
 
@@ -33,6 +56,21 @@ def plot_points(points: PointMap, path: str, geometry: ArrayGeometry | None = No
         sc = a3.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], **kw)
         a2.scatter(xyz[:, 0], xyz[:, 1], **kw)
         fig.colorbar(sc, ax=[a3, a2], label="strength (dB re pulse)", shrink=0.8)
+    ids = {int(v): i for i, v in enumerate(np.asarray(points.id))}
+    for j, pl in enumerate(planes or []):
+        rows = [ids[i] for i in pl.point_ids if i in ids]
+        corners = _plane_patch(pl, xyz[rows] if rows else np.zeros((0, 3)))
+        col = f"C{j % 10}"
+        a3.plot(corners[:, 0], corners[:, 1], corners[:, 2], color=col, lw=1.2)
+        a2.plot(corners[:, 0], corners[:, 1], color=col, lw=1.0, alpha=0.7,
+                label=f"plane {j}: RMS {pl.rms_m * 100:.1f} cm" if j < 8 else None)
+    if poses is not None and len(poses):
+        pp = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+        a3.plot(pp[:, 0], pp[:, 1], pp[:, 2], "k.-", ms=3, lw=0.8)
+        a2.plot(pp[:, 0], pp[:, 1], "k.-", ms=3, lw=0.8, label="array path")
+        xyz = np.vstack([xyz, pp])
+    if planes or poses is not None:
+        a2.legend(loc="upper right", fontsize=7)
     if geometry is not None:
         g = geometry.positions_m
         a3.scatter(g[:, 0], g[:, 1], g[:, 2], c="k", marker="^", s=20)

@@ -281,6 +281,7 @@ class SonarProcessor:
         self.max_candidates = 50_000
         self.max_pack = 3_000
         self.share_cost = 0.2
+        self.max_share = 1
         self.max_echoes = 400
         self.clean_sweeps = 2
         # what a subtraction leaves of an echo (the pulse as received is never exactly the template):
@@ -600,7 +601,8 @@ class SonarProcessor:
         cost = np.concatenate([-w, np.full(d, self.share_cost)])
         try:
             r = milp(cost, constraints=LinearConstraint(A, -np.inf, 1.0), integrality=np.ones(g + d),
-                     bounds=Bounds(0.0, 1.0), options={"time_limit": 0.25})
+                     bounds=Bounds(0.0, np.concatenate([np.ones(g), np.full(d, float(self.max_share))])),
+                     options={"time_limit": 0.25})
             if r.x is not None:
                 return np.flatnonzero(r.x[:g] > 0.5)
         except (ValueError, RuntimeError):  # pragma: no cover - a solver failure

@@ -11,7 +11,8 @@ in order of range: one whose image is, within ``max(abs_tol_m, rel_tol *
 (not the last one that image went over) is ``multipath`` and records the
 surfaces; otherwise an echo that fits the flat-surface model is a new
 ``surface`` (its plane: through f, normal along f - q) and one that fits the
-point model better a ``point``. This finds the paths between opposite walls
+point model better a ``point`` (whose plane serves as a mirror all the same:
+far away the two models fit alike). This finds the paths between opposite walls
 (the mirror of a wall's image through the opposite wall) as well as the
 corner paths of two adjacent walls (the sum of their two image vectors).
 
@@ -91,14 +92,14 @@ def classify_echoes(
             kind[i] = "multipath"
             sur[i, : min(2, len(hit))] = hit[:2]
             known.append((img[i], hit))
-        elif mir[i]:
-            kind[i] = "surface"
+        else:
+            # far away the two echo models fit alike: an echo the point model fitted a little better may
+            # still be a surface's, and serves as a mirror for the echoes after it
+            kind[i] = "surface" if mir[i] else "point"
             v = p[i] - q
             nrm = v / max(float(np.linalg.norm(v)), 1e-300)
             planes.append((int(i), nrm, float(nrm @ p[i])))
             known.append((img[i], (int(i),)))
-        else:
-            kind[i] = "point"
     return kind, sur
 
 
