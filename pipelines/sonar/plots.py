@@ -36,8 +36,9 @@ def plot_points(points: PointMap, path: str, geometry: ArrayGeometry | None = No
                 planes: list[Plane] | None = None, poses: np.ndarray | None = None) -> None:
     """The points in 3D and as a top view (x-y), coloured by strength; the receivers as black triangles.
 
-    ``planes`` (:func:`fit_planes`) are drawn as rectangles around their points; ``poses`` (P, 3)
-    array positions (a moving array) as a black path.
+    ``planes`` (:func:`fit_planes`) are drawn as rectangles around their points (in a merged map
+    those that more than one echo supports, at most ten); ``poses`` (P, 3) array positions (a moving
+    array) as a black path.
     """
     try:
         import matplotlib
@@ -57,19 +58,23 @@ def plot_points(points: PointMap, path: str, geometry: ArrayGeometry | None = No
         a2.scatter(xyz[:, 0], xyz[:, 1], **kw)
         fig.colorbar(sc, ax=[a3, a2], label="strength (dB re pulse)", shrink=0.8)
     ids = {int(v): i for i, v in enumerate(np.asarray(points.id))}
-    for j, pl in enumerate(planes or []):
+    shown = list(planes or [])
+    if any(pl.n_points > 1 for pl in shown):  # a merged map: the planes that several echoes support
+        shown = [pl for pl in shown if pl.n_points > 1]
+    shown = sorted(shown, key=lambda pl: -pl.n_points)[:10]
+    for j, pl in enumerate(shown):
         rows = [ids[i] for i in pl.point_ids if i in ids]
         corners = _plane_patch(pl, xyz[rows] if rows else np.zeros((0, 3)))
         col = f"C{j % 10}"
         a3.plot(corners[:, 0], corners[:, 1], corners[:, 2], color=col, lw=1.2)
         a2.plot(corners[:, 0], corners[:, 1], color=col, lw=1.0, alpha=0.7,
-                label=f"plane {j}: RMS {pl.rms_m * 100:.1f} cm" if j < 8 else None)
+                label=f"plane {j}: {pl.n_points} pts, RMS {pl.rms_m * 100:.1f} cm")
     if poses is not None and len(poses):
         pp = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
         a3.plot(pp[:, 0], pp[:, 1], pp[:, 2], "k.-", ms=3, lw=0.8)
         a2.plot(pp[:, 0], pp[:, 1], "k.-", ms=3, lw=0.8, label="array path")
         xyz = np.vstack([xyz, pp])
-    if planes or poses is not None:
+    if shown or poses is not None:
         a2.legend(loc="upper right", fontsize=7)
     if geometry is not None:
         g = geometry.positions_m

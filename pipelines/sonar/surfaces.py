@@ -126,7 +126,10 @@ def fit_planes(
     offset_tol_m: float = 0.1,
     min_points: int = 1,
 ) -> list[Plane]:
-    """Planes of a (merged) map from its surface points and their echo directions; see the module docstring."""
+    """Planes of a (merged) map from its surface points and their echo directions; see the module docstring.
+
+    Returned best supported (most points) first.
+    """
     sel = np.flatnonzero(np.asarray(points.kind) == "surface")
     if sel.size == 0:
         return []
@@ -156,6 +159,7 @@ def fit_planes(
         ids = tuple(int(v) for v in np.asarray(points.id)[sel][member])
         out.append(Plane(tuple(float(v) for v in n0), float(d0), float(np.sqrt(np.mean(dist * dist))),
                          int(member.sum()), ids, int(np.unique(np.asarray(points.ping)[sel][member]).size)))
+    out.sort(key=lambda pl: -pl.n_points)  # best supported first (stable: strongest first among equals)
     return out
 
 
