@@ -27,6 +27,7 @@ Peak times
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Literal
 
@@ -303,6 +304,17 @@ def _kaiser_sinc(x: NDArray[np.float64], half: int, beta: float = 8.0) -> NDArra
     return np.sinc(x) * np.i0(beta * np.sqrt(1.0 - r * r)) / np.i0(beta)
 
 
+@functools.lru_cache(maxsize=8)
+def _interp_kernel(half: int, oversample: int) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """The fine grid, the transposed interpolation kernel (T, G) and the taps of :func:`refine_peaks`."""
+    taps = np.arange(-half, half + 1)
+    grid = np.arange(-oversample, oversample + 1) / oversample
+    kt = np.ascontiguousarray(_kaiser_sinc(grid[:, None] - taps[None, :], half).T)
+    kt.flags.writeable = False
+    grid.flags.writeable = False
+    return grid, kt, taps
+
+
 def refine_peaks(
     z: ArrayLike,
     index: ArrayLike,
@@ -348,14 +360,11 @@ def refine_peaks(
     if np.any((idx < 0) | (idx >= n)) or np.any((ch < 0) | (ch >= zz.shape[1])):
         raise InputError("peak index or channel outside the block")
     H, os_ = int(half_taps), int(oversample)
-    taps = np.arange(-H, H + 1)
-    grid = np.arange(-os_, os_ + 1) / os_
-    kern = _kaiser_sinc(grid[:, None] - taps[None, :], H)  # (G, T)
+    grid, kt, taps = _interp_kernel(H, os_)
     pos = idx[:, None] + taps[None, :]
     inside = (pos >= 0) & (pos < n)
     seg = np.where(inside, zz[np.clip(pos, 0, n - 1), ch[:, None]], 0.0)
     seg = seg * np.exp(-2j * np.pi * float(center_cycles_per_sample) * taps)[None, :]
-    kt = kern.T
     mag = np.abs((seg.real @ kt) + 1j * (seg.imag @ kt))  # (P, G); numpy's complex @ real skips BLAS
     j = np.clip(np.argmax(mag, axis=1), 1, grid.size - 2)
     r = np.arange(idx.size)
