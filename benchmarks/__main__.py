@@ -172,7 +172,8 @@ def sonar_speed(quick: bool, core: int) -> dict:
     buf = io.StringIO()
     try:
         os.sched_setaffinity = lambda pid, cpus: real(pid, {core})  # the script pins to core 0
-        sys.argv = ["sonar_speed.py", "--pings", "100" if quick else "400", "--repeat", "1" if quick else "3"]
+        sys.argv = ["sonar_speed.py", "--pings", "50" if quick else "400", "--repeat", "1" if quick else "3",
+                    "--rooms", "0"]
         with contextlib.redirect_stdout(buf):
             ss.main()
     finally:
@@ -185,7 +186,25 @@ def sonar_speed(quick: bool, core: int) -> dict:
         if m:
             rows[m.group(1).strip()] = {"pings": int(m.group(2)), "wall_s": float(m.group(3)),
                                         "pings_per_s": float(m.group(4)), "x_real_time": float(m.group(5))}
-    return {"rows": rows, "text": text}
+    # rooms (issue 13): random shoeboxes, one ping each: 40 in a quick run, 200 in a full one (the
+    # fraction over 40 rooms, 240 walls, is uncertain by about 1.5 %)
+    old = os.sched_getaffinity(0)
+    try:
+        real(0, {core})
+        rooms = ss.rooms(40 if quick else 200)
+    finally:
+        real(0, old)
+    return {"rows": rows, "text": text, "rooms": rooms}
+
+
+def sonar_summary(so: dict) -> dict:
+    """The ``sonar`` entry of latest.json: surfaces found over the random rooms, pings/s and points/s there."""
+    r = so.get("rooms", {})
+    return {"surfaces_found_fraction": r.get("surfaces_found_fraction"), "rooms": r.get("rooms"),
+            "walls": r.get("walls"), "walls_found": r.get("walls_found"), "rooms_all_six": r.get("rooms_all_six"),
+            "pings_per_s": r.get("pings_per_s"), "points_per_s": r.get("points_per_s"),
+            "points_per_ping": r.get("points_per_ping"),
+            "water_pings_per_s": so.get("rows", {}).get("memory (sonar_capture)", {}).get("pings_per_s")}
 
 
 def speed(quick: bool, core: int, log) -> dict:
@@ -274,6 +293,12 @@ def tables(res: dict) -> dict[str, str]:
             lines += ["Sonar (4 ch x 192 kHz, 50 ms windows):", "", "| case | pings/s | x real time |", "|---|---|---|"]
             for k, r in so["rows"].items():
                 lines.append(f"| {k} | {r['pings_per_s']:.1f} | {r['x_real_time']:.2f} |")
+        ro = so.get("rooms")
+        if ro:
+            lines += ["", f"Sonar in {ro['rooms']} random pyroomacoustics rooms (order 2, one ping each, "
+                      f"4 ch x 48 kHz): {ro['walls_found']} of {ro['walls']} first-order walls found "
+                      f"({ro['surfaces_found_fraction']:.1%}; all six in {ro['rooms_all_six']} rooms), "
+                      f"{ro['pings_per_s']:.1f} pings/s, {ro['points_per_s']:.0f} points/s."]
         for k in ("solver", "pipeline_rtf", "sonar"):
             if "error" in s.get(k, {}):
                 lines.append(f"\n{k}: failed ({s[k]['error']})")
@@ -501,6 +526,8 @@ def main(argv=None) -> int:
         t = time.perf_counter()
         res["speed"] = speed(args.quick, args.core, log)
         res["timings_s"]["speed"] = time.perf_counter() - t
+        if "rooms" in res["speed"].get("sonar", {}):
+            res["sonar"] = sonar_summary(res["speed"]["sonar"])
         log("part 4 (speed) done")
     res["runtime_s"] = time.perf_counter() - t0
     res["findings"] = findings(res)
