@@ -7,6 +7,8 @@ import math
 import os
 import sys
 
+import numpy as np
+
 from tetraloc import solver
 
 __all__ = ["add_pulse", "add_sonar", "format_point_row", "POINT_TABLE_HEADER"]
@@ -223,7 +225,7 @@ def _cmd_sonar(args) -> int:
                     title=os.path.basename(args.capture), planes=planes,
                     poses=poses.position_m if poses is not None else None)
         print(f"wrote {args.plot}", file=sys.stderr)
-    n_mp = int((res.points.kind == "multipath").sum())
+    n_mp = int(np.count_nonzero(np.asarray(res.points.kind) == "multipath"))
     print(f"{len(res.pings)} ping(s) at {res.fs_hz:g} Hz, ranges {res.min_range_m:.3g}..{res.max_range_m:.3g} m: "
           f"{len(res.points)} points ({n_mp} multipath), {res.frame} frame", file=sys.stderr)
     return 0

@@ -11,25 +11,22 @@ holds one ping. For each ping the four receive buffers go through
    receiver plus two compressed widths, when the blast's correlation has
    died away) and after the ``max_range_m`` round trip are not searched and
    do not train the CFAR;
-3. **detection**: local maxima of the envelope above a cell-averaging CFAR
-   threshold (``pfa`` per independent cell, training and guard cells sized in
-   compressed-pulse widths), never below ``-ln(pfa)`` times the channel's
-   median noise power nor ``dynamic_range_db`` below its strongest echo;
-   peaks that the pulse's own range sidelobes explain (the autocorrelation
-   envelope around a stronger peak, plus ``sidelobe_margin_db``) are dropped;
-   each peak's time is refined on the band-limited interpolant
-   (:func:`dsp.refine_peaks`);
-4. **association**: strongest detection first, one arrival per receiver such
-   that every pair obeys the geometric bound ``|t_i - t_j| <= |s_i - s_j| / c``
-   (plus a margin of two samples and a quarter compressed width); among
-   several admissible sets the one whose arrival differences best fit a
-   plane wave (``|pinv(S) r'|`` closest to 1) wins;
-5. **solve**: the exact round-trip geometry ``c t_k = |p - q| + |p - s_k|``
-   (transmitter q, receiver k at s_k; 4 equations, 3 unknowns) by
-   :func:`solver.solve_round_trip`, started from the direction of
-   :func:`solver.solve_delays` on the arrival differences and the range
-   ``c * mean(t) / 2``. Sets whose residual exceeds ``residual_tol_m`` are
-   dropped as mis-associated.
+3. **detection** (CLEAN): per receiver, envelope peaks above the noise floor
+   (``-ln(pfa)`` times the median-estimated noise power; ``cfar`` adds a CFAR)
+   are taken strongest first, timed (:func:`dsp.refine_peaks`), and the whole
+   compressed pulse at that delay subtracted before the next; then each is
+   timed again with the others subtracted;
+4. **association**: every combination of one detection per receiver within
+   the pairwise transit bounds (plus two samples and a quarter compressed
+   width) is solved on a flat-surface (mirror image) and a point-reflector
+   model (:func:`solver.solve_round_trip`); combinations within
+   ``residual_tol_m`` compete in a weighted set packing that chooses the set
+   of echoes explaining the detections best (a detection shared by two echoes
+   only at a cost, never two);
+5. **classification**: ``surface``, ``point`` or ``multipath`` (an echo whose
+   mirror image is a found surface's mirror of an earlier one,
+   :func:`classify_echoes`); with ``poses`` each ping's points go to the world
+   frame, and :meth:`SonarResult.planes` fits planes to the merged map.
 
 Modules
 -------
@@ -40,6 +37,8 @@ Modules
   :class:`SonarOptions`, :func:`sonar_capture`, :func:`sonar_file` and the
   results :class:`PingMap`, :class:`SonarResult`;
 - :mod:`.points`: :class:`PointMap` and its CSV/PLY files;
+- :mod:`.poses`: :class:`Poses`, :func:`load_poses` (a pose per ping);
+- :mod:`.surfaces`: :func:`classify_echoes`, :func:`fit_planes`, :class:`Plane`;
 - :mod:`.plots`: :func:`plot_points` (needs matplotlib, imported only then).
 
 The round-trip geometry itself (:func:`round_trip_times`,
@@ -49,24 +48,21 @@ are re-exported here.
 
 Outputs
 -------
-A :class:`PointMap` per ping and one for all pings: ``x_m, y_m, z_m`` (array
-frame, metres), ``range_m`` (from the transmitter), ``azimuth_deg``,
-``elevation_deg`` (seen from the transmitter), ``strength_db`` (echo amplitude
-as received, mean over the receivers, dB re the pulse template's amplitude:
-0 dB is an echo as strong as the pulse file), ``time_s`` (capture time of the
-echo: the transmit instant plus the mean round-trip time). Written as CSV or
-PLY (:func:`write_points`), plotted by :func:`plot_points`.
+A :class:`PointMap` per ping and one for all pings: ``x_m, y_m, z_m``
+(array frame, or the world frame with poses, metres), ``range_m`` (from the
+transmitter), ``azimuth_deg``, ``elevation_deg`` (seen from the transmitter,
+array frame), ``strength_db`` (echo amplitude as received, mean over the
+receivers, dB re the pulse template's amplitude), ``time_s`` (capture time
+of the echo: the transmit instant plus the mean round-trip time), ``ping``,
+the echo direction, ``residual_m``, ``kind`` and ``surfaces``. Written as CSV
+or PLY (:func:`write_points`), plotted by :func:`plot_points`.
 
-Measured (tests/test_sonar.py): eight simulated point reflectors 2.6-30 m away
-in water (0.5 m tetrahedron, 192 kHz, 2 ms 20-60 kHz chirp, noise 1e-3 of the
-pulse) come back within 0.002 % of range and 0.32 degree; the six first-order
-wall echoes of a pyroomacoustics room (48 kHz, 2-12 kHz chirp, walls 1.2-3.6 m
-from the centroid) within 0.06-0.55 % of range and 1.8 degrees -- a wall is an
-image source, not a point, and the point model absorbs the difference (about
-|s_perp|^2 / 4d in the range differences) as a small tilt. Reflectors whose
-echoes arrive within one transit time of each other at different directions
-(ranges closer than about half the aperture) are not separated. Throughput is
-measured by benchmarks/sonar_speed.py.
+Tests: simulated point reflectors in water come back to a fraction of a
+millimetre (tests/test_sonar.py); random pyroomacoustics rooms put 93-97 %
+of the first-order walls' specular points in the map from one ping, and a
+moving array's merged map gives a room's six walls as planes
+(tests/test_sonar_rooms.py). Throughput and the rooms' figures are measured
+by benchmarks/sonar_speed.py.
 """
 
 from tetraloc.solver import round_trip_times, solve_round_trip

@@ -157,7 +157,7 @@ def fit_planes(
         n0, d0 = _fit(X[member], N[member])
         dist = X[member] @ n0 - d0
         ids = tuple(int(v) for v in np.asarray(points.id)[sel][member])
-        out.append(Plane(tuple(float(v) for v in n0), float(d0), float(np.sqrt(np.mean(dist * dist))),
+        out.append(Plane((float(n0[0]), float(n0[1]), float(n0[2])), float(d0), float(np.sqrt(np.mean(dist * dist))),
                          int(member.sum()), ids, int(np.unique(np.asarray(points.ping)[sel][member]).size)))
     out.sort(key=lambda pl: -pl.n_points)  # best supported first (stable: strongest first among equals)
     return out
