@@ -280,7 +280,8 @@ class SonarProcessor:
                                else 0.25 * c * self.width_s)
         self.max_candidates = 50_000
         self.max_pack = 3_000
-        self.share_cost = 0.2
+        self.share_cost = 0.3
+        self.point_factor = 4.0
         self.max_share = 1
         self.max_echoes = 400
         self.clean_sweeps = 2
@@ -500,14 +501,15 @@ class SonarProcessor:
 
         Every admissible combination (:meth:`candidates`) is solved on both
         echo models (a flat surface's mirror image, a point reflector;
-        :func:`solver.solve_round_trip`) and kept while the better model's RMS
-        residual is within ``residual_tol_m``. The kept combinations are then
-        taken best first (smallest residual), each only if its detections are
-        still free: an echo is the one explanation of its four arrivals, and a
-        combination that mixes the arrivals of two reflectors (a point that is
-        neither) must fit the round-trip geometry to the timing noise to
-        compete at all. A detection may serve a second echo only where the
-        two echoes coincide on that receiver (the other three arrivals free).
+        :func:`solver.solve_round_trip`) and kept while the mirror model's RMS
+        residual, or four times the point model's, is within
+        ``residual_tol_m``. The kept combinations compete in a weighted set
+        packing (:meth:`_select`): an echo is the one explanation of its four
+        arrivals, and a combination that mixes the arrivals of two reflectors
+        (a point that is neither) must fit the round-trip geometry to the
+        timing noise to compete at all, and loses to the two true echoes whose
+        detections it would take. A detection serves a second echo only where
+        the two echoes coincide on that receiver.
 
         Returns
         -------
@@ -533,8 +535,10 @@ class SonarProcessor:
         p_p, r_p = solve_round_trip(T, self.geometry, self.c, model="point", **kw)  # type: ignore[arg-type]
         r_m = np.where(np.isfinite(r_m), r_m, np.inf)
         r_p = np.where(np.isfinite(r_p), r_p, np.inf)
-        mirror = r_m <= r_p
-        res = np.where(mirror, r_m, r_p)
+        # the point model must fit four times closer: with two models a combination that mixes two
+        # echoes would pass twice as often, and walls (the mirror model) are what rooms and tanks hold
+        mirror = r_m <= self.point_factor * r_p
+        res = np.where(mirror, r_m, self.point_factor * r_p)
         pts = np.where(mirror[:, None], p_m, p_p)
         ok = np.flatnonzero(res <= self.residual_tol_m)
         if ok.size == 0:
