@@ -58,7 +58,7 @@ the echo direction, ``residual_m``, ``kind`` and ``surfaces``. Written as CSV
 or PLY (:func:`write_points`), plotted by :func:`plot_points`.
 
 Tests: simulated point reflectors in water come back to a fraction of a
-millimetre (tests/test_sonar.py); random pyroomacoustics rooms put 93-97 %
+millimetre (tests/test_sonar.py); random pyroomacoustics rooms put about 96 %
 of the first-order walls' specular points in the map from one ping, and a
 moving array's merged map gives a room's six walls as planes
 (tests/test_sonar_rooms.py). Throughput and the rooms' figures are measured

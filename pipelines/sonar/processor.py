@@ -582,7 +582,8 @@ class SonarProcessor:
         return np.sort(np.concatenate(picks)) if picks else np.zeros(0, dtype=np.int64)
 
     def _pack(self, inc, w, res) -> NDArray[np.int64]:
-        """Exact weighted packing of one group (HiGHS through :func:`scipy.optimize.milp`); greedy if that fails."""
+        """Exact weighted packing of one group: every subset of a small group at once, else an integer
+        programme (HiGHS through :func:`scipy.optimize.milp`, a quarter second at most); greedy if that fails."""
         from scipy.optimize import Bounds, LinearConstraint, milp
         from scipy.sparse import coo_matrix, hstack, identity, vstack
 
@@ -591,11 +592,20 @@ class SonarProcessor:
         g, d = inc.shape
         if g > self.max_pack:
             return self._greedy(inc, res)
-        A = hstack([inc.T, -identity(d)]).tocsr()
         # two echoes may coincide on one receiver, never on two: combinations sharing two or more
         # detections exclude each other
         ov = (inc @ inc.T).tocoo()
         two = (ov.data >= 2) & (ov.row < ov.col)
+        if g <= 12:  # small: every subset, at once
+            sub = ((np.arange(1 << g)[:, None] >> np.arange(g)[None, :]) & 1).astype(np.float64)
+            use = np.asarray(inc.T @ sub.T).T  # (S, d) how many chosen combinations use each detection
+            ok = np.all(use <= 2.0, axis=1)
+            for a, b in zip(ov.row[two], ov.col[two], strict=True):
+                ok &= ~((sub[:, a] > 0) & (sub[:, b] > 0))
+            val = sub @ w - self.share_cost * np.maximum(use - 1.0, 0.0).sum(axis=1)
+            val[~ok] = -np.inf
+            return np.flatnonzero(sub[int(np.argmax(val))] > 0)
+        A = hstack([inc.T, -identity(d)]).tocsr()
         if np.any(two):
             k = int(two.sum())
             pr = coo_matrix((np.ones(2 * k), (np.repeat(np.arange(k), 2),
