@@ -90,8 +90,8 @@ class SonarOptions:
         echoes leave the training cells, so walls and close targets do not
         mask each other.
     sidelobe_margin_db : float
-        A peak is kept only if it exceeds the range sidelobe of every stronger
-        peak at its lag by more than this.
+        With ``resolve=False``: a peak is kept only if it exceeds the range
+        sidelobe of every stronger peak at its lag by more than this.
     method : {"farfield", "exact", "simplex"}
         Solver for the starting direction (the final point is the exact
         round-trip solve in every case).
@@ -103,6 +103,12 @@ class SonarOptions:
     poses : Poses, optional
         The array's pose at each ping (:func:`load_poses`): points and
         directions are then in the world frame, all pings in one map.
+    resolve : bool
+        True (default): echoes on each receiver by successive subtraction of
+        the compressed pulse (:meth:`SonarProcessor.detect`); False: local
+        maxima of the envelope, less those that a stronger peak's range
+        sidelobes explain (faster; echoes closer than about a pulse length
+        mask each other).
     """
 
     geometry: ArrayGeometry
