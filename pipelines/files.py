@@ -6,9 +6,11 @@ import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
+from tetraloc.errors import InputError
+
 from .locate import CoreStarter, Estimate, LocateError, LocateOptions
 
-__all__ = ["CaptureInfo", "open_capture", "locate_file"]
+__all__ = ["CaptureInfo", "open_capture", "open_sound_file", "locate_file"]
 
 
 @dataclass(frozen=True)
@@ -25,21 +27,32 @@ class CaptureInfo:
         return self.frames / self.fs_hz
 
 
-def open_capture(path: str | os.PathLike):
-    """Open a capture with soundfile; clear errors for missing, empty or unreadable files."""
+def open_sound_file(path: str | os.PathLike, what: str, give: str,
+                    error: type[InputError] = InputError):
+    """``soundfile.SoundFile`` of ``path``; ``error`` for a missing, folder, empty or unreadable file.
+
+    ``what`` names the file in the messages ("capture", "pulse"), ``give`` says what to
+    give instead of a folder ("a sound file (WAV, FLAC, ...)").
+    """
     import soundfile as sf
 
     p = os.fspath(path)
     if not os.path.exists(p):
-        raise LocateError(f"capture {p!r} does not exist")
+        raise error(f"{what} {p!r} does not exist")
     if os.path.isdir(p):
-        raise LocateError(f"capture {p!r} is a folder; give a sound file (WAV, FLAC, ...)")
+        raise error(f"{what} {p!r} is a folder; give {give}")
     if os.path.getsize(p) == 0:
-        raise LocateError(f"capture {p!r} is empty (0 bytes)")
+        raise error(f"{what} {p!r} is empty (0 bytes)")
     try:
-        f = sf.SoundFile(p)
+        return sf.SoundFile(p)
     except (sf.LibsndfileError, RuntimeError, TypeError) as exc:
-        raise LocateError(f"capture {p!r} is not a sound file soundfile can read: {exc}") from None
+        raise error(f"{what} {p!r} is not a sound file soundfile can read: {exc}") from None
+
+
+def open_capture(path: str | os.PathLike):
+    """Open a capture with soundfile; clear errors for missing, empty or unreadable files."""
+    p = os.fspath(path)
+    f = open_sound_file(p, "capture", "a sound file (WAV, FLAC, ...)", LocateError)
     if f.frames <= 0:
         f.close()
         raise LocateError(f"capture {p!r} has a header but no samples")

@@ -140,19 +140,15 @@ def write_pulse(path: str | os.PathLike, pulse: ArrayLike, fs_hz: float, *, subt
 
 def load_pulse(path: str | os.PathLike) -> tuple[NDArray[np.float64], float]:
     """A pulse from a mono sound file: (samples, fs_hz). Clear errors for unusable files."""
-    import soundfile as sf
+    from ..files import open_sound_file
 
     p = os.fspath(path)
-    if not os.path.exists(p):
-        raise SonarError(f"pulse {p!r} does not exist")
-    if os.path.isdir(p):
-        raise SonarError(f"pulse {p!r} is a folder; give a mono sound file")
-    if os.path.getsize(p) == 0:
-        raise SonarError(f"pulse {p!r} is empty (0 bytes)")
-    try:
-        x, rate = sf.read(p, dtype="float64", always_2d=True)
-    except (sf.LibsndfileError, RuntimeError, TypeError) as exc:
-        raise SonarError(f"pulse {p!r} is not a sound file soundfile can read: {exc}") from None
+    with open_sound_file(p, "pulse", "a mono sound file", SonarError) as f:
+        rate = f.samplerate
+        try:
+            x = f.read(dtype="float64", always_2d=True)
+        except RuntimeError as exc:  # truncated or corrupt data
+            raise SonarError(f"pulse {p!r} is not a sound file soundfile can read: {exc}") from None
     if x.shape[1] != 1:
         raise SonarError(f"pulse {p!r} has {x.shape[1]} channels; give the transmitted waveform as a mono file")
     x = x[:, 0]
