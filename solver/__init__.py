@@ -12,6 +12,9 @@ solve_degraded
     Three working sensors -> the two mirror solutions (docs/method.md section 5).
 range_from_height, angular_rms_bound
     Range from a height difference; the far-field Cramer-Rao bound.
+solve_round_trip, round_trip_times
+    Sonar: echo positions from the round-trip times of a transmitter's pulse
+    (a point reflector, or a flat wall's mirror image).
 """
 
 from . import flags
@@ -39,7 +42,7 @@ from .geometry import (
     tetrahedral_rotations,
     vertex_up_rotation,
 )
-from .round_trip import round_trip_times, solve_round_trip, transmitter_position
+from .round_trip import ECHO_MODELS, EchoModel, round_trip_times, solve_round_trip, transmitter_position
 
 __all__ = [
     "ArrayGeometry",
@@ -64,6 +67,8 @@ __all__ = [
     "angular_rms_bound",
     "warmup",
     "transmitter_position",
+    "EchoModel",
+    "ECHO_MODELS",
     "round_trip_times",
     "solve_round_trip",
     "flags",

@@ -57,12 +57,12 @@ of the echo: the transmit instant plus the mean round-trip time), ``ping``,
 the echo direction, ``residual_m``, ``kind`` and ``surfaces``. Written as CSV
 or PLY (:func:`write_points`), plotted by :func:`plot_points`.
 
-Tests: simulated point reflectors in water come back to a fraction of a
-millimetre (tests/test_sonar.py); random pyroomacoustics rooms put about 96 %
-of the first-order walls' specular points in the map from one ping, and a
-moving array's merged map gives a room's six walls as planes
-(tests/test_sonar_rooms.py). Throughput and the rooms' figures are measured
-by benchmarks/sonar_speed.py.
+Tests: simulated point reflectors in water come back exactly to within their
+timing noise (tests/test_sonar.py); in random pyroomacoustics rooms the
+first-order walls' specular points are in the map from one ping, and a moving
+array's merged map gives a room's six walls as planes (tests/test_sonar_rooms.py).
+How many walls and how fast is measured by benchmarks/sonar_speed.py and the
+sonar part of ``python -m benchmarks``.
 """
 
 from tetraloc.solver import round_trip_times, solve_round_trip
