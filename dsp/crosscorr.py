@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -56,7 +56,7 @@ Weighting = Literal["none", "phat", "scot", "roth", "ht"]
 #: GCC weightings: none (plain cross-correlation, "cc" is an alias), PHAT (phase
 #: transform), SCOT (smoothed coherence transform), Roth (1 / reference auto
 #: spectrum), HT (Hannan-Thomson / maximum likelihood).
-WEIGHTINGS: tuple[str, ...] = ("none", "phat", "scot", "roth", "ht")
+WEIGHTINGS: tuple[str, ...] = get_args(Weighting)
 Refine = Literal["sinc", "parabolic", "none"]
 
 #: Newton iterations of the sinc refinement (converges in 3-5).

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 import scipy.fft as sfft
@@ -54,7 +54,7 @@ __all__ = [
 
 CfarMode = Literal["ca", "go", "so"]
 #: CFAR noise estimators: cell averaging, greatest-of and smallest-of the two sides.
-CFAR_MODES: tuple[str, ...] = ("ca", "go", "so")
+CFAR_MODES: tuple[str, ...] = get_args(CfarMode)
 
 
 def _check_pulse(pulse: ArrayLike) -> NDArray[np.float64]:

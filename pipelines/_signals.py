@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import asdict, dataclass, field
-from typing import ClassVar, Literal
+from typing import ClassVar, Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -52,7 +52,7 @@ __all__ = [
 
 WindowName = Literal["tukey", "hann", "rect"]
 #: Pulse envelopes: Tukey (flat top, raised-cosine edges), Hann, rectangular.
-WINDOWS: tuple[str, ...] = ("tukey", "hann", "rect")
+WINDOWS: tuple[str, ...] = get_args(WindowName)
 #: Names accepted by ``tetraloc synth --signal``.
 SIGNAL_KINDS: tuple[str, ...] = ("ping", "chirp", "noise", "wav")
 

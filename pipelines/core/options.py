@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 from tetraloc import dsp, solver
 from tetraloc.errors import InputError
@@ -96,7 +96,7 @@ class LocateOptions:
 
     def __post_init__(self):
         solver.check_speed(self.speed_m_s)
-        if self.mode not in ("auto", "ping", "continuous"):
+        if self.mode not in get_args(Mode):
             raise LocateError(f"mode must be auto, ping or continuous; got {self.mode!r}")
         if self.method not in solver.METHODS:
             raise LocateError(f"method must be one of {', '.join(solver.METHODS)}; got {self.method!r}")

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -43,7 +43,7 @@ __all__ = [
 
 PulseKind = Literal["chirp", "hyperbolic", "cw"]
 #: Pulses :func:`make_pulse` makes: linear chirp, hyperbolic chirp, CW burst.
-PULSE_KINDS: tuple[str, ...] = ("chirp", "hyperbolic", "cw")
+PULSE_KINDS: tuple[str, ...] = get_args(PulseKind)
 
 
 def make_pulse(
