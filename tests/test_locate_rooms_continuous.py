@@ -96,6 +96,40 @@ def test_curvature_bias_is_said_and_exact_removes_it():
     assert not any("near_field" in e.flags for e in ok)
 
 
+def test_curvature_too_weak_for_the_test_is_still_in_the_std():
+    """2 m from a 0.1 m array in a dry room the curvature biases the far-field answer by ~0.35 deg,
+    17 times its noise std, but the exact solver's test keeps the far field (no near_field flag):
+    the curvature profile (docs/method.md section 4.5) widens the std so that it covers the bias.
+    Before it, RMS error/std was 14 in azimuth and 11 in elevation on this scene."""
+    sc = rooms.scene(4000, 0.2, 0.1, 2.0, "white", duration_s=1.0)
+    ok, err, z = _errors_and_z(_run(sc), sc)
+    assert len(ok) >= 9 and np.median(err) > 0.25  # the bias is there
+    assert not any("near_field" in e.flags for e in ok)
+    rms_z = float(np.sqrt(np.mean(z**2)))
+    assert 0.4 <= rms_z <= 2.0, f"RMS error/std {rms_z:.2f}"
+
+
+@pytest.mark.parametrize("min_range_m, lo, hi", [(0.0, 0.1, 0.5), (50.0, 0.6, 2.0)])
+def test_curvature_profile_floor_is_min_range(min_range_m, lo, hi):
+    """A plane wave in free field from a direction (az 117, el 0) where a 0.1 m tetrahedron's
+    curvature is almost all tilt: with no range known, a source 1 m away (ten apertures) 0.5 deg
+    off fits as well, so the std covers it and RMS error/std falls well below 1; with
+    ``min_range_m`` 50 (the source is known to be far) the std is the noise's again."""
+    from tetraloc.pipelines.simulate import BandNoise, simulate_capture
+
+    g = solver.regular_tetrahedron(0.1)
+    cap = simulate_capture(g, 343.0, BandNoise(), azimuth=math.radians(117), elevation=0.0,
+                           duration_s=1.0, snr_db=0, seed=2)
+    o = LocateOptions(g, 343.0, mode="continuous", min_range_m=min_range_m)
+    est = BlockCore(o, 48000, 4, "continuous").feed(cap.samples)
+    ok = [e for e in est if e.status == "ok"]
+    assert len(ok) >= 9
+    z = np.array([[(e.azimuth_deg - 117.0) / e.azimuth_std_deg, e.elevation_deg / e.elevation_std_deg]
+                  for e in ok])
+    rms_z = float(np.sqrt(np.mean(z**2)))
+    assert lo <= rms_z <= hi, f"RMS error/std {rms_z:.2f}"
+
+
 def test_far_source_is_not_flagged_near():
     """A plane wave in free field: the exact solver keeps the far field, no near_field flag."""
     from tetraloc.pipelines.simulate import BandNoise, simulate_capture

@@ -142,7 +142,7 @@ class ContinuousEstimator:
             d = np.stack([g[2] for g in group])
             sig = np.array([g[3] for g in group])
             method, sol = solve_full(setup, d, use, sig)
-            near = near_field(setup, d, use, sig, method)
+            near = near_field(setup, d, use, sig, method, sol)
             for i, (est, _, _, _, peak, at_bound, spec) in enumerate(group):
                 est = fill_full(est, method, sol, i, near)
                 if self.sphere is not None:

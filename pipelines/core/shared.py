@@ -226,23 +226,130 @@ def solve_full(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s):
     return method, s
 
 
-def near_field(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s, method: str):
+#: Fixed ranges of the curvature profile, evenly spaced in inverse range (docs/method.md section 4.5).
+PROFILE_POINTS = 8
+#: Relative width of each fixed-range bracket.
+PROFILE_SLACK = 5e-4
+#: The near-field check looks no nearer than this many apertures (nearer, four sensors admit spurious
+#: near solutions a few array sizes away for far sources; docs/method.md section 4.5).
+NEAR_CHECK_MIN_APERTURES = 10.0
+
+
+def near_field(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s, method: str, far=None):
     """The exact solver on the delays a far-field method solved: a near source's answer, or None.
 
     A source a few tens of array sizes away curves the wavefront, and a far-field
-    solve of its delays is biased by up to about ``0.11 edge / range`` rad; the
+    solve of its delays is biased by up to about ``0.11 aperture / range`` rad; the
     exact solver sees the curvature but also fits a wrong speed of sound with a
     near "source" (docs/method.md section 4.5). :func:`fill_full` says which rows
     curve (flag ``near_field``) and adds the difference of the two directions to
     the far-field row's reported uncertainty, instead of choosing one answer.
+
+    ``far``: the far-field :class:`~tetraloc.solver.Solution` of the same rows. With it, each
+    row's exact solve is bracketed between :data:`NEAR_CHECK_MIN_APERTURES` apertures and the
+    range at which the curvature bias falls to the row's direction noise, so that curvature
+    too weak for the likelihood test (section 4.3) but larger than the noise is still
+    covered by the reported uncertainty; without it the options' range limits are used.
     """
     if method == "exact" or setup.o.geometry.is_rigid_sphere:  # a sphere array's answer is the model fit's
         return None
     o = setup.o
     idx = np.nonzero(use)[0]
     g = sensor_geometry(setup, idx)
-    return solver.solve_delays(_acoustic(setup, delays_s, idx), g, o.speed_m_s, "exact", sigma_s=sigma_s,
+    d = _acoustic(setup, delays_s, idx)
+    if far is None:
+        return solver.solve_delays(d, g, o.speed_m_s, "exact", sigma_s=sigma_s,
+                                   min_range_m=o.min_range_m, max_range_m=o.max_range_m)
+    test = solver.solve_delays(d, g, o.speed_m_s, "exact", sigma_s=sigma_s,
                                min_range_m=o.min_range_m, max_range_m=o.max_range_m)
+    ok, az, el = _curvature_profile(o, np.atleast_2d(d), g, sigma_s, far)
+    if d.ndim == 1:
+        return NearCheck(test, bool(ok[0]), float(az[0]), float(el[0]))
+    return NearCheck(test, ok, az, el)
+
+
+def _fixed_range_fit(meas: NDArray, sigma: NDArray, g, r: float, az: NDArray, el: NDArray,
+                     iterations: int = 6) -> tuple[NDArray, NDArray, NDArray]:
+    """Gauss-Newton fit of a source at range ``r`` (m) to the range differences ``meas`` (N, M), from
+    (az, el) (rad): the direction and its chi-squared (common offset removed, noise ``sigma`` m)."""
+    def resid(a, e):
+        u = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
+        res = meas - solver.range_differences(g.centroid_m + r * u, g)
+        return (res - res.mean(axis=1, keepdims=True)) / sigma[:, None]
+
+    h = 1e-6
+    a, e = az.copy(), el.copy()
+    for _ in range(iterations):
+        f = resid(a, e)
+        ja = (resid(a + h, e) - f) / h
+        je = (resid(a, e + h) - f) / h
+        s11, s12, s22 = np.sum(ja * ja, 1), np.sum(ja * je, 1), np.sum(je * je, 1)
+        b1, b2 = -np.sum(ja * f, 1), -np.sum(je * f, 1)
+        det = s11 * s22 - s12 * s12
+        det = np.where(det > 0, det, np.inf)
+        a = a + (s22 * b1 - s12 * b2) / det
+        e = np.clip(e + (s11 * b2 - s12 * b1) / det, -np.pi / 2, np.pi / 2)
+    f = resid(a, e)
+    return a, e, np.sum(f * f, axis=1)
+
+
+def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s, far) -> tuple[NDArray, NDArray, NDArray]:
+    """Per row, the direction farthest from the far-field one among the exact model's fits at
+    fixed ranges from :data:`NEAR_CHECK_MIN_APERTURES` apertures out to the far field that fit
+    the delays within one unit of chi-squared of the best (a profile likelihood over the
+    curvature): (found, azimuth, elevation), radians (docs/method.md section 4.5)."""
+    n = d.shape[0]
+    c = o.speed_m_s
+    sig = np.broadcast_to(np.asarray(sigma_s, dtype=np.float64), (n,))
+    ok_far = np.atleast_1d(np.asarray(far.ok))
+    meas = d * c
+
+    def chi2(model):
+        e = meas - model
+        e = e - e.mean(axis=1, keepdims=True)
+        return np.sum(e * e, axis=1) / (sig * c) ** 2
+
+    u_far = np.nan_to_num(np.atleast_2d(far.direction))
+    best = np.where(ok_far, chi2(solver.far_field_range_differences(u_far, g)), np.inf)
+    r_min = max(o.min_range_m, NEAR_CHECK_MIN_APERTURES * g.aperture_m)
+    fits = []
+    az_far = np.atleast_1d(far.azimuth)
+    el_far = np.atleast_1d(far.elevation)
+    for j in range(PROFILE_POINTS, 0, -1):
+        r = r_min * PROFILE_POINTS / j  # kappa = j / (PROFILE_POINTS r_min)
+        if r >= o.max_range_m:
+            continue
+        az, el, x2 = _fixed_range_fit(meas, sig * c, g, r, az_far, el_far)
+        x2 = np.where(ok_far, x2, np.inf)
+        fits.append((x2, az, el))
+        best = np.minimum(best, x2)
+    found = np.zeros(n, dtype=bool)
+    d_az = np.zeros(n)
+    d_el = np.zeros(n)
+    az0, el0 = az_far, el_far
+    for x2, az, el in fits:
+        keep = ok_far & (x2 <= best + 1.0)
+        if not keep.any():
+            continue
+        da = np.where(keep, np.abs((az - az0 + np.pi) % (2 * np.pi) - np.pi), 0.0)
+        de = np.where(keep, np.abs(el - el0), 0.0)
+        d_az = np.maximum(d_az, da)
+        d_el = np.maximum(d_el, de)
+        found |= keep
+    return found, az0 + d_az, el0 + d_el
+
+
+@dataclass(frozen=True)
+class NearCheck:
+    """:func:`near_field`'s answer: ``test`` the exact solve within the options' range limits
+    (its near solution flags the row ``near_field``), and the bracketed solve's direction
+    (``ok``, ``azimuth``, ``elevation``, radians; per row, or scalars for one row), whose
+    difference from the far-field direction widens the row's uncertainty."""
+
+    test: object
+    ok: object
+    azimuth: object
+    elevation: object
 
 
 #: Flags set before the solve that :func:`fill_full` keeps.
@@ -273,13 +380,24 @@ def fill_full(est: Estimate, method: str, s, i: int | None, near=None) -> Estima
     est.elevation_std_deg = math.degrees(float(at(s.elevation_std)))
     est.consistency = float(at(s.consistency))
     est.flags = flags
-    if near is not None and bool(at(near.ok)) and not int(at(near.flags)) & solver.flags.FARFIELD_FALLBACK:
-        d_az = (math.degrees(float(at(near.azimuth))) - est.azimuth_deg + 180.0) % 360.0 - 180.0
-        d_el = math.degrees(float(at(near.elevation))) - est.elevation_deg
+    if near is None:
+        return est
+    if isinstance(near, NearCheck):
+        test = near.test
+        wide = (float(at(near.azimuth)), float(at(near.elevation))) if bool(at(near.ok)) else None
+    else:
+        test, wide = near, None
+    d_az = d_el = 0.0
+    if bool(at(test.ok)) and not int(at(test.flags)) & solver.flags.FARFIELD_FALLBACK:
+        d_az = (math.degrees(float(at(test.azimuth))) - est.azimuth_deg + 180.0) % 360.0 - 180.0
+        d_el = math.degrees(float(at(test.elevation))) - est.elevation_deg
         if d_az or d_el:
             est.flags = [*flags, "near_field"]
-            est.azimuth_std_deg = math.hypot(est.azimuth_std_deg, d_az)
-            est.elevation_std_deg = math.hypot(est.elevation_std_deg, d_el)
+    if wide is not None:  # curvature within the bracket, too weak for the test but above the noise
+        d_az = max(abs(d_az), abs((math.degrees(wide[0]) - est.azimuth_deg + 180.0) % 360.0 - 180.0))
+        d_el = max(abs(d_el), abs(math.degrees(wide[1]) - est.elevation_deg))
+    est.azimuth_std_deg = math.hypot(est.azimuth_std_deg, d_az)
+    est.elevation_std_deg = math.hypot(est.elevation_std_deg, d_el)
     return est
 
 
