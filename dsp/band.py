@@ -93,18 +93,24 @@ def spectrum_band(
         return (0.0, fs / 2)
     k_lo, k_hi = out[1], out[2]
     wc = min(nfft // 256, int(nfft / (2.0 * math.pi * max(1.0, transit * fs))))
-    if coherent and wc >= _COH_MIN_BINS and X.shape[1] >= 2:
+    k_dc = 0
+    if coherent and wc >= _COH_MIN_BINS and X.shape[1] >= 2 and transit > 0:
+        k_dc = int(math.ceil(1.0 / (2.0 * transit) / df))
+    # the coherence rule looks above the diffuse field's first zero (k_dc): a band that lies
+    # wholly below it (a low thump on a small array) is the power rule's alone
+    if coherent and wc >= _COH_MIN_BINS and X.shape[1] >= 2 and k_hi > k_dc + wc:
         # below the first zero of a diffuse field's coherence for the widest pair,
         # sin(kd) / (kd) at kd = pi (f = 1 / (2 max_delay)), a reverberant room's diffuse
         # sound is coherent too: coherence there tells nothing about where the source is,
         # so the rule looks above it only, and the power rule keeps the bins below
-        k_dc = int(math.ceil(1.0 / (2.0 * transit) / df)) if transit > 0 else 0
         coh = np.empty(3)
         K.coherent_band(X, wc, max(cut, k_dc), _COH_RELATIVE, _COH_NOISE_MULTIPLE / wc, coh)
         if coh[0] >= 0 and coh[1] > coh[0]:
             k_hi = min(k_hi, coh[1])
             if coh[0] > max(cut, k_dc) + wc:  # the coherent part starts well above: nothing below
                 k_lo = max(k_lo, coh[0])
+        if k_hi <= k_lo:  # the coherent run lies outside the power band: the power rule decides
+            k_lo, k_hi = out[1], out[2]
     lo = float(k_lo * df)
     hi = float(min(k_hi * df, 0.98 * fs / 2))
     return (lo, hi) if hi > lo else (0.0, fs / 2)

@@ -130,6 +130,24 @@ def test_curvature_profile_floor_is_min_range(min_range_m, lo, hi):
     assert lo <= rms_z <= hi, f"RMS error/std {rms_z:.2f}"
 
 
+def test_door_slam_is_located_on_its_own_band_or_not_at_all():
+    """A door slam (a thump below 200 Hz) in a room, auto mode (continuous): the band is the
+    thump's (docs/method.md section 8.8), not the whole spectrum, where a 0.2 m array's
+    noise-whitened bins gave 9-35 deg errors on every block. Blocks the diffuse-field test
+    cannot tell from reverberation stay silent; those located are right."""
+    from tetraloc.pipelines.locate import decide_mode
+
+    errs = []
+    for args in [(1, 0.2, 0.2, 4.0), (0, 0.2, 0.2, 4.0)]:
+        sc = rooms.scene(*args, "door", duration_s=2.0)
+        mode = decide_mode(sc.x, sc.fs)
+        assert mode == "continuous"
+        core = BlockCore(LocateOptions(sc.geometry, 343.0), sc.fs, 4, mode)
+        errs += _errors_and_z(core.feed(sc.x) + core.flush(), sc)[1].tolist()
+    assert len(errs) >= 8
+    assert np.median(errs) < 3.0 and max(errs) < 10.0, np.round(sorted(errs), 1)
+
+
 def test_far_source_is_not_flagged_near():
     """A plane wave in free field: the exact solver keeps the far field, no near_field flag."""
     from tetraloc.pipelines.simulate import BandNoise, simulate_capture
