@@ -148,6 +148,48 @@ def test_door_slam_is_located_on_its_own_band_or_not_at_all():
     assert np.median(errs) < 3.0 and max(errs) < 10.0, np.round(sorted(errs), 1)
 
 
+def test_door_slam_on_a_small_array_is_located_from_its_onsets():
+    """On a 0.1 m array a door's thump (below 200 Hz) is as coherent as a diffuse field, so no
+    block passes the detection test (these scenes located none); the window from each slam's
+    onset, direct sound, needs no diffuse allowance (docs/method.md section 8.11) and locates it."""
+    from tetraloc.pipelines.locate import decide_mode
+
+    errs, n_onset = [], 0
+    for args in [(0, 0.4, 0.1, 1.0), (0, 0.2, 0.1, 2.0)]:
+        sc = rooms.scene(*args, "door", duration_s=3.0)
+        core = BlockCore(LocateOptions(sc.geometry, 343.0), sc.fs, 4, decide_mode(sc.x, sc.fs))
+        est = core.feed(sc.x) + core.flush()
+        ok, err, _ = _errors_and_z(est, sc)
+        n_onset += sum("onset" in e.flags for e in ok)
+        errs += err.tolist()
+    assert n_onset >= 8 and len(errs) >= 8
+    assert np.median(errs) < 3.0 and max(errs) < 8.0, np.round(sorted(errs), 1)
+
+
+def test_onset_windows_do_not_depend_on_how_the_samples_arrive():
+    """The onset detector's floor and re-arm time carry over between feeds: the door scene fed in
+    uneven pieces (as a live stream or a reader delivers it) gives the estimates of one feed."""
+    sc = rooms.scene(0, 0.4, 0.1, 1.0, "door", duration_s=1.5)
+    o = LocateOptions(sc.geometry, 343.0, mode="continuous")
+    core = BlockCore(o, sc.fs, 4, "continuous")
+    whole = [e.to_dict() for e in core.feed(sc.x) + core.flush()]
+    core = BlockCore(o, sc.fs, 4, "continuous")
+    cuts = np.cumsum(np.random.default_rng(1).integers(1, 3000, 200))
+    cuts = cuts[cuts < sc.x.shape[0]]
+    pieces = []
+    for a, b in zip(np.r_[0, cuts], np.r_[cuts, sc.x.shape[0]], strict=True):
+        pieces += core.feed(sc.x[a:b])
+    pieces += core.flush()
+    assert any("onset" in e["flags"] for e in whole)
+    got = [e.to_dict() for e in pieces]
+    assert [(e["status"], e["flags"], e["samples"] if "samples" in e else None) for e in got] == \
+        [(e["status"], e["flags"], e["samples"] if "samples" in e else None) for e in whole]
+    # the numbers to round-off: numpy's vector maths varies in the last bit with the rows in a batch
+    for g, w in zip(got, whole, strict=True):
+        for k in ("azimuth_deg", "elevation_deg", "azimuth_std_deg", "elevation_std_deg"):
+            assert g[k] == (None if w[k] is None else pytest.approx(w[k], rel=1e-12, abs=1e-12))
+
+
 def test_far_source_is_not_flagged_near():
     """A plane wave in free field: the exact solver keeps the far field, no near_field flag."""
     from tetraloc.pipelines.simulate import BandNoise, simulate_capture

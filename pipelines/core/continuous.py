@@ -36,7 +36,7 @@ from .shared import (
     solve_full,
 )
 
-__all__ = ["ContinuousEstimator", "MIN_CONSISTENCY", "FALLBACK_PFA"]
+__all__ = ["ContinuousEstimator", "MIN_CONSISTENCY", "FALLBACK_PFA", "ONSET_DB"]
 
 #: Least far-field consistency (docs/method.md section 7.1) of a located block's delays.
 #: A source gives about 1 (a near one within its curvature, ~R / r); a diffuse field,
@@ -51,6 +51,19 @@ NO_COHERENT_SOURCE = "no coherent source"
 #: The fallback window's test (``fallback_s``) runs at this fraction of ``pfa``, so that a
 #: block's two chances together pass noise alone in at most 1.1 ``pfa`` of blocks.
 FALLBACK_PFA = 0.1
+
+#: Onset windows (docs/method.md section 8.11): a rise of the channels' energy this far (dB)
+#: over its tracked floor starts a sound whose first milliseconds are direct sound.
+ONSET_DB = 12.0
+#: Energy envelope step, seconds.
+ONSET_ENV_S = 0.002
+#: The onset window starts this long before the onset, seconds.
+ONSET_PRE_S = 0.002
+#: Shortest onset window, seconds.
+ONSET_MIN_S = 0.02
+#: The detector's noise-floor time constant and its longest trace-back (envelope steps).
+_ONSET_NOISE_TAU_S = 0.05
+_ONSET_MAX_BACK = 8
 
 
 class ContinuousEstimator:
@@ -81,6 +94,14 @@ class ContinuousEstimator:
         self._thresholds: dict = {}
         #: rigid-sphere arrays: the model fit that replaces the free-field answer
         self.sphere = SphereRefiner(setup) if setup.o.geometry.is_rigid_sphere else None
+        #: onset windows: envelope step (samples), next envelope step to scan, detector state, onsets
+        self.env_n = max(1, int(round(ONSET_ENV_S * setup.fs)))
+        self.onset_pre_n = int(round(ONSET_PRE_S * setup.fs))
+        self.onset_min_n = max(16, int(round(ONSET_MIN_S * setup.fs)))
+        self._env_next = 0
+        self._env_noise: float | None = None
+        self._env_rearm = 0
+        self._onsets: list[int] = []
 
     def drain(self, buf: SampleBuffer, final: bool) -> list[Estimate]:
         """Estimates of every block complete in ``buf`` (and of the last partial one when ``final``)."""
@@ -88,7 +109,8 @@ class ContinuousEstimator:
         n_fed = buf.n_fed
         bn = self.block_n
         extra = self.window_n - bn  # integration: the window reaches back before the block
-        keep = max(extra, self.fallback_n - bn)
+        keep = max(extra, self.fallback_n - bn, bn + self.onset_pre_n + (_ONSET_MAX_BACK + 2) * self.env_n)
+        self._scan_onsets(buf)
         while self.next_block + bn <= n_fed or (final and self.next_block < n_fed):
             a = self.next_block
             b = min(a + bn, n_fed)
@@ -96,11 +118,61 @@ class ContinuousEstimator:
                 w = max(0, a - extra)
                 fw = max(0, b - self.fallback_n)
                 longer = (buf.take(fw, b), fw) if self.fallback_n and fw < w else None
-                blocks.append((buf.take(w, b), w, longer))
+                blocks.append((buf.take(w, b), w, longer, self._onset_window(buf, a, b)))
             self.next_block = a + bn
         out = self.batch(blocks) if blocks else []
         buf.trim(max(0, self.next_block - keep))
+        self._onsets = [o for o in self._onsets if o >= self.next_block - bn]
         return out
+
+    def _scan_onsets(self, buf: SampleBuffer) -> None:
+        """Run the onset detector over the envelope steps that are complete in ``buf`` (one of
+        look-ahead for its running median); its floor and re-arm time carry over."""
+        L = self.env_n
+        e1 = buf.n_fed // L  # envelope steps complete
+        if e1 - 1 <= self._env_next:
+            return
+        if self._env_noise is None:  # the floor starts from the first block, however the samples arrive
+            if buf.n_fed < self.block_n or buf.start > 0:
+                return
+            first = buf.take(0, self.block_n)
+            if np.iscomplexobj(first):
+                self._env_next = e1 - 1
+                return
+            env0 = dsp.block_energy(first, L)
+            med = np.median(np.stack([env0[:-2], env0[1:-1], env0[2:]]), axis=0) if env0.size >= 3 else env0
+            self._env_noise = max(float(np.percentile(med, 25.0)), 1e-300)
+        e0 = max(self._env_next - _ONSET_MAX_BACK - 1, -(-buf.start // L))
+        if e0 >= e1:
+            return
+        x = buf.take(e0 * L, e1 * L)
+        if np.iscomplexobj(x):  # radio captures: keyed emitters have their own squelch
+            self._env_next = e1 - 1
+            return
+        env = dsp.block_energy(x, L)
+        det = dsp.detect_block_onsets(
+            env, self.setup.fs, L, start=max(0, self._env_next - e0), stop=e1 - 1 - e0, threshold_db=ONSET_DB,
+            noise_tau_s=_ONSET_NOISE_TAU_S, hold_blocks=max(1, int(round(0.05 * self.setup.fs / L))),
+            max_back_blocks=_ONSET_MAX_BACK, noise_power=self._env_noise,
+            rearm_block=max(0, self._env_rearm - e0))
+        self._env_noise = det.noise_power
+        self._env_rearm = det.rearm_block + e0
+        self._onsets += [(int(j) + e0) * L for j in det.onsets]
+        self._env_next = e1 - 1
+
+    def _onset_window(self, buf: SampleBuffer, a: int, b: int):
+        """``(samples, start)`` of the onset window for the block ``[a, b)``, or None: from just
+        before the latest onset that leaves a window of at least ``onset_min_n`` samples ending
+        in the block, one block long at most."""
+        best = None
+        for o in self._onsets:
+            ws = max(buf.start, o - self.onset_pre_n)
+            we = min(ws + self.block_n, b)
+            if we > a and we - ws >= self.onset_min_n:
+                best = (ws, we)
+        if best is None:
+            return None
+        return buf.take(*best), best[0]
 
     def estimate(self, x: NDArray, start: int) -> Estimate:
         """One analysis block (a batch of one: :meth:`batch`; no fallback window)."""
@@ -121,15 +193,23 @@ class ContinuousEstimator:
         out: list[Estimate] = []
         pending: dict[bytes, list] = {}
         integrated: list[Estimate] = []
+        onsets: list[Estimate] = []
         for blk in blocks:
             r = self.delays(blk[0], blk[1])
             longer = blk[2] if len(blk) > 2 else None
-            if longer is not None and r[1] is None and r[0].reason is not None \
-                    and r[0].reason.startswith(NO_COHERENT_SOURCE):
+            onset = blk[3] if len(blk) > 3 else None
+            failed = r[1] is None and r[0].reason is not None and r[0].reason.startswith(NO_COHERENT_SOURCE)
+            if longer is not None and failed:
                 r2 = self.delays(longer[0], longer[1], pfa=self.setup.o.pfa * FALLBACK_PFA)
                 if r2[1] is not None:
-                    r = r2
+                    r, failed = r2, False
                     integrated.append(r2[0])
+            if onset is not None and failed:
+                # a sound's start is direct sound: its window needs no diffuse-field allowance
+                r2 = self.delays(onset[0], onset[1], diffuse=False)
+                if r2[1] is not None:
+                    r = r2
+                    onsets.append(r2[0])
             out.append(r[0])
             if r[1] is not None:
                 est, use, delays, sigma, peak, at_bound, spec = r
@@ -151,6 +231,9 @@ class ContinuousEstimator:
         for est in integrated:
             if est.status == "ok":
                 est.flags = [*est.flags, "integrated"]
+        for est in onsets:
+            if est.status == "ok":
+                est.flags = [*est.flags, "onset"]
         return out
 
     def max_lags_s(self, use: NDArray) -> NDArray:
@@ -182,11 +265,12 @@ class ContinuousEstimator:
             p = self._plans[key] = (plan, cols)
         return p
 
-    def threshold(self, n: int, use: NDArray, band: tuple[float, float], pfa: float | None = None) -> float:
+    def threshold(self, n: int, use: NDArray, band: tuple[float, float], pfa: float | None = None,
+                  diffuse: bool = True) -> float:
         """The detection threshold of an n-sample block's mean GCC peak in ``band`` at false-alarm
-        rate ``pfa`` (default the options'; cached)."""
+        rate ``pfa`` (default the options'; cached); ``diffuse``: with the diffuse field's allowance."""
         pfa = self.setup.o.pfa if pfa is None else pfa
-        key = (n, use.tobytes(), round(band[0]), round(band[1]), pfa)
+        key = (n, use.tobytes(), round(band[0]), round(band[1]), pfa, diffuse)
         t = self._thresholds.get(key)
         if t is None:
             s = self.setup
@@ -199,7 +283,7 @@ class ContinuousEstimator:
             spacing = np.linalg.norm(pos[pairs[:, 0]] - pos[pairs[:, 1]], axis=1)
             t = self._thresholds[key] = dsp.peak_threshold(
                 n, s.fs, band, self.max_lags_s(use) * s.fs, weighting=s.o.weighting, pfa=pfa,
-            ) + dsp.diffuse_peak(band, spacing, s.o.speed_m_s, self.max_lags_s(use))
+            ) + (dsp.diffuse_peak(band, spacing, s.o.speed_m_s, self.max_lags_s(use)) if diffuse else 0.0)
         return t
 
     def band(self, X: NDArray, nfft: int) -> tuple[float, float]:
@@ -209,10 +293,11 @@ class ContinuousEstimator:
             return s.o.band_hz
         return dsp.spectrum_band(X, s.fs, nfft, max_delay_s=s.transit_s)
 
-    def delays(self, x: NDArray, start: int, pfa: float | None = None):
+    def delays(self, x: NDArray, start: int, pfa: float | None = None, diffuse: bool = True):
         """A block's estimate shell and, when it has a source, what the solver needs:
         ``(est, use, delays_s, sigma_s, mean peak, at_bound, spectra)`` (``use`` None: est is final;
-        ``spectra``: the band's cross-spectra for a rigid-sphere array's fit, else None)."""
+        ``spectra``: the band's cross-spectra for a rigid-sphere array's fit, else None).
+        ``diffuse``: the detection test allows for a diffuse field (not in an onset window)."""
         s = self.setup
         fs = s.fs
         n = x.shape[0]
@@ -248,7 +333,7 @@ class ContinuousEstimator:
         # own largest ones, for which the threshold holds (a diffuse field's peaks, scattered
         # over the lags, rarely line up into one set of channel delays)
         peak = float(np.mean(pd.peak))
-        threshold = self.threshold(n, use, band, pfa)
+        threshold = self.threshold(n, use, band, pfa, diffuse)
         if not peak > threshold:
             est.status = "no_source"
             est.reason = (f"{NO_COHERENT_SOURCE} (mean GCC peak {peak:.3f}; noise or a diffuse field alone exceeds "
