@@ -43,7 +43,9 @@ Broadband   :func:`pair_delays` -- GCC (PHAT, SCOT, Roth, HT, none) on all
 Narrowband  :func:`pinger_delays` -- carrier phase on the leading edge with
             whole-cycle resolution; its steps :func:`baseband`,
             :func:`estimate_carrier_hz`, :func:`phase_pair_delays`,
-            :func:`leading_edge_times`, :func:`resolve_cycles`.
+            :func:`leading_edge_times`, :func:`resolve_cycles` (also for radio
+            carrier phases, :func:`channel_phase_delays`, with an optional
+            direction prior).
 Fusion      :func:`fuse_pair_delays` -- six pair delays to four channel
             delays, with residual RMS and loop closures;
             :func:`fuse_complete_pairs` (one complete set, no closures);
@@ -102,6 +104,7 @@ from .phase import (
     CycleResolution,
     PingerDelays,
     baseband,
+    channel_phase_delays,
     estimate_carrier_hz,
     leading_edge_times,
     phase_pair_delays,
@@ -158,6 +161,7 @@ __all__ = [
     "baseband",
     "estimate_carrier_hz",
     "phase_pair_delays",
+    "channel_phase_delays",
     "leading_edge_times",
     "CycleResolution",
     "resolve_cycles",

@@ -785,7 +785,8 @@ def _coherent_band(X, w, cut, rel, floor, out):
             out[1] = j0 * b + half
 
 
-def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax, out_n, out_stats, qref=1.0):
+def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax, out_n, out_stats, qref=1.0,
+                  ncen=None, prior_u=None, w_prior=0.0, out_n2=None):
     """Whole-cycle choice for carrier-phase delays (one channel is the reference).
 
     fine : (M,) per-channel phase delays in seconds, known modulo ``period``.
@@ -801,6 +802,11 @@ def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax,
     wave at the given speed; ``qref`` what is expected, e.g. learnt from earlier
     pings). Writes the best n into ``out_n`` and (best cost, runner-up cost, q of
     the best, number of admissible vectors) into ``out_stats``.
+
+    Optional: ``ncen`` (M,) integer centres of the search (n_k in ncen_k +- kmax_k;
+    default 0); ``prior_u`` (3,) a unit direction expected, which adds
+    ``w_prior * |u - prior_u|^2`` with ``u = -g / |g|`` the direction of the delays;
+    ``out_n2`` (M,) receives the runner-up vector.
     """
     m = fine.shape[0]
     n = np.zeros(m, dtype=np.int64)
@@ -809,8 +815,12 @@ def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax,
     for k in range(m):
         cm += coarse[k]
     cm /= m
+    cen = np.zeros(m, dtype=np.int64)
+    if ncen is not None:
+        for k in range(1, m):
+            cen[k] = ncen[k]
     for k in range(1, m):
-        n[k] = -kmax[k]
+        n[k] = cen[k] - kmax[k]
     best = np.inf
     second = np.inf
     bq = np.nan
@@ -843,7 +853,19 @@ def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax,
                 g2 += g * g
             q = speed * math.sqrt(g2)
             cost = w_coarse * chi + w_q * (q - qref) * (q - qref)
+            if prior_u is not None and g2 > 0.0:
+                du2 = 0.0
+                for r in range(3):
+                    g = 0.0
+                    for k in range(m):
+                        g += pinv[r, k] * (tau[k] - tm)
+                    du = -g / math.sqrt(g2) - prior_u[r]
+                    du2 += du * du
+                cost += w_prior * du2
             if cost < best:
+                if out_n2 is not None:
+                    for k in range(m):
+                        out_n2[k] = out_n[k]
                 second = best
                 best = cost
                 bq = q
@@ -851,12 +873,15 @@ def _cycle_search(fine, coarse, period, pinv, bound, speed, w_coarse, w_q, kmax,
                     out_n[k] = n[k]
             elif cost < second:
                 second = cost
+                if out_n2 is not None:
+                    for k in range(m):
+                        out_n2[k] = n[k]
         k = 1
         while k < m:
             n[k] += 1
-            if n[k] <= kmax[k]:
+            if n[k] <= cen[k] + kmax[k]:
                 break
-            n[k] = -kmax[k]
+            n[k] = cen[k] - kmax[k]
             k += 1
         if k >= m:
             break

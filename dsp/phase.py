@@ -41,7 +41,7 @@ from .._validate import (
     check_window,
 )
 from .filters import _design
-from .fusion import fuse_pair_delays
+from .fusion import FusedDelays, fuse_pair_delays
 from .gating import gate_window
 from .crosscorr import channel_pairs
 
@@ -49,6 +49,7 @@ __all__ = [
     "baseband",
     "estimate_carrier_hz",
     "phase_pair_delays",
+    "channel_phase_delays",
     "leading_edge_times",
     "CycleResolution",
     "resolve_cycles",
@@ -190,6 +191,33 @@ def phase_pair_delays(
     return _wrap(-np.angle(z) / (2.0 * np.pi * f), period), np.nan_to_num(coh)
 
 
+def channel_phase_delays(wrapped_pair_s: ArrayLike, n_channels: int, period_s: float) -> FusedDelays:
+    """Per-channel delays modulo one period from wrapped pair phase delays.
+
+    Parameters
+    ----------
+    wrapped_pair_s : array_like, shape (P,)
+        Pair delays ``tau_i - tau_j`` known modulo ``period_s`` (pairs in
+        ``channel_pairs`` order), seconds.
+    n_channels : int >= 2
+    period_s : float > 0
+        The carrier period, seconds.
+
+    Returns
+    -------
+    FusedDelays
+        Per-channel delays (channel 0 the reference of the cycles, then fused by least
+        squares: sum zero), each known modulo ``period_s``; the residual is the RMS
+        misfit of the wrapped pairs (seconds).
+    """
+    m = int(n_channels)
+    d = np.asarray(wrapped_pair_s, dtype=np.float64)
+    if m < 2 or d.shape != (m * (m - 1) // 2,) or not np.all(np.isfinite(d)):
+        raise InputError(f"wrapped_pair_s must be {m * (m - 1) // 2} finite pair delays for {m} channels; "
+                         f"got shape {d.shape}")
+    return _consistent_channel_phases(d, m, check_positive(period_s, "period_s", "s"))
+
+
 def _consistent_channel_phases(wrapped_pair_s, m, period):
     """Per-channel delays modulo the period from wrapped pair delays (channel 0 reference)."""
     pr = channel_pairs(m)
@@ -263,6 +291,11 @@ class CycleResolution:
         Far-field consistency ``c |g|`` of the chosen delays (1 for a plane wave).
     n_candidates : int
         Cycle vectors that respect the geometric bounds.
+    runner_up_delays_s : ndarray, shape (M,), or None
+        Per-channel delays of the runner-up vector, sum zero, seconds (None when
+        there is none).
+    runner_up_cycles : ndarray of int, shape (M,), or None
+        Its whole cycles.
     """
 
     delays_s: NDArray[np.float64]
@@ -271,6 +304,8 @@ class CycleResolution:
     runner_up_cost: float
     consistency: float
     n_candidates: int
+    runner_up_delays_s: NDArray[np.float64] | None = None
+    runner_up_cycles: NDArray[np.int64] | None = None
 
     @property
     def margin(self) -> float:
@@ -289,6 +324,9 @@ def resolve_cycles(
     consistency_sigma: float = 0.05,
     margin_s: float | None = None,
     consistency_ref: float = 1.0,
+    prior_direction: ArrayLike | None = None,
+    prior_sigma_rad: float | None = None,
+    max_vectors: int = 4_000_000,
 ) -> CycleResolution:
     """Choose the whole cycles of per-channel carrier-phase delays.
 
@@ -318,6 +356,17 @@ def resolve_cycles(
         consistency alike: a caller that has learnt it from earlier,
         unambiguous pings (as ``tetraloc locate`` does) can pass it with a
         tighter ``consistency_sigma``.
+    prior_direction : array_like, shape (3,), optional
+        A direction expected (unit vector towards the source, array frame), e.g. the
+        previous block's: each vector's cost then adds ``|u - prior|^2 /
+        prior_sigma_rad^2``, u the far-field direction of its delays (whole-cycle
+        tracking, docs/method.md section 14.5). Default none.
+    prior_sigma_rad : float > 0, optional
+        How far the direction may be from ``prior_direction``, radians (required with it).
+    max_vectors : int > 0
+        Most cycle vectors searched. A search wider than this (an array of many
+        wavelengths) is centred on the coarse delays and narrowed to +-6
+        ``coarse_sigma_s`` about them; still wider is refused.
 
     Returns
     -------
@@ -348,18 +397,45 @@ def resolve_cycles(
     m = fine.shape[0]
     if m > 8:
         raise InputError(f"resolve_cycles searches all cycle vectors; {m} channels is too many (<= 8)")
+    if prior_direction is None:
+        prior_u = np.zeros(3)
+        w_prior = 0.0
+    else:
+        prior_u = np.asarray(prior_direction, dtype=np.float64)
+        nu = float(np.linalg.norm(prior_u)) if prior_u.shape == (3,) else float("nan")
+        if not (np.isfinite(nu) and nu > 0):
+            raise InputError(f"prior_direction must be a finite non-zero 3-vector; got {prior_direction!r}")
+        if prior_sigma_rad is None:
+            raise InputError("prior_direction needs prior_sigma_rad (radians), how far the direction may be from it")
+        prior_u = prior_u / nu
+        w_prior = 1.0 / check_positive(prior_sigma_rad, "prior_sigma_rad", "rad") ** 2
     dist = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
     bound = dist / c + mg
     pinv = np.ascontiguousarray(np.linalg.pinv(p - p.mean(axis=0)))
     kmax = np.ceil(bound[0] / period).astype(np.int64) + 1
+    ncen = np.zeros(m, dtype=np.int64)
+    if float(np.prod(2.0 * kmax[1:] + 1.0)) > max_vectors:
+        # an array of many wavelengths: search about the coarse delays only
+        ncen[1:] = np.round(((coarse[1:] - coarse[0]) - (fine[1:] - fine[0])) / period).astype(np.int64)
+        kmax = np.minimum(kmax, np.int64(np.ceil(6.0 * sig_c / period)) + 1)
+        if float(np.prod(2.0 * kmax[1:] + 1.0)) > max_vectors:
+            raise InputError(
+                f"the whole-cycle search needs {float(np.prod(2.0 * kmax[1:] + 1.0)):.3g} cycle vectors, more than "
+                f"max_vectors = {max_vectors}: the array spans {float(dist.max()) * f / c:.0f} periods and the "
+                f"coarse delays (sigma {sig_c:.3g} s) do not narrow it; give finer coarse delays")
     n_out = np.zeros(m, dtype=np.int64)
+    n_two = np.zeros(m, dtype=np.int64)
     stats = np.empty(4)
     K.cycle_search(fine, coarse, period, pinv, bound, c, 1.0 / sig_c**2, 1.0 / sig_q**2, kmax,
-                   n_out, stats, q_ref)
+                   n_out, stats, q_ref, ncen, prior_u, w_prior, n_two)
     tau = fine - fine[0] + n_out * period
     tau -= tau.mean()
+    two = None
+    if np.isfinite(stats[1]):
+        two = fine - fine[0] + n_two * period
+        two -= two.mean()
     return CycleResolution(tau, n_out, float(stats[0]), float(stats[1]), float(stats[2]),
-                           int(stats[3]))
+                           int(stats[3]), two, n_two if two is not None else None)
 
 
 @dataclass(frozen=True)

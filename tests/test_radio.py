@@ -121,15 +121,16 @@ def test_cw_carrier_phase_125mhz(tmp_path):
 
 
 def test_fm_by_envelope_gcc(tmp_path):
-    """A wideband FM emitter on a 60 m tetrahedron: far more than half a wavelength, so the envelope
-    (GCC on complex baseband) delays, with the reason saying why not the carrier phase."""
+    """A wideband FM emitter on a 60 m tetrahedron (250 wavelengths): the envelope (GCC on complex
+    baseband) delays are fine enough to pick the carrier phases' whole cycles (part 2, docs/method.md
+    section 14.5; part 1 stopped at the envelope delays, median error under 2 deg)."""
     cap = _cap("fm", edge=60.0, fs=1e6, offset=0.0, dev=300e3, dur=0.3, snr=10.0)
     write_sigmf(cap, tmp_path / "fm.sigmf-meta")
     est = _locate(tmp_path / "fm.sigmf-meta", 60.0)
-    assert all(e.status == "ok" and "carrier_phase" not in e.flags for e in est)
-    assert all("whole-cycle" in e.reason or "whole cycles" in e.reason for e in est)
+    assert all(e.status == "ok" and {"carrier_phase", "cycles_resolved"} <= set(e.flags) for e in est)
+    assert not any("cycles_ambiguous" in e.flags for e in est)
     errs = [_angle_err(e) for e in est]
-    assert np.median(errs) < 2.0, errs
+    assert max(errs) < 0.01, errs  # measured 0.0003-0.0012 deg (seeds 1-3); the envelope alone: ~1 deg
 
 
 def test_baseband_pair_delays_exact():

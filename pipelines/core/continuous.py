@@ -36,7 +36,7 @@ from .shared import (
     solve_full,
 )
 
-__all__ = ["ContinuousEstimator", "MIN_CONSISTENCY", "FALLBACK_PFA"]
+__all__ = ["ContinuousEstimator", "MIN_CONSISTENCY", "FALLBACK_PFA", "CYCLE_AMBIGUOUS_MARGIN"]
 
 #: Least far-field consistency (docs/method.md section 7.1) of a located block's delays.
 #: A source gives about 1 (a near one within its curvature, ~R / r); a diffuse field,
@@ -47,6 +47,18 @@ MIN_CONSISTENCY = 0.5
 #: How the reason of a block that failed the detection test begins (the blocks the fallback
 #: window is tried on; the other "no source" reasons -- silence, dead channels -- are not retried).
 NO_COHERENT_SOURCE = "no coherent source"
+
+#: Radio whole cycles (docs/method.md section 14.5): a pick whose runner-up scores less than this
+#: much worse (chi-square units: the runner-up's likelihood above about 0.12) is not unique.
+CYCLE_AMBIGUOUS_MARGIN = 4.0
+#: The least tolerance on the far-field consistency of the right cycles, beyond the phase noise's:
+#: sensor positions known to about this fraction of the array's size.
+CYCLE_CONSISTENCY_FLOOR = 3e-4
+#: Whole-cycle tracking: the direction of the last unique pick is a prior of this width (degrees),
+#: widened by this rate (degrees per second since that pick), for at most this long (seconds).
+CYCLE_TRACK_SIGMA_DEG = 3.0
+CYCLE_TRACK_RATE_DEG_S = 30.0
+CYCLE_TRACK_MAX_S = 5.0
 
 #: The fallback window's test (``fallback_s``) runs at this fraction of ``pfa``, so that a
 #: block's two chances together pass noise alone in at most 1.1 ``pfa`` of blocks.
@@ -79,6 +91,8 @@ class ContinuousEstimator:
         self._plans: dict = {}
         self._lags: dict = {}
         self._thresholds: dict = {}
+        #: radio whole cycles: per sensor set, (direction, time_s) of the last unique pick (tracking)
+        self._cycle_track: dict[bytes, tuple[NDArray, float]] = {}
         #: rigid-sphere arrays: the model fit that replaces the free-field answer
         self.sphere = SphereRefiner(setup) if setup.o.geometry.is_rigid_sphere else None
 
@@ -311,32 +325,111 @@ class ContinuousEstimator:
             est.reason = (f"{NO_COHERENT_SOURCE} (mean GCC peak {peak:.3f}; noise alone exceeds {threshold:.3f} "
                           f"in {s.o.pfa:g} of blocks)")
             return none
+        d = pd.delays_s
+        env_delays, env_residual = _fuse(d)
+        w = band[1] - band[0]
+        env_sigma = gcc_channel_sigma_s(pd.peak, n, (-w / 2, w / 2), fs, env_residual, s.o.weighting)
         centre = s.o.center_hz
-        phase_ok = False
         if centre is not None:
             cp = plan.carrier_phase(X, band, centre, s.o.signal_hz)
             spans = dsp.pair_max_lags_s(s.pos[use], s.o.speed_m_s) + offset_spread_s(s, use)
-            half = 0.5 / cp.frequency_hz
-            if float(np.max(spans)) < half:
-                phase_ok = True
-            else:
-                wl = s.o.speed_m_s / cp.frequency_hz
-                est.reason = (f"envelope (GCC) delays: the array spans {float(np.max(spans)) * s.o.speed_m_s:.3g} m, "
-                              f"more than half a wavelength ({wl / 2:.3g} m at {cp.frequency_hz / 1e6:.6g} MHz), so "
-                              "the carrier phase is ambiguous by whole cycles and their resolution is not done yet")
-        if phase_ok:
-            d = cp.delays_s
-            delays, residual = _fuse(d)
             g = float(np.clip(np.mean(cp.coherence), 1e-3, 1.0 - 1e-9))
             var_phase = (1.0 - g * g) / (2.0 * cp.n_independent * g * g)  # per pair, rad^2
-            sigma = max(float(np.sqrt(var_phase / 2.0)) / (2.0 * np.pi * cp.frequency_hz), residual, 1e-15)
-            est.flags = [*est.flags, "carrier_phase"]
-            return est, use, delays, sigma, peak, np.zeros(d.shape[0], dtype=bool), None
-        d = pd.delays_s
-        delays, residual = _fuse(d)
-        w = band[1] - band[0]
-        sigma = gcc_channel_sigma_s(pd.peak, n, (-w / 2, w / 2), fs, residual, s.o.weighting)
-        return est, use, delays, sigma, peak, pd.at_bound, None
+            # a channel's phase noise is half its pairs' (docs/method.md section 14.6)
+            sigma_phase = float(np.sqrt(var_phase / 2.0)) / (2.0 * np.pi * cp.frequency_hz)
+            no_bound = np.zeros(d.shape[0], dtype=bool)
+            if float(np.max(spans)) < 0.5 / cp.frequency_hz:
+                delays, residual = _fuse(cp.delays_s)
+                sigma = max(sigma_phase, residual, 1e-15)
+                est.flags = [*est.flags, "carrier_phase"]
+                return est, use, delays, sigma, peak, no_bound, None
+            resolved = self._whole_cycles(est, cp, use, sigma_phase, env_delays, env_sigma, float(np.max(spans)))
+            if resolved is not None:
+                delays, sigma = resolved
+                return est, use, delays, sigma, peak, no_bound, None
+        return est, use, env_delays, env_sigma, peak, pd.at_bound, None
+
+    def _whole_cycles(self, est: Estimate, cp: dsp.CarrierPhase, use: NDArray, sigma_phase_s: float,
+                      env_delays_s: NDArray, env_sigma_s: float, span_s: float) -> tuple[NDArray, float] | None:
+        """Carrier-phase delays with their whole cycles resolved (docs/method.md section 14.5), and
+        their per-channel standard deviation (s); None (``est.reason`` says why) to keep the envelope's.
+
+        The envelope delays are the coarse ones, weighted by their own noise (on a narrow band
+        on a large array they weigh nothing and the far-field consistency alone decides). A
+        pick that is not unique on its own is retried with the direction of the last unique
+        pick of these sensors as a prior (tracking, :data:`CYCLE_TRACK_SIGMA_DEG`); one that
+        still is not is flagged ``cycles_ambiguous`` and its standard deviation covers the
+        runner-up.
+        """
+        s = self.setup
+        c = s.o.speed_m_s
+        f = cp.frequency_hz
+        period = 1.0 / f
+        pos = s.pos[use]
+        off = s.o.geometry.delay_offsets_s
+        off = np.zeros(pos.shape[0]) if off is None else off[use]
+        phases = dsp.channel_phase_delays(cp.delays_s, pos.shape[0], period)
+        sigma = max(sigma_phase_s, float(phases.residual_rms_s), 1e-15)
+        fine = phases.delays_s - off  # the propagation's part, modulo one period
+        coarse = env_delays_s - off
+        sig_c = env_sigma_s
+        if not (np.all(np.isfinite(coarse)) and np.isfinite(sig_c) and sig_c > 0):
+            coarse, sig_c = np.zeros_like(fine), 1.0
+        pinv = np.linalg.pinv(pos - pos.mean(axis=0))
+        # the consistency's noise: the slowness's radial part, c |pinv| / sqrt(3) per unit delay noise
+        # (exact for the regular tetrahedron), and the floor of what the array's description gets wrong
+        k_q = c * float(np.linalg.norm(pinv)) / np.sqrt(3.0)
+        sig_q = float(np.hypot(k_q * sigma, CYCLE_CONSISTENCY_FLOOR))
+        kw = dict(coarse_sigma_s=sig_c, consistency_sigma=sig_q)
+        try:
+            res = dsp.resolve_cycles(fine, coarse, f, pos, c, **kw)
+        except ValueError as exc:
+            est.reason = (f"envelope (GCC) delays: the array spans {span_s * c:.3g} m, "
+                          f"{span_s * f:.3g} wavelengths at {f / 1e6:.6g} MHz, and the whole cycles were not "
+                          f"resolved ({exc})")
+            return None
+        key = use.tobytes()
+        tracked = False
+        track = self._cycle_track.get(key)
+        if not res.margin >= CYCLE_AMBIGUOUS_MARGIN and track is not None:
+            dt = abs(est.time_s - track[1])
+            if dt <= CYCLE_TRACK_MAX_S:
+                prior = np.radians(CYCLE_TRACK_SIGMA_DEG + CYCLE_TRACK_RATE_DEG_S * dt)
+                res2 = dsp.resolve_cycles(fine, coarse, f, pos, c, prior_direction=track[0],
+                                          prior_sigma_rad=float(prior), **kw)
+                if res2.margin >= CYCLE_AMBIGUOUS_MARGIN:
+                    res, tracked = res2, True
+        if not res.n_candidates or not np.isfinite(res.cost):
+            est.reason = (f"envelope (GCC) delays: no whole cycles of the carrier phases at {f / 1e6:.6g} MHz "
+                          "fit the array's geometry")
+            return None
+        u = _direction(pinv, res.delays_s)
+        est.flags = [*est.flags, "carrier_phase", "cycles_resolved"]
+        if res.margin >= CYCLE_AMBIGUOUS_MARGIN:
+            self._cycle_track[key] = (u, est.time_s)
+            if tracked:
+                est.flags = [*est.flags, "cycles_tracked"]
+                est.reason = ("whole cycles: not unique by the far-field consistency alone; chosen with the "
+                              "direction of the previous blocks as a prior")
+        elif res.runner_up_delays_s is not None:
+            # not unique: the runner-up is nearly as likely; the std covers it (its mean square
+            # angle about this pick, weighted by its likelihood, is added)
+            u2 = _direction(pinv, res.runner_up_delays_s)
+            angle = float(np.arccos(np.clip(np.dot(u, u2), -1.0, 1.0)))
+            p2 = 1.0 / (1.0 + np.exp(0.5 * res.margin))
+            k_ang = np.sqrt(2.0 / 3.0) * c * float(np.linalg.norm(pinv))  # total angular RMS per unit delay noise
+            sigma = float(np.sqrt(sigma * sigma + p2 * (angle / k_ang) ** 2))
+            est.flags = [*est.flags, "cycles_ambiguous"]
+            est.reason = (f"whole cycles not unique: the runner-up (score margin {res.margin:.2f}, "
+                          f"{CYCLE_AMBIGUOUS_MARGIN:g} needed) points {np.degrees(angle):.1f} deg away, likelihood "
+                          f"{p2:.2f}; the std includes it")
+        return res.delays_s + off, sigma
+
+
+def _direction(pinv: NDArray, delays_s: NDArray) -> NDArray:
+    """The far-field direction (unit vector towards the source) of per-channel delays."""
+    g = pinv @ (delays_s - delays_s.mean())
+    return -g / max(float(np.linalg.norm(g)), 1e-300)
 
 
 def _fuse(pair_delays_s: NDArray) -> tuple[NDArray, float]:

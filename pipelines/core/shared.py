@@ -246,7 +246,7 @@ def near_field(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s, metho
 
 
 #: Flags set before the solve that :func:`fill_full` keeps.
-_FRONT_END_FLAGS = ("carrier_phase",)
+_FRONT_END_FLAGS = ("carrier_phase", "cycles_resolved", "cycles_tracked", "cycles_ambiguous")
 
 
 def fill_full(est: Estimate, method: str, s, i: int | None, near=None) -> Estimate:
