@@ -297,8 +297,9 @@ class ContinuousEstimator:
 
         Limiter (unit modulus for ``hard``: FM capture), the emitter's band from the
         two-sided spectrum, GCC on complex baseband (envelope delays) and its detection
-        test; then, with the centre frequency known and every pair closer than half a
-        wavelength, the carrier phase differences replace the envelope delays.
+        test; then, with the centre frequency known, the carrier phase differences replace
+        the envelope delays: as they are when every pair is closer than half a wavelength,
+        with their whole cycles resolved otherwise (:meth:`_whole_cycles`).
         """
         s = self.setup
         fs = s.fs
@@ -380,9 +381,8 @@ class ContinuousEstimator:
         # (exact for the regular tetrahedron), and the floor of what the array's description gets wrong
         k_q = c * float(np.linalg.norm(pinv)) / np.sqrt(3.0)
         sig_q = float(np.hypot(k_q * sigma, CYCLE_CONSISTENCY_FLOOR))
-        kw = dict(coarse_sigma_s=sig_c, consistency_sigma=sig_q)
         try:
-            res = dsp.resolve_cycles(fine, coarse, f, pos, c, **kw)
+            res = dsp.resolve_cycles(fine, coarse, f, pos, c, coarse_sigma_s=sig_c, consistency_sigma=sig_q)
         except ValueError as exc:
             est.reason = (f"envelope (GCC) delays: the array spans {span_s * c:.3g} m, "
                           f"{span_s * f:.3g} wavelengths at {f / 1e6:.6g} MHz, and the whole cycles were not "
@@ -395,8 +395,8 @@ class ContinuousEstimator:
             dt = abs(est.time_s - track[1])
             if dt <= CYCLE_TRACK_MAX_S:
                 prior = np.radians(CYCLE_TRACK_SIGMA_DEG + CYCLE_TRACK_RATE_DEG_S * dt)
-                res2 = dsp.resolve_cycles(fine, coarse, f, pos, c, prior_direction=track[0],
-                                          prior_sigma_rad=float(prior), **kw)
+                res2 = dsp.resolve_cycles(fine, coarse, f, pos, c, coarse_sigma_s=sig_c, consistency_sigma=sig_q,
+                                          prior_direction=track[0], prior_sigma_rad=float(prior))
                 if res2.margin >= CYCLE_AMBIGUOUS_MARGIN:
                     res, tracked = res2, True
         if not res.n_candidates or not np.isfinite(res.cost):
