@@ -1,6 +1,6 @@
 """Run every benchmark and write latest.json, report.md and the plots.
 
-    python -m benchmarks [--quick] [--out benchmarks/results] [--core 1] [--parts 1,2,3,4,5]
+    python -m benchmarks [--quick] [--out benchmarks/results] [--core 1] [--parts 1,2,3,4,5,6]
 
 Everything runs on one core (``--core``, default 1; every subprocess inherits
 the affinity) with BLAS / OpenMP / numba threads = 1. ``--quick`` uses fewer
@@ -537,7 +537,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer trials; finishes in a few minutes")
     ap.add_argument("--out", default=os.path.join(HERE, "results"), help="output folder")
     ap.add_argument("--core", type=int, default=1, help="the one CPU core everything runs on (default 1)")
-    ap.add_argument("--parts", default="1,2,3,4,5", help="comma-separated subset of 1,2,3,4,5 (5: rigid sphere)")
+    ap.add_argument("--parts", default="1,2,3,4,5,6",
+                    help="comma-separated subset of 1,2,3,4,5,6 (5: rigid sphere, 6: radio carrier phase)")
     ap.add_argument("--render", action="store_true",
                     help="measure nothing: rewrite the findings, report.md and README_performance.md from the "
                          "latest.json in --out (after a change to the report's text)")
@@ -590,6 +591,14 @@ def main(argv=None) -> int:
         res["timings_s"]["sphere"] = time.perf_counter() - t
         print(sphere.table(res["sphere"]), flush=True)
         log("part 5 (rigid sphere) done")
+    if 6 in parts:  # radio carrier phase (issue 15): whole cycles and the Cramer-Rao bound
+        from benchmarks import radio
+
+        t = time.perf_counter()
+        res["radio"] = radio.run(quick=args.quick)
+        res["timings_s"]["radio"] = time.perf_counter() - t
+        print(radio.table(res["radio"]), flush=True)
+        log("part 6 (radio carrier phase) done")
     res["runtime_s"] = time.perf_counter() - t0
     res["findings"] = findings(res)
     with open(os.path.join(args.out, "latest.json"), "w") as fh:
