@@ -10,7 +10,10 @@ rigid sphere (``rigid_sphere_radius_m``, docs/method.md section 12); the presets
 ``mic:em32`` and ``sphere-tetra:RADIUS`` are such arrays.
 
 A measured array may carry per-sensor channel delay offsets (``delay_offsets_s``: cable,
-converter), found by ``tetraloc calibrate`` (docs/method.md section 13).
+converter), found by ``tetraloc calibrate`` (docs/method.md section 13), and a phase
+calibration of coherent radio receivers (``phase_offsets_rad``, ``phase_cal_delays_s``,
+``phase_cal_center_hz``: each channel's response to a common reference, docs/method.md
+section 14.8), found by ``tetraloc calibrate --phase-cal``.
 """
 
 from __future__ import annotations
@@ -100,6 +103,48 @@ def _check_offsets(offsets_s: object, m: int) -> NDArray[np.float64]:
         )
     o.setflags(write=False)
     return o
+
+
+def _check_per_sensor(values: object, m: int, name: str, what: str, limit: float | None = None,
+                      unit: str = "") -> NDArray[np.float64]:
+    """``values`` as a read-only float64 array of ``m`` finite numbers (within +-``limit`` when given)."""
+    try:
+        v = np.array(values, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise GeometryError(f"{name} must be one number per sensor ({what}); got {values!r}") from None
+    if v.shape != (m,) or isinstance(values, (str, bytes)):
+        raise GeometryError(f"{name} has {v.size} value(s) but the array has {m} sensors; give one per sensor, in "
+                            f"sensor order ({what}); got {values!r}")
+    bad = np.flatnonzero(~np.isfinite(v) | (np.abs(v) > (np.inf if limit is None else limit)))
+    if bad.size:
+        k = int(bad[0])
+        lim = "" if limit is None else f" within +-{limit:g}{unit}"
+        raise GeometryError(f"{name}[{k}] = {v[k]:g} is not usable: each must be a finite number{lim} ({what})")
+    v.setflags(write=False)
+    return v
+
+
+def _check_phase_cal(phase: object, delays: object, centre: object, m: int):
+    """The phase calibration's three fields checked together (docs/method.md section 14.8)."""
+    if phase is None:
+        if delays is not None or centre is not None:
+            raise GeometryError("phase_cal_delays_s and phase_cal_center_hz belong to a phase calibration: give "
+                                "phase_offsets_rad (phase_offsets_deg in JSON) too, or neither")
+        return None, None, None
+    ph = _check_per_sensor(phase, m, "phase_offsets_rad", "each channel's phase relative to sensor a, radians")
+    d = None if delays is None else _check_per_sensor(
+        delays, m, "phase_cal_delays_s", "each channel's delay relative to sensor a measured by the phase "
+        "calibration, seconds", MAX_DELAY_OFFSET_S, " s")
+    fc = None
+    if centre is not None:
+        try:
+            fc = float(centre)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            fc = math.nan
+        if not (math.isfinite(fc) and fc > 0) or isinstance(centre, bool):
+            raise GeometryError(f"phase_cal_center_hz must be the centre frequency the phase calibration was "
+                                f"measured at, a positive number of Hz; got {centre!r}")
+    return ph, d, fc
 
 
 def _check_radius(radius_m: object, where: str = "rigid_sphere_radius_m") -> float:
@@ -211,7 +256,22 @@ class ArrayGeometry:
         each must lie within :data:`MAX_DELAY_OFFSET_S`. The estimators of
         ``tetraloc.pipelines`` subtract them from the per-channel delays before the
         solve and widen their lag searches by them; :mod:`tetraloc.solver` functions
-        take delays already corrected. None (default): no offsets.
+        take delays already corrected. None (default): no offsets. With a phase
+        calibration, they are what remains after its equaliser (docs/method.md section 14.8).
+    phase_offsets_rad : sequence of float, optional
+        Phase calibration of coherent receivers: each sensor's channel phase ``phi_k`` at
+        the calibration's centre frequency relative to sensor a, radians (one per sensor).
+        The channel's response at baseband frequency f is modelled as
+        ``exp(j (phi_k - 2 pi f d_k))``; the radio estimators divide each channel's
+        spectrum by it. None (default): no phase calibration.
+    phase_cal_delays_s : sequence of float, optional
+        The phase calibration's ``d_k``: each channel's group delay relative to sensor a,
+        seconds (within :data:`MAX_DELAY_OFFSET_S`); None when the reference did not
+        measure it (a CW reference), then taken as 0. Kept apart from
+        ``delay_offsets_s``: the equaliser removes it from the spectrum, with its
+        carrier phase, so it is never subtracted from the delays as well.
+    phase_cal_center_hz : float > 0, optional
+        The centre (tuning) frequency the phase calibration was measured at, Hz.
 
     Notes
     -----
@@ -226,6 +286,9 @@ class ArrayGeometry:
     rigid_sphere_radius_m: float | None = None
     sphere_centre_m: NDArray[np.float64] | None = None
     delay_offsets_s: NDArray[np.float64] | None = None
+    phase_offsets_rad: NDArray[np.float64] | None = None
+    phase_cal_delays_s: NDArray[np.float64] | None = None
+    phase_cal_center_hz: float | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -288,8 +351,12 @@ class ArrayGeometry:
                 "for a free-field array"
             )
         offsets = None if self.delay_offsets_s is None else _check_offsets(self.delay_offsets_s, m)
+        ph, pd, pc = _check_phase_cal(self.phase_offsets_rad, self.phase_cal_delays_s, self.phase_cal_center_hz, m)
         pos.setflags(write=False)
         object.__setattr__(self, "delay_offsets_s", offsets)
+        object.__setattr__(self, "phase_offsets_rad", ph)
+        object.__setattr__(self, "phase_cal_delays_s", pd)
+        object.__setattr__(self, "phase_cal_center_hz", pc)
         object.__setattr__(self, "positions_m", pos)
         object.__setattr__(self, "channels", ch)
         object.__setattr__(self, "rigid_sphere_radius_m", radius)
@@ -311,6 +378,11 @@ class ArrayGeometry:
     def centred_m(self) -> NDArray[np.float64]:
         """Sensor positions relative to their centroid, metres, shape (M, 3)."""
         return self.positions_m - self.centroid_m
+
+    @property
+    def has_phase_cal(self) -> bool:
+        """True when the array carries a phase calibration (:attr:`phase_offsets_rad` is set)."""
+        return self.phase_offsets_rad is not None
 
     @property
     def is_rigid_sphere(self) -> bool:
@@ -393,21 +465,27 @@ class ArrayGeometry:
         c = self.centroid_m
         centre = None if self.sphere_centre_m is None else (self.sphere_centre_m - c) @ q.T + c
         return ArrayGeometry((self.positions_m - c) @ q.T + c, self.channels, self.name,
-                             self.rigid_sphere_radius_m, centre, self.delay_offsets_s)
+                             self.rigid_sphere_radius_m, centre, self.delay_offsets_s, self.phase_offsets_rad,
+                             self.phase_cal_delays_s, self.phase_cal_center_hz)
 
     def subset(self, sensors: Sequence[int]) -> ArrayGeometry:
         """The array made of some of the sensors (e.g. a face for the degraded mode)."""
         idx = [int(k) for k in sensors]
         offsets = None if self.delay_offsets_s is None else self.delay_offsets_s[idx]
+        ph = None if self.phase_offsets_rad is None else self.phase_offsets_rad[idx]
+        pd = None if self.phase_cal_delays_s is None else self.phase_cal_delays_s[idx]
         return ArrayGeometry(self.positions_m[idx], tuple(self.channels[k] for k in idx), self.name,
-                             self.rigid_sphere_radius_m, self.sphere_centre_m, offsets)
+                             self.rigid_sphere_radius_m, self.sphere_centre_m, offsets, ph, pd,
+                             self.phase_cal_center_hz)
 
     def to_dict(self) -> dict:
         """JSON-ready description: ``{"positions_m": [...], "channels": [...]}``.
 
         A rigid-sphere array adds ``"rigid_sphere_radius_m"``, and
         ``"rigid_sphere_centre_m"`` when the centre is not the positions' centroid;
-        an array with channel delay offsets adds ``"delay_offsets_s"``.
+        an array with channel delay offsets adds ``"delay_offsets_s"``; a phase calibration
+        adds ``"phase_offsets_deg"`` (degrees, as every angle in JSON), ``"phase_cal_delays_s"``
+        and ``"phase_cal_center_hz"`` (those it has).
         """
         d: dict = {"positions_m": self.positions_m.tolist(), "channels": list(self.channels)}
         if self.name:
@@ -420,6 +498,12 @@ class ArrayGeometry:
                 d["rigid_sphere_centre_m"] = self.sphere_centre_m.tolist()
         if self.delay_offsets_s is not None:
             d["delay_offsets_s"] = self.delay_offsets_s.tolist()
+        if self.phase_offsets_rad is not None:
+            d["phase_offsets_deg"] = np.degrees(self.phase_offsets_rad).tolist()
+            if self.phase_cal_delays_s is not None:
+                d["phase_cal_delays_s"] = self.phase_cal_delays_s.tolist()
+            if self.phase_cal_center_hz is not None:
+                d["phase_cal_center_hz"] = self.phase_cal_center_hz
         return d
 
     @classmethod
@@ -427,7 +511,9 @@ class ArrayGeometry:
         """Build from a mapping with ``positions_m`` and optional ``channels``, ``name``,
         ``rigid_sphere_radius_m`` (metres; null or absent: free field),
         ``rigid_sphere_centre_m`` (metres; default the positions' centroid) and
-        ``delay_offsets_s`` (seconds, one per sensor; null or absent: none)."""
+        ``delay_offsets_s`` (seconds, one per sensor; null or absent: none), and a phase
+        calibration: ``phase_offsets_deg`` (degrees, one per sensor), ``phase_cal_delays_s``
+        (seconds) and ``phase_cal_center_hz`` (Hz)."""
         if not isinstance(d, dict) or "positions_m" not in d:
             keys = sorted(d) if isinstance(d, dict) else type(d).__name__
             raise GeometryError(
@@ -435,20 +521,27 @@ class ArrayGeometry:
                 f"(and optionally \"channels\"); found {keys}"
             )
         unknown = set(d) - {"positions_m", "channels", "name", "rigid_sphere_radius_m", "rigid_sphere_centre_m",
-                            "delay_offsets_s"}
+                            "delay_offsets_s", "phase_offsets_deg", "phase_cal_delays_s", "phase_cal_center_hz"}
         if unknown:
             raise GeometryError(
                 f"{source}: unknown key(s) {sorted(unknown)}; allowed: positions_m, channels, name, "
-                "rigid_sphere_radius_m, rigid_sphere_centre_m, delay_offsets_s"
+                "rigid_sphere_radius_m, rigid_sphere_centre_m, delay_offsets_s, phase_offsets_deg, "
+                "phase_cal_delays_s, phase_cal_center_hz"
             )
         radius = d.get("rigid_sphere_radius_m")
         centre = d.get("rigid_sphere_centre_m")
+        phase_deg = d.get("phase_offsets_deg")
         try:
             if radius is not None:
                 radius = _check_radius(radius)
+            phase = None
+            if phase_deg is not None:  # checked in the degrees the file gives, so the message quotes them
+                m = len(d["positions_m"]) if isinstance(d["positions_m"], (list, tuple)) else -1
+                phase = np.radians(_check_per_sensor(phase_deg, m, "phase_offsets_deg", "each channel's phase "
+                                                     "relative to sensor a, degrees"))
             return cls(d["positions_m"], tuple(d.get("channels") or ()), str(d.get("name", "")), radius,
                        None if centre is None else np.asarray(centre, dtype=np.float64),
-                       d.get("delay_offsets_s"))
+                       d.get("delay_offsets_s"), phase, d.get("phase_cal_delays_s"), d.get("phase_cal_center_hz"))
         except GeometryError as exc:
             raise GeometryError(f"{source}: {exc}") from None
         except (TypeError, ValueError) as exc:
