@@ -229,3 +229,23 @@ __all__ += [
     "CarrierPhase",
     "BASEBAND_BAND_DB",
 ]
+
+
+# -- phase calibration of coherent receivers: each channel's response, and its inverse (dsp/equalise.py) --
+from .equalise import (  # noqa: E402
+    PHASE_CAL_BAND_DB,
+    PHASE_CAL_MIN_BINS,
+    PHASE_CAL_MIN_COHERENCE,
+    ChannelResponse,
+    ResponseMeter,
+    equalise_spectrum,
+)
+
+__all__ += [
+    "ChannelResponse",
+    "ResponseMeter",
+    "equalise_spectrum",
+    "PHASE_CAL_MIN_BINS",
+    "PHASE_CAL_MIN_COHERENCE",
+    "PHASE_CAL_BAND_DB",
+]

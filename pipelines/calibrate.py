@@ -10,7 +10,9 @@ error. One model is then fitted to every capture at once (docs/method.md section
 
 over the channel orders allowed (all M! of them by default), the per-channel offsets
 (M - 1 independent: the first channel is the reference) and a scale (the array's size
-factor; it absorbs an error of the speed of sound alike). One direction gives M - 1 = 3
+factor; it absorbs an error of the speed of sound alike). A phase calibration of coherent radio receivers (:func:`measure_phase_cal`,
+docs/method.md section 14.8) measures each channel's phase and delay from a capture of
+one reference fed to every channel. One direction gives M - 1 = 3
 independent delays: enough for the order and the scale (offsets taken as zero, or
 as the array already gives them), or for the offsets with the scale fixed, not for all
 three; two or three well-separated directions give order, offsets and scale jointly.
@@ -36,6 +38,7 @@ from tetraloc.errors import InputError
 from tetraloc.solver.geometry import MAX_DELAY_OFFSET_S, VERTEX_NAMES, ArrayGeometry
 
 from .files import open_capture
+from .radio import RadioCapture, RadioError, is_sigmf_path, open_sigmf
 
 __all__ = [
     "CalibrationError",
@@ -52,6 +55,10 @@ __all__ = [
     "fit_calibration",
     "calibrate_captures",
     "identifiable",
+    "PhaseCalibration",
+    "measure_phase_cal",
+    "with_phase_cal",
+    "DEFAULT_PHASE_CAL_NPERSEG",
 ]
 
 #: What a calibration can fit.
@@ -740,7 +747,7 @@ def fit_calibration(
                      "given as a direction (use --truth-xyz), or a wrong known direction")
     has_off = fit_off or g.delay_offsets_s is not None
     corrected = ArrayGeometry(pos, channels, (g.name + " calibrated") if g.name else "calibrated", radius,
-                              centre, offsets if has_off else None)
+                              centre, offsets if has_off else None, *_carried_phase_cal(g, channels))
     rms = float(np.sqrt(np.mean(r**2)))
     return Calibration(fit_t, g, corrected, tuple(int(k) for k in perm), channels, runner, delta, ident,
                        offsets, offsets_std, float(scale), scale_std, rms, float(chi2), int(dof), r, srcs,
@@ -782,3 +789,194 @@ def calibrate_captures(
     caps = [measure_delays(p, g, speed_m_s, max_offset_s=max_offset_s, block_s=block_s, band_hz=band_hz,
                            weighting=weighting) for p in paths]
     return fit_calibration(caps, srcs, g, speed_m_s, fit=f, orders=orders)
+
+
+# -- phase calibration of coherent receivers (docs/method.md section 14.8) -------------------------
+#: Samples per segment of the reference's cross spectra (its frequency resolution is fs / this).
+DEFAULT_PHASE_CAL_NPERSEG = 1024
+
+
+def _carried_phase_cal(g: ArrayGeometry, channels: Sequence[int]):
+    """The nominal array's phase calibration for the sensors of a new channel map: per capture channel it is
+    the same response, re-referenced to the new sensor a; (None, None, None) without one."""
+    if g.phase_offsets_rad is None:
+        return None, None, None
+    at = {c: k for k, c in enumerate(g.channels)}
+    idx = [at[c] for c in channels]
+    ph = g.phase_offsets_rad[idx]
+    ph = np.angle(np.exp(1j * (ph - ph[0])))
+    d = None if g.phase_cal_delays_s is None else g.phase_cal_delays_s[idx] - g.phase_cal_delays_s[idx[0]]
+    return ph, d, g.phase_cal_center_hz
+
+
+@dataclass
+class PhaseCalibration:
+    """Each channel's response to a common reference (docs/method.md section 14.8), per sensor.
+
+    Attributes
+    ----------
+    path : str
+        The reference capture.
+    fs_hz : float
+    center_hz : float or None
+        The capture's centre frequency, Hz (where the phases hold).
+    channels : tuple of int
+        The capture channel of each sensor (the array's channel map).
+    response : dsp.ChannelResponse
+        Phases, delays (None for a CW reference), their standard deviations, band, coherence;
+        relative to sensor a.
+    nominal, corrected : ArrayGeometry
+        The array given, and with the phase calibration (and offsets adjusted, see ``notes``).
+    notes : list of str
+    """
+
+    path: str
+    fs_hz: float
+    center_hz: float | None
+    channels: tuple[int, ...]
+    response: dsp.ChannelResponse
+    nominal: ArrayGeometry
+    corrected: ArrayGeometry
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        r = self.response
+        return {
+            "path": self.path, "fs_hz": self.fs_hz, "center_hz": self.center_hz, "channels": list(self.channels),
+            "sensors": list(_names(len(self.channels))),
+            "phase_offsets_deg": np.degrees(r.phase_rad).tolist(),
+            "phase_offsets_std_deg": np.degrees(r.phase_std_rad).tolist(),
+            "phase_cal_delays_s": None if r.delay_s is None else r.delay_s.tolist(),
+            "phase_cal_delays_std_s": None if r.delay_std_s is None else r.delay_std_s.tolist(),
+            "delay_measured": r.delay_s is not None,
+            "band_hz": list(r.band_hz), "at_hz": r.at_hz, "coherence": r.coherence.tolist(),
+            "residual_deg": np.degrees(r.residual_rad).tolist(), "segments": r.n_segments, "bins": r.n_bins,
+            "notes": list(self.notes), "corrected_array": self.corrected.to_dict(),
+        }
+
+    def describe(self) -> str:
+        """A table for people: per sensor, its channel, phase and delay with their standard deviations."""
+        r = self.response
+        names = _names(len(self.channels))
+        where = "no centre frequency" if self.center_hz is None else f"{self.center_hz / 1e6:.6g} MHz"
+        lines = [f"phase calibration from {os.path.basename(self.path)} ({where}, {self.fs_hz:g} Hz): "
+                 f"{r.n_segments} segments, band {r.band_hz[0] / 1e3:.4g}..{r.band_hz[1] / 1e3:.4g} kHz "
+                 f"({r.n_bins} bins)",
+                 f"{'sensor':<7} {'channel':>7} {'phase_deg':>10} {'std_deg':>8} {'delay_ns':>10} {'std_ns':>8} "
+                 f"{'coherence':>9}"]
+        for k, nm in enumerate(names):
+            if r.delay_s is None or r.delay_std_s is None:
+                dl, ds = "-", "-"
+            else:
+                dl, ds = f"{1e9 * r.delay_s[k]:+.3f}", f"{1e9 * r.delay_std_s[k]:.3f}"
+            ref = " (reference)" if k == 0 else ""
+            lines.append(f"{nm:<7} {self.channels[k]:>7} {math.degrees(r.phase_rad[k]):>+10.3f} "
+                         f"{math.degrees(r.phase_std_rad[k]):>8.3f} {dl:>10} {ds:>8} {r.coherence[k]:>9.3f}{ref}")
+        lines += [f"note:    {n}" for n in self.notes]
+        return "\n".join(lines)
+
+
+def measure_phase_cal(
+    path: str | os.PathLike | RadioCapture,
+    geometry: ArrayGeometry | str,
+    *,
+    nperseg: int = DEFAULT_PHASE_CAL_NPERSEG,
+    band_hz: tuple[float, float] | None = None,
+) -> PhaseCalibration:
+    """Each channel's phase and delay from a capture of one reference fed to every channel.
+
+    Parameters
+    ----------
+    path : str or path, or RadioCapture
+        A complex-baseband SigMF recording (``.sigmf-meta``) or an open capture
+        (:func:`~.radio.open_iq` for raw IQ) of a common reference split to all channels:
+        wideband (noise, a chirp: phase and delay) or a CW (phase only).
+    geometry : ArrayGeometry or str
+        The array; its channel map says which capture channel feeds each sensor. Sensor a is
+        the reference (its phase and delay are 0).
+    nperseg : int >= 16
+        Samples per segment of the averaged cross spectra.
+    band_hz : (low_hz, high_hz), optional
+        Baseband band fitted, Hz; default where the reference has power.
+
+    Returns
+    -------
+    PhaseCalibration
+        With ``corrected``, the array carrying the calibration (:func:`with_phase_cal`).
+
+    Raises
+    ------
+    CalibrationError
+        Not a complex radio capture, too few channels, too short, or no common reference in it.
+    """
+    g = solver.load_array(geometry)
+    if isinstance(path, RadioCapture):
+        f = path
+    else:
+        p = os.fspath(path)
+        if not is_sigmf_path(p):
+            raise CalibrationError(f"--phase-cal {p!r} is not a radio capture: a phase calibration needs the complex "
+                                   "baseband of a coherent receiver, a SigMF recording (NAME.sigmf-meta); a sound "
+                                   "file holds real samples")
+        try:
+            f = open_sigmf(p)
+        except RadioError as exc:
+            raise CalibrationError(f"--phase-cal: {exc}") from None
+    cols = list(g.channels)
+    with f:
+        name = f.name if isinstance(path, RadioCapture) else os.fspath(path)
+        if not f.is_complex:
+            raise CalibrationError(f"--phase-cal {name!r} holds real samples ({f.datatype}); a phase calibration "
+                                   "needs complex baseband (cf32_le, ci16_le, ci8, ...)")
+        if max(cols) >= f.n_channels:
+            raise CalibrationError(f"--phase-cal {name!r} has {f.n_channels} channel(s) but the array reads channels "
+                                   f"{cols}; record the reference on all {len(cols)} channels")
+        try:
+            meter = dsp.ResponseMeter(len(cols), f.fs_hz, nperseg=nperseg, reference=0)
+            while True:
+                blk = f.read(64 * meter.n)
+                if blk.shape[0] == 0:
+                    break
+                meter.add(blk[:, cols])
+            resp = meter.result(band_hz)
+        except InputError as exc:
+            raise CalibrationError(f"--phase-cal {name!r}: {exc}") from None
+        fs, fc = f.fs_hz, f.center_hz
+    corrected, notes = with_phase_cal(g, resp, fc)
+    if resp.delay_s is None:
+        notes.insert(0, f"the reference fills {resp.n_bins} bin(s) of {fs / meter.n:.4g} Hz (a CW, fewer than "
+                        f"{dsp.PHASE_CAL_MIN_BINS}): the phases are measured at its frequency "
+                        f"({resp.at_hz:+.6g} Hz baseband), the delays are NOT measured (taken as 0); a wideband "
+                        "reference (noise) measures both")
+    if fc is None:
+        notes.append("the capture gives no centre frequency: the phases hold at the frequency it was tuned to; "
+                     "locate cannot warn when a capture is tuned elsewhere")
+    return PhaseCalibration(name, fs, fc, tuple(cols), resp, g, corrected, notes)
+
+
+def with_phase_cal(geometry: ArrayGeometry, response: dsp.ChannelResponse,
+                   center_hz: float | None) -> tuple[ArrayGeometry, list[str]]:
+    """The array carrying a phase calibration, and notes on what changed.
+
+    A delay the equaliser removes must not be subtracted again as a channel delay offset:
+    the array's ``delay_offsets_s`` (measured through its earlier phase calibration, or
+    without one) keep the same total delay correction, ``offsets + old_cal_delays -
+    new_cal_delays``, relative to sensor a.
+    """
+    g = geometry
+    notes: list[str] = []
+    offsets = g.delay_offsets_s
+    new_d = np.zeros(g.n_sensors) if response.delay_s is None else response.delay_s
+    if offsets is not None:
+        old_d = np.zeros(g.n_sensors) if g.phase_cal_delays_s is None else g.phase_cal_delays_s
+        moved = old_d - new_d
+        if np.any(moved != 0.0):
+            offsets = offsets + moved
+            offsets = offsets - offsets[0]
+            notes.append("the array's delay_offsets_s are reduced by the delays the phase calibration now removes "
+                         f"(by {', '.join(f'{1e9 * v:+.3f}' for v in -moved)} ns), so that no delay is corrected "
+                         "twice")
+    name = g.name if g.name.endswith("calibrated") or not g.name else g.name + " phase-calibrated"
+    corrected = ArrayGeometry(g.positions_m, g.channels, name or "phase-calibrated", g.rigid_sphere_radius_m,
+                              g.sphere_centre_m, offsets, response.phase_rad, response.delay_s, center_hz)
+    return corrected, notes

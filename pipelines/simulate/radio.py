@@ -16,6 +16,13 @@ modulating the carrier to depth 0.8: noise shaped to 300-3000 Hz under a syllabl
 envelope) and ``fm`` (that speech-like signal as the frequency deviation, peak
 ``deviation_hz``). An optional co-channel interferer is another emitter from
 another direction, ``interferer_db`` relative to the wanted one.
+
+For a phase calibration (docs/method.md section 14.8), ``reference=True`` feeds the
+emitter to every channel alike (a common reference split to the receivers: no
+propagation delays), and ``channel_delays_s`` gives each channel a group delay ``d_k``
+after the mixer, so that channel k's response is ``exp(j (phi_k - 2 pi f d_k))`` at
+baseband frequency f; the ``noise`` emitter (complex noise flat over ``bandwidth_hz``
+about its offset, default 80 % of the rate) is a wideband reference.
 """
 
 from __future__ import annotations
@@ -55,6 +62,8 @@ class Emitter:
     elevation: float = 0.0
     amplitude: float = 1.0
     deviation_hz: float = 5000.0
+    #: ``noise`` only: the width of the flat band, Hz (None: 80 % of the sampling rate)
+    bandwidth_hz: float | None = None
 
 
 @dataclass
@@ -91,6 +100,12 @@ def _envelope(e: Emitter, n: int, fs: float, rng: np.random.Generator) -> NDArra
     elif e.kind == "fm":
         s = speechlike(n, fs, rng)
         m = np.exp(2j * np.pi * e.deviation_hz * np.cumsum(s) / fs) * carrier
+    elif e.kind == "noise":  # a wideband reference: complex noise flat over the band, mean power 1
+        w = 0.8 * fs if e.bandwidth_hz is None else float(e.bandwidth_hz)
+        spec = np.fft.fft(rng.standard_normal(n) + 1j * rng.standard_normal(n))
+        spec[np.abs(np.fft.fftfreq(n, 1.0 / fs)) > w / 2] = 0.0
+        z = np.fft.ifft(spec)
+        m = z / np.sqrt(np.mean(np.abs(z) ** 2)) * carrier
     else:
         raise InputError(f"unknown emitter {e.kind!r}; choose one of {', '.join(RADIO_SIGNALS)}")
     return e.amplitude * m
@@ -114,6 +129,8 @@ def simulate_radio(
     duration_s: float,
     snr_db: float | None = None,
     phase_offsets_deg: tuple[float, ...] | None = None,
+    channel_delays_s: tuple[float, ...] | None = None,
+    reference: bool = False,
     interferer: Emitter | None = None,
     seed: int = 0,
     speed_m_s: float = RADIO_SPEED_M_S,
@@ -135,6 +152,12 @@ def simulate_radio(
         sigma^2 the complex noise variance over the whole baseband; default no noise.
     phase_offsets_deg : four numbers, optional
         Per-channel phase offsets, degrees.
+    channel_delays_s : four numbers, optional
+        Per-channel group delays after the mixer, seconds (the envelope only; with the phase
+        offsets, channel k's response is ``exp(j (phi_k - 2 pi f d_k))``).
+    reference : bool
+        Feed the emitter to every channel alike (a common reference for a phase
+        calibration): no propagation delays; the emitter's direction is ignored.
     interferer : Emitter, optional
         A co-channel interferer (its ``amplitude`` relative to the wanted one's).
     seed : int
@@ -160,6 +183,10 @@ def simulate_radio(
         if e is not None and abs(e.offset_hz) >= fs / 2:
             raise InputError(f"emitter offset {e.offset_hz:g} Hz lies outside the baseband -{fs / 2:g}..{fs / 2:g} Hz "
                              "of this rate; give a smaller --signal-hz or a higher --samplerate-hz")
+    dk = np.zeros(m_sens) if channel_delays_s is None else np.asarray(channel_delays_s, dtype=np.float64)
+    if dk.shape != (m_sens,) or not np.all(np.isfinite(dk)) or np.max(np.abs(dk)) * fs > 32:
+        raise InputError(f"channel_delays_s needs {m_sens} finite delays in seconds (one per channel, at most 32 "
+                         f"samples); got {channel_delays_s!r}")
     rng = np.random.default_rng(seed)
     pos = g.centred_m
     pad = 64
@@ -171,7 +198,7 @@ def simulate_radio(
         if e is None:
             continue
         u = solver.direction_vector(e.azimuth, e.elevation)
-        tau = -(pos @ u) / speed_m_s
+        tau = np.zeros(m_sens) if reference else -(pos @ u) / speed_m_s
         m = _envelope(e, n + 2 * pad, fs, rng)
         if role == "emitter":
             p_wanted = float(np.mean(np.abs(m) ** 2))
@@ -180,6 +207,12 @@ def simulate_radio(
                        "azimuth_deg": math.degrees(e.azimuth), "elevation_deg": math.degrees(e.elevation),
                        "amplitude": e.amplitude, "deviation_hz": e.deviation_hz if e.kind == "fm" else None,
                        "delays_s": tau.tolist()}
+    if channel_delays_s is not None:  # each channel's group delay after the mixer: the envelope only
+        truth["channel_delays_s"] = dk.tolist()
+        f = np.fft.fftfreq(total.shape[0], 1.0 / fs)
+        total = np.fft.ifft(np.fft.fft(total, axis=0) * np.exp(-2j * np.pi * f[:, None] * dk[None, :]), axis=0)
+    if reference:
+        truth["reference"] = True
     x = total[pad:pad + n] * np.exp(1j * np.radians(ph))[None, :]
     if snr_db is not None:
         sigma2 = p_wanted / 10.0 ** (float(snr_db) / 10.0)
