@@ -12,7 +12,16 @@ from tetraloc import solver
 
 from ._cli_locate import parse_band
 from ._cli_medium import add_speed_options, resolve_speed
-from .calibrate import DEFAULT_MAX_OFFSET_S, FITS, KnownSource, calibrate_captures, known_direction, known_position
+from .calibrate import (
+    DEFAULT_MAX_OFFSET_S,
+    DEFAULT_PHASE_CAL_NPERSEG,
+    FITS,
+    KnownSource,
+    calibrate_captures,
+    known_direction,
+    known_position,
+    measure_phase_cal,
+)
 
 __all__ = ["add_calibrate", "parse_truth", "parse_truth_xyz", "parse_fit"]
 
@@ -83,9 +92,18 @@ def add_calibrate(sub) -> None:
             "(docs/method.md section 13)."
         ),
         epilog="Example: tetraloc calibrate east.flac north.flac up.flac --array tetra:0.5 --speed-m-s 343 "
-               "--truth 0,0 --truth 90,0 --truth 0,60 --out calibrated.json",
+               "--truth 0,0 --truth 90,0 --truth 0,60 --out calibrated.json; coherent radio receivers: "
+               "tetraloc calibrate --phase-cal ref.sigmf-meta --array tetra:1 --out phase.json",
     )
-    p.add_argument("captures", metavar="CAPTURE", nargs="+", help="sound files, one known source each")
+    p.add_argument("captures", metavar="CAPTURE", nargs="*", help="sound files, one known source each (none with "
+                                                                   "--phase-cal alone)")
+    p.add_argument("--phase-cal", metavar="REF.sigmf-meta",
+                   help="coherent receivers: a complex-baseband capture of one reference fed to every channel; "
+                        "measures each channel's phase and delay (docs/method.md section 14.8) and writes them into "
+                        "the array JSON, applied by locate to radio captures; alone or with known-source captures")
+    p.add_argument("--phase-cal-nperseg", type=int, default=DEFAULT_PHASE_CAL_NPERSEG, metavar="N",
+                   help=f"--phase-cal: samples per segment of the averaged cross spectra (default "
+                        f"{DEFAULT_PHASE_CAL_NPERSEG})")
     p.add_argument("--array", required=True,
                    help="the nominal array: preset 'tetra:EDGE_M', 'mic:em32', 'sphere-tetra:RADIUS_M' or a JSON file")
     add_speed_options(p, _speed, "speed of propagation in m/s (343 in air at 20 C, about 1482 in water)")
@@ -117,7 +135,11 @@ def _cmd_calibrate(args) -> int:
     from ._json import dump_json
     from .cli import CliError
 
-    resolve_speed(args, "calibrate")
+    if not args.captures and not args.phase_cal:
+        raise CliError("give captures of known sources (CAPTURE... with --truth), or --phase-cal REF.sigmf-meta, "
+                       "or both")
+    if args.phase_cal_nperseg < 16:
+        raise CliError(f"--phase-cal-nperseg must be at least 16 samples; got {args.phase_cal_nperseg}")
     truth, xyz = args.truth or [], args.truth_xyz or []
     if truth and xyz:
         raise CliError("give --truth AZ,EL for every capture or --truth-xyz X,Y,Z for every capture, not a mix "
@@ -136,18 +158,37 @@ def _cmd_calibrate(args) -> int:
         if os.path.exists(args.out) and not args.force:
             raise CliError(f"--out {args.out!r} exists; add --force to overwrite it")
     geometry = solver.load_array(args.array)
-    cal = calibrate_captures(args.captures, geometry, args.speed_m_s, sources, fit=args.fit,
-                             max_offset_s=args.max_offset_s, block_s=args.block_s, band_hz=args.band,
-                             weighting=args.weighting)
+    cal = None
+    if args.captures:
+        resolve_speed(args, "calibrate")
+        cal = calibrate_captures(args.captures, geometry, args.speed_m_s, sources, fit=args.fit,
+                                 max_offset_s=args.max_offset_s, block_s=args.block_s, band_hz=args.band,
+                                 weighting=args.weighting)
+    elif sources or args.fit:
+        raise CliError("--truth, --truth-xyz and --fit describe known-source captures; give the captures too, or "
+                       "leave them out with --phase-cal alone")
+    # the phase calibration is measured on the channel map the known sources found (when given)
+    pc = None if not args.phase_cal else measure_phase_cal(args.phase_cal, geometry if cal is None else cal.corrected,
+                                                             nperseg=args.phase_cal_nperseg)
+    corrected = pc.corrected if pc is not None else cal.corrected  # type: ignore[union-attr]
     if args.format == "json":
-        print(dump_json(cal.to_dict()))
+        if cal is not None and pc is not None:
+            d = cal.to_dict()
+            d["phase_cal"] = pc.to_dict()
+            d["corrected_array"] = corrected.to_dict()
+            print(dump_json(d))
+        else:
+            print(dump_json((cal or pc).to_dict()))  # type: ignore[union-attr]
     else:
-        print(f"tetraloc calibrate: {len(args.captures)} capture(s), array {geometry.name or args.array}, "
-              f"{args.speed_m_s:g} m/s; fitted {','.join(cal.fit)}")
-        print(cal.describe())
+        if cal is not None:
+            print(f"tetraloc calibrate: {len(args.captures)} capture(s), array {geometry.name or args.array}, "
+                  f"{args.speed_m_s:g} m/s; fitted {','.join(cal.fit)}")
+            print(cal.describe())
+        if pc is not None:
+            print(pc.describe())
     if args.out:
         with open(args.out, "w", encoding="utf-8") as fh:
-            json.dump(cal.corrected.to_dict(), fh, indent=2)
+            json.dump(corrected.to_dict(), fh, indent=2)
             fh.write("\n")
         print(f"wrote {args.out}: use it with tetraloc locate --array {args.out}", file=sys.stderr)
     return 0
