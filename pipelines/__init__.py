@@ -6,6 +6,10 @@ Main entry points
 -----------------
 locate_file, LocateOptions, Estimate, BlockCore
     A capture file to directions (``tetraloc locate``); the block core shared with live input.
+locate_blocks
+    Any iterable of (real or complex) sample blocks to directions: an SDR library's reader.
+open_sigmf, open_iq, RadioCapture, RadioError
+    Radio captures: SigMF recordings and raw interleaved IQ, read in blocks.
 LiveStream, listen
     Live input from a four-input device (``tetraloc listen``); imported on first use, so
     file-only use needs no PortAudio.
@@ -18,8 +22,9 @@ calibrate_captures, Calibration
 """
 
 from .calibrate import Calibration, CalibrationError, calibrate_captures
-from .files import locate_file, open_capture
+from .files import locate_blocks, locate_file, open_capture
 from .locate import BlockCore, Estimate, LocateError, LocateOptions
+from .radio import RadioCapture, RadioError, open_iq, open_sigmf
 from .simulate import simulate_capture, write_capture
 from .sweep import PAPER_DISTANCES_M, SweepResult, SweepRow, plot_sweep, run_sweep
 
@@ -38,7 +43,12 @@ def __getattr__(name):
 
 __all__ = [
     "locate_file",
+    "locate_blocks",
     "open_capture",
+    "open_sigmf",
+    "open_iq",
+    "RadioCapture",
+    "RadioError",
     "LocateOptions",
     "Estimate",
     "BlockCore",
