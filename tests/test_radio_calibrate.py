@@ -100,7 +100,7 @@ def test_cw_source_is_accurate_with_the_calibrated_array_and_off_without(tmp_pat
     err_cal, ests = _errors(src, pc.corrected)
     err_raw, _ = _errors(src, solver.load_array(ARRAY))
     # measured (seeds 3/4): 0.02-0.06 degrees with the calibration; without it the phase offsets point the
-    # array elsewhere (about 160 degrees off here)
+    # array elsewhere (118 degrees off here)
     assert max(err_cal) < 0.3, err_cal
     assert min(err_raw) > 20.0, err_raw
     assert all("carrier_phase" in e.flags and PHASE_CAL_OFF_CENTRE not in e.flags for e in ests)
