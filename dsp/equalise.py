@@ -170,8 +170,9 @@ class ResponseMeter:
             (no common reference in the capture).
         """
         if self.n_segments < _MIN_SEGMENTS:
+            need_s = _MIN_SEGMENTS * self.n / self.fs
             raise InputError(f"the reference capture holds {self.n_segments} segment(s) of {self.n} samples; at "
-                             f"least {_MIN_SEGMENTS} are needed: record at least {_MIN_SEGMENTS * self.n / self.fs:.3g} s")
+                             f"least {_MIN_SEGMENTS} are needed: record at least {need_s:.3g} s")
         f = self.freqs_hz
         if band_hz is None:
             a, b = self.band()
@@ -179,8 +180,9 @@ class ResponseMeter:
             lo, hi = (float(v) for v in band_hz)
             idx = np.flatnonzero((f >= lo) & (f <= hi))
             if not (-self.fs / 2 <= lo < hi <= self.fs / 2) or idx.size == 0:
-                raise InputError(f"band {lo:g}:{hi:g} Hz must lie within the baseband -{self.fs / 2:g}..{self.fs / 2:g} "
-                                 "Hz and hold at least one bin")
+                h = self.fs / 2
+                raise InputError(f"band {lo:g}:{hi:g} Hz must lie within the baseband -{h:g}..{h:g} Hz and hold at "
+                                 "least one bin")
             a, b = int(idx[0]), int(idx[-1])
         sl = slice(a, b + 1)
         nb = b - a + 1

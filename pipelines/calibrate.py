@@ -10,13 +10,15 @@ error. One model is then fitted to every capture at once (docs/method.md section
 
 over the channel orders allowed (all M! of them by default), the per-channel offsets
 (M - 1 independent: the first channel is the reference) and a scale (the array's size
-factor; it absorbs an error of the speed of sound alike). A phase calibration of coherent radio receivers (:func:`measure_phase_cal`,
-docs/method.md section 14.8) measures each channel's phase and delay from a capture of
-one reference fed to every channel. One direction gives M - 1 = 3
+factor; it absorbs an error of the speed of sound alike). One direction gives M - 1 = 3
 independent delays: enough for the order and the scale (offsets taken as zero, or
 as the array already gives them), or for the offsets with the scale fixed, not for all
 three; two or three well-separated directions give order, offsets and scale jointly.
 :func:`fit_calibration` refuses a fit that the data do not determine.
+
+A phase calibration of coherent radio receivers (:func:`measure_phase_cal`, docs/method.md
+section 14.8) measures each channel's phase and delay from a capture of one reference fed
+to every channel.
 """
 
 from __future__ import annotations

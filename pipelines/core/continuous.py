@@ -295,10 +295,10 @@ class ContinuousEstimator:
         if s.o.limiter:
             y = dsp.limit(y, s.o.limiter)
         X = plan.spectrum(y)
-        g = s.o.geometry
-        if g.phase_offsets_rad is not None:  # the phase calibration's equaliser (docs/method.md section 14.8)
-            X = dsp.equalise_spectrum(X, plan.freqs_hz, g.phase_offsets_rad[cols],
-                                      None if g.phase_cal_delays_s is None else g.phase_cal_delays_s[cols])
+        arr = s.o.geometry
+        if arr.phase_offsets_rad is not None:  # the phase calibration's equaliser (docs/method.md section 14.8)
+            X = dsp.equalise_spectrum(X, plan.freqs_hz, arr.phase_offsets_rad[cols],
+                                      None if arr.phase_cal_delays_s is None else arr.phase_cal_delays_s[cols])
         band = s.o.band_hz if s.o.band_hz is not None else plan.band(X, s.o.signal_hz)
         pd = plan.pair_delays(X, band)
         peak = float(np.mean(pd.peak))
