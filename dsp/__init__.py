@@ -32,7 +32,9 @@ Gating      :func:`detect_pings` -- onsets of a pulse train (adaptive
             Section 7.1 gate from the first event on any channel;
             :func:`energy_envelope`; :func:`block_energy` and
             :func:`detect_block_onsets` (the detector on a decimated envelope,
-            its state carried from one piece of input to the next).
+            its state carried from one piece of input to the next);
+            :class:`Squelch`, :func:`squelch_blocks`, :func:`block_power` -- whether
+            a block of a keyed (push-to-talk) channel carries a signal.
 Broadband   :func:`pair_delays` -- GCC (PHAT, SCOT, Roth, HT, none) on all
             pairs, lags bounded by :func:`pair_max_lags_s`, unbiased
             sub-sample refinement; :func:`gcc_delay`, :func:`gcc` for one pair;
@@ -73,13 +75,17 @@ from .fusion import FusedDelays, far_field_consistency, fuse_complete_pairs, fus
 from .gating import (
     BlockOnsets,
     Gate,
+    Squelch,
+    SquelchDecision,
     block_energy,
+    block_power,
     detect_block_onsets,
     detect_pings,
     energy_envelope,
     first_arrivals,
     gate,
     gate_window,
+    squelch_blocks,
 )
 from .crosscorr import (
     WEIGHTINGS,
@@ -138,6 +144,10 @@ __all__ = [
     "first_arrivals",
     "Gate",
     "gate_window",
+    "block_power",
+    "Squelch",
+    "SquelchDecision",
+    "squelch_blocks",
     "gate",
     # broadband delays
     "Weighting",

@@ -1,4 +1,4 @@
-"""Ping detection and first-arrival gating (paper Section 7.1).
+"""Ping detection, first-arrival gating (paper Section 7.1) and the squelch of a keyed channel.
 
 The gate waits for the first event on any channel (a pulse's leading edge, or
 the first zero crossing after an onset), opens every channel for the longest
@@ -8,16 +8,23 @@ short leading-edge window), and ignores what comes later: reflections
 source with a repetition period the detector stays closed until just before
 the next expected pulse.
 
+A squelch (:class:`Squelch`, :func:`squelch_blocks`) says block by block whether a
+channel that is mostly silence (a push-to-talk voice channel) carries a signal: the
+block's envelope power against a noise floor tracked by minimum statistics over the
+recent blocks, with hysteresis (docs/method.md section 14.9). Real and complex
+(baseband) samples alike; the envelope functions and the edge gate take complex
+baseband too, whose power is ``|x|^2``.
+
 All times returned are sample indices into the block given (int for onsets,
 fractional float for arrival times); divide by ``fs_hz`` for seconds.
 """
 
 from __future__ import annotations
 
+import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Literal
-
-import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -37,6 +44,10 @@ __all__ = [
     "Gate",
     "gate_window",
     "gate",
+    "block_power",
+    "SquelchDecision",
+    "Squelch",
+    "squelch_blocks",
 ]
 
 #: Percentile of the envelope taken as the initial noise floor (pulses are
@@ -46,6 +57,13 @@ _NOISE_PERCENTILE = 25.0
 
 def _samples(t_s: float, fs: float) -> int:
     return int(round(t_s * fs))
+
+
+def _power(x: NDArray) -> NDArray[np.float64]:
+    """Instantaneous power: ``x^2`` for real samples, ``|x|^2`` for complex baseband."""
+    if np.iscomplexobj(x):
+        return x.real * x.real + x.imag * x.imag
+    return x * x
 
 
 def energy_envelope(
@@ -61,7 +79,8 @@ def energy_envelope(
     Parameters
     ----------
     block : array_like, shape (n_samples, n_channels)
-        Real samples, band-passed around the signal.
+        Real samples, band-passed around the signal, or complex baseband (power
+        ``|x|^2``: the complex envelope's).
     fs_hz : float > 0
         Sampling rate in Hz.
     smooth_s : float > 0
@@ -79,10 +98,10 @@ def energy_envelope(
     ndarray
         Power in squared sample units.
     """
-    x = check_block(block)
+    x = check_block(block, allow_complex=True)
     fs = check_fs(fs_hz)
     L = max(1, _samples(check_positive(smooth_s, "smooth_s", "s"), fs))
-    p = x * x
+    p = _power(x)
     if combine:
         p = p.sum(axis=1)
     if method == "mean":
@@ -348,13 +367,16 @@ def first_arrivals(
     Parameters
     ----------
     block : array_like, shape (n_samples, n_channels)
-        Real samples, band-passed around the signal.
+        Real samples, band-passed around the signal; or complex baseband for
+        ``mode="edge"`` (the leading edge of the complex envelope, ``|x|^2``:
+        a transmitter's key-up).
     fs_hz : float > 0
         Sampling rate in Hz.
     mode : {"edge", "zero_crossing"}
         ``"edge"``: where the channel's smoothed power envelope first crosses
         the level (a pulse's leading edge). ``"zero_crossing"``: the first zero
-        crossing of the samples after that edge (the paper's event).
+        crossing of the samples after that edge (the paper's event; real
+        samples only).
     threshold_db : float > 0
         Level above the channel's noise floor (25th-percentile power) in dB,
         when ``level`` is not given.
@@ -374,7 +396,10 @@ def first_arrivals(
     ndarray, shape (n_channels,)
         Fractional sample indices into ``block``; NaN where nothing crossed.
     """
-    x = check_block(block)
+    x = check_block(block, allow_complex=True)
+    if mode == "zero_crossing" and np.iscomplexobj(x):
+        raise InputError("mode 'zero_crossing' takes real samples; complex baseband has no zero crossings to "
+                         "gate on: use mode='edge' (the complex envelope's leading edge)")
     fs = check_fs(fs_hz)
     s, e = check_window(start, stop, x.shape[0])
     env = energy_envelope(x, fs, smooth_s=smooth_s, combine=False)
@@ -499,6 +524,9 @@ def gate(
 ) -> Gate | None:
     """Find the first event on any channel and the gate it opens (Section 7.1).
 
+    Complex baseband is gated on the leading edge of its envelope (``mode="edge"``):
+    a transmitter's key-up, docs/method.md section 14.9.
+
     Parameters
     ----------
     block, fs_hz, mode, threshold_db, level, peak_db, smooth_s, start, stop
@@ -512,7 +540,7 @@ def gate(
     Gate or None
         None when no channel has an event in [start, stop).
     """
-    x = check_block(block)
+    x = check_block(block, allow_complex=True)
     t = first_arrivals(
         x, fs_hz, mode=mode, threshold_db=threshold_db, level=level, peak_db=peak_db,
         smooth_s=smooth_s, start=start, stop=stop,
@@ -525,3 +553,153 @@ def gate(
         n_samples=x.shape[0],
     )
     return Gate(s, e, float(t[k]), k, t)
+
+
+def block_power(block: ArrayLike) -> float:
+    """A block's envelope power: the mean over samples and channels of ``x^2`` (real) or ``|x|^2`` (complex).
+
+    Parameters
+    ----------
+    block : array_like, shape (n_samples, n_channels)
+        Real samples or complex baseband, finite.
+
+    Returns
+    -------
+    float
+        Power in squared sample units (full scale 1 gives 1 for a full-scale complex
+        carrier, 1/2 for a full-scale real sine).
+    """
+    x = check_block(block, allow_complex=True)
+    v = x.reshape(-1).view(np.float64) if np.iscomplexobj(x) else x.reshape(-1)
+    return float(np.dot(v, v)) / (x.shape[0] * x.shape[1])
+
+
+@dataclass(frozen=True)
+class SquelchDecision:
+    """What :meth:`Squelch.update` decided for one block.
+
+    Attributes
+    ----------
+    open : bool
+        The squelch is open: the block carries a signal.
+    power : float
+        The block's envelope power (:func:`block_power`), squared sample units.
+    noise_power : float
+        The noise floor it was compared with, squared sample units.
+    level_db : float
+        ``10 log10(power / noise_power)``, dB (inf over a zero floor).
+    """
+
+    open: bool
+    power: float
+    noise_power: float
+    level_db: float
+
+
+class Squelch:
+    """A squelch for a keyed channel: block power against a tracked noise floor, with hysteresis.
+
+    A closed squelch opens on a block whose envelope power is ``open_db`` or more over
+    the noise floor; an open one closes when a block's falls below ``open_db -
+    hysteresis_db``. The floor is the given ``noise_power``, or else the least block
+    power of the last ``history`` blocks, the current one included (minimum
+    statistics: a channel that is silent for one block in ``history`` shows its
+    noise there, and a transmission shorter than ``history`` blocks cannot lift it).
+
+    The tracked floor needs silence to learn from: until a quiet block has been seen
+    it is the least power so far, so an emitter keyed from the first block keeps the
+    squelch closed until its first pause (give ``noise_power`` when the floor is known).
+    The least of ``history`` noise-only powers is below their mean by about
+    ``sqrt(2 ln history / N)`` of it, N the samples times channels of a block (complex
+    samples; twice that for real ones): below 0.1 dB for blocks of 10^4 samples or more,
+    so the squelch opens that much early.
+
+    Parameters
+    ----------
+    open_db : float > 0
+        Opening level over the noise floor, dB (power).
+    hysteresis_db : float >= 0
+        How far below ``open_db`` an open squelch closes, dB; less than ``open_db``.
+    history : int >= 1
+        Blocks over which the floor is the minimum.
+    noise_power : float > 0, optional
+        A known noise floor (squared sample units, per sample and channel), used
+        instead of the tracked one.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> noise = lambda: (rng.standard_normal((1000, 4)) + 1j * rng.standard_normal((1000, 4))) / np.sqrt(2)
+    >>> sq = Squelch(6.0)
+    >>> [sq.update(noise()).open for _ in range(3)]
+    [False, False, False]
+    >>> d = sq.update(noise() + 3.0)  # a carrier 9.5 dB over the noise
+    >>> d.open, round(d.level_db)
+    (True, 10)
+    """
+
+    def __init__(self, open_db: float, *, hysteresis_db: float = 3.0, history: int = 100,
+                 noise_power: float | None = None):
+        self.open_db = check_positive(open_db, "open_db", "dB")
+        self.hysteresis_db = check_positive(hysteresis_db, "hysteresis_db", "dB", allow_zero=True)
+        if not self.hysteresis_db < self.open_db:
+            raise InputError(f"hysteresis_db = {hysteresis_db!r} must be below open_db = {open_db!r}: an open "
+                             "squelch would never close")
+        if int(history) != history or history < 1:
+            raise InputError(f"history must be a whole number of blocks >= 1; got {history!r}")
+        self.history = int(history)
+        self.given_noise_power = None if noise_power is None else check_positive(
+            noise_power, "noise_power", "squared sample units")
+        self._powers: deque[float] = deque(maxlen=self.history)
+        self.is_open = False
+
+    @property
+    def noise_power(self) -> float | None:
+        """The floor the next block is compared with before its own power joins it (None before any block)."""
+        if self.given_noise_power is not None:
+            return self.given_noise_power
+        return min(self._powers) if self._powers else None
+
+    def update(self, block: ArrayLike) -> SquelchDecision:
+        """Decide for the next block (real or complex samples, (n_samples, n_channels)); see the class."""
+        return self.update_power(block_power(block))
+
+    def update_power(self, power: float) -> SquelchDecision:
+        """:meth:`update` from the block's envelope power (:func:`block_power`) given."""
+        p = float(power)
+        if not (math.isfinite(p) and p >= 0):
+            raise InputError(f"block power must be a finite power >= 0; got {power!r}")
+        self._powers.append(p)
+        floor = self.given_noise_power if self.given_noise_power is not None else min(self._powers)
+        level = 10.0 * math.log10(p / floor) if floor > 0 and p > 0 else (math.inf if p > 0 else -math.inf)
+        self.is_open = level >= (self.open_db - self.hysteresis_db if self.is_open else self.open_db)
+        return SquelchDecision(self.is_open, p, floor, level)
+
+
+def squelch_blocks(
+    powers: ArrayLike,
+    open_db: float,
+    *,
+    hysteresis_db: float = 3.0,
+    history: int = 100,
+    noise_power: float | None = None,
+) -> NDArray[np.bool_]:
+    """:class:`Squelch` over a sequence of block powers: whether each block is open.
+
+    Parameters
+    ----------
+    powers : array_like, shape (n_blocks,)
+        Envelope powers of consecutive blocks (:func:`block_power`), squared sample units.
+    open_db, hysteresis_db, history, noise_power
+        As for :class:`Squelch`.
+
+    Returns
+    -------
+    ndarray of bool, shape (n_blocks,)
+    """
+    p = np.asarray(powers, dtype=np.float64)
+    if p.ndim != 1:
+        raise InputError(f"powers has shape {p.shape}; expected (n_blocks,), one power per block")
+    sq = Squelch(open_db, hysteresis_db=hysteresis_db, history=history, noise_power=noise_power)
+    return np.array([sq.update_power(v).open for v in p], dtype=bool)

@@ -196,6 +196,7 @@ def options_from_args(args, geometry: solver.ArrayGeometry | None = None) -> Loc
         center_hz=getattr(args, "center_hz", None),
         signal_hz=getattr(args, "signal_hz", None),
         height_m=args.height_m,
+        squelch_db=getattr(args, "squelch_db", None),
     )
 
 
@@ -221,6 +222,10 @@ def add_locate(sub) -> None:
     p.add_argument("--signal-hz", type=float, metavar="OFFSET",
                    help="radio: the emitter's offset from the centre frequency in Hz (default: the strongest "
                         "emitter in each block's spectrum)")
+    p.add_argument("--squelch-db", type=float, metavar="DB",
+                   help="continuous mode: a squelch for a keyed (push-to-talk) channel: blocks whose power is less "
+                        "than DB over the noise floor (the quietest block of the last 30 s) give no_source without "
+                        "a delay estimate; open, it closes 3 dB lower (default: off)")
     p.add_argument("--plot", metavar="FILE.png",
                    help="write bearing and elevation against time and a sky plot to FILE.png")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on the terminal")

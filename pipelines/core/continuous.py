@@ -21,6 +21,7 @@ from tetraloc import dsp
 
 from .buffer import SampleBuffer
 from .options import Estimate
+from .squelch import BlockSquelch
 from .shared import (
     CoreSetup,
     SphereRefiner,
@@ -81,6 +82,8 @@ class ContinuousEstimator:
         self._thresholds: dict = {}
         #: rigid-sphere arrays: the model fit that replaces the free-field answer
         self.sphere = SphereRefiner(setup) if setup.o.geometry.is_rigid_sphere else None
+        #: ``squelch_db``: a closed block is "no source" before its GCC (docs/method.md section 14.9)
+        self.squelch = None if setup.o.squelch_db is None else BlockSquelch(setup, self.block_n)
 
     def drain(self, buf: SampleBuffer, final: bool) -> list[Estimate]:
         """Estimates of every block complete in ``buf`` (and of the last partial one when ``final``)."""
@@ -227,7 +230,7 @@ class ContinuousEstimator:
         if silent:
             est.status, est.reason = "no_source", "silence: no signal on any channel"
             return none
-        if why:
+        if why or (self.squelch is not None and (why := self.squelch.closed(x[:, use], start))):
             est.status, est.reason = "no_source", why
             return none
         if np.iscomplexobj(x):  # a radio capture: GCC on complex baseband, carrier phase (method.md section 14)

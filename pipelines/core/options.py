@@ -99,6 +99,15 @@ class LocateOptions:
     signal_hz : float, optional
         Radio captures: the emitter's offset from ``center_hz``, Hz (baseband, may be
         negative); default: the strongest emitter, found from each block's spectrum.
+    squelch_db : float > 0, optional
+        Continuous mode: a squelch for a keyed (push-to-talk) channel that is mostly
+        silence. A block whose envelope power is less than ``squelch_db`` over the noise
+        floor (the least block power of the last 30 s; docs/method.md section 14.9) is
+        "no source" before any delay is estimated, its reason giving the levels; open, it
+        closes 3 dB lower (or at half of ``squelch_db``). Off by default: the floor is
+        learnt from silent blocks, so an emitter on from the first block would be
+        squelched until its first pause, and the detection test already rejects noise
+        alone at ``pfa``.
     height_m : float, optional
         The source's height above the array, metres (altimeter, a known flight level;
         negative below): fills ``range_m`` from the elevation, ``height / sin(el)``
@@ -129,6 +138,7 @@ class LocateOptions:
     center_hz: float | None = None
     signal_hz: float | None = None
     height_m: float | None = None
+    squelch_db: float | None = None
 
     def __post_init__(self):
         solver.check_speed(self.speed_m_s)
@@ -166,6 +176,10 @@ class LocateOptions:
         if self.signal_hz is not None and self.center_hz is None:
             raise LocateError(f"--signal-hz {self.signal_hz:g} is an offset from the centre frequency of a radio "
                               "capture: give --center-hz too (a SigMF capture has it in its metadata)")
+        if self.squelch_db is not None and not (isinstance(self.squelch_db, (int, float))
+                                                and math.isfinite(self.squelch_db) and self.squelch_db > 0):
+            raise LocateError(f"squelch level (--squelch-db) must be a positive number of dB over the noise floor; "
+                              f"got {self.squelch_db!r}")
         if not (isinstance(self.pfa, (int, float)) and 0 < self.pfa < 0.5):
             raise LocateError(f"pfa must be a false-alarm probability per block in (0, 0.5); got {self.pfa!r}")
 

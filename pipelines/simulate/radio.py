@@ -47,7 +47,13 @@ AM_DEPTH = 0.8
 
 @dataclass(frozen=True)
 class Emitter:
-    """One emitter: its kind, offset from the centre (Hz), direction (radians), amplitude, deviation (FM, Hz)."""
+    """One emitter: its kind, offset from the centre (Hz), direction (radians), amplitude, deviation (FM, Hz).
+
+    ``key_on_s``, ``key_off_s``, ``key_start_s``: a keyed (push-to-talk) emitter, on for
+    ``key_on_s`` then off for ``key_off_s`` seconds, over and over, first keyed up at
+    ``key_start_s`` (capture time, as it leaves the emitter); ``key_on_s`` None: always on.
+    Keying switches the envelope (hard key); the SNR stays that of the keyed-up signal.
+    """
 
     kind: str
     offset_hz: float = 0.0
@@ -55,6 +61,21 @@ class Emitter:
     elevation: float = 0.0
     amplitude: float = 1.0
     deviation_hz: float = 5000.0
+    key_on_s: float | None = None
+    key_off_s: float = 0.0
+    key_start_s: float = 0.0
+
+
+def _keying(e: Emitter, t: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """The 0/1 key of a keyed emitter at times t (s), or None when it is always on."""
+    if e.key_on_s is None:
+        return None
+    on, off = float(e.key_on_s), float(e.key_off_s)
+    if not (math.isfinite(on) and on > 0 and math.isfinite(off) and off >= 0 and math.isfinite(e.key_start_s)):
+        raise InputError(f"keying needs key_on_s > 0 and key_off_s >= 0 seconds; got {e.key_on_s!r}, "
+                         f"{e.key_off_s!r}")
+    rel = t - float(e.key_start_s)
+    return ((rel >= 0) & (np.mod(rel, on + off) < on)).astype(np.float64)
 
 
 @dataclass
@@ -175,11 +196,16 @@ def simulate_radio(
         m = _envelope(e, n + 2 * pad, fs, rng)
         if role == "emitter":
             p_wanted = float(np.mean(np.abs(m) ** 2))
+        key = _keying(e, (np.arange(n + 2 * pad) - pad) / fs)
+        if key is not None:
+            m = m * key
         total += _delayed(m, fs, tau, fc)
         truth[role] = {"signal": e.kind, "offset_hz": e.offset_hz, "frequency_hz": fc + e.offset_hz,
                        "azimuth_deg": math.degrees(e.azimuth), "elevation_deg": math.degrees(e.elevation),
                        "amplitude": e.amplitude, "deviation_hz": e.deviation_hz if e.kind == "fm" else None,
                        "delays_s": tau.tolist()}
+        if key is not None:
+            truth[role].update(key_on_s=e.key_on_s, key_off_s=e.key_off_s, key_start_s=e.key_start_s)
     x = total[pad:pad + n] * np.exp(1j * np.radians(ph))[None, :]
     if snr_db is not None:
         sigma2 = p_wanted / 10.0 ** (float(snr_db) / 10.0)
