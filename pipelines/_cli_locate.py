@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import re
 import sys
 from typing import TYPE_CHECKING, cast
 
@@ -21,7 +22,7 @@ if TYPE_CHECKING:
 
 __all__ = ["add_locate", "add_common", "options_from_args", "parse_band", "parse_channels", "check_plot_path",
            "print_table_header", "format_row", "clip_note", "plot_estimates", "CSV_FIELDS", "csv_row",
-           "run_warnings"]
+           "run_warnings", "check_band_kind"]
 
 #: ``--format`` choices of locate and listen: a table for people, JSON lines or CSV for programs
 FORMATS = ("table", "jsonl", "csv")
@@ -32,15 +33,30 @@ CSV_FIELDS = ("time_s", "status", "mode", "kind", "method", "azimuth_deg", "elev
 
 
 def parse_band(text: str) -> tuple[float, float]:
-    """``"LO:HI"`` in Hz -> (lo, hi)."""
+    """``"LO:HI"`` in Hz -> (lo, hi); LO may be below 0 Hz (complex baseband: :func:`check_band_kind`)."""
     try:
         lo_s, hi_s = text.split(":")
         lo, hi = float(lo_s), float(hi_s)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"band must be LO:HI in Hz, e.g. 300:12000; got {text!r}") from None
-    if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
-        raise argparse.ArgumentTypeError(f"band must have 0 <= LO < HI (Hz); got {text!r}")
+        raise argparse.ArgumentTypeError(f"band must be LO:HI in Hz, e.g. 300:12000 (or -20000:20000 about a "
+                                         f"radio capture's centre); got {text!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise argparse.ArgumentTypeError(f"band must have LO < HI (Hz); got {text!r}")
     return lo, hi
+
+
+def check_band_kind(band: tuple[float, float] | None, complex_input: bool, fs_hz: float | None = None) -> None:
+    """Refuse a ``--band-hz`` below 0 Hz for real samples, which have no negative frequencies, and (``fs_hz``
+    given) one beyond the capture's (base)band."""
+    from .cli import CliError
+
+    if band is not None and band[0] < 0 and not complex_input:
+        raise CliError(f"--band-hz {band[0]:g}:{band[1]:g} reaches below 0 Hz: only complex baseband (a SigMF or "
+                       "raw IQ radio capture) has negative frequencies; for real samples give 0 <= LO < HI")
+    if band is not None and fs_hz is not None and (band[1] > fs_hz / 2 or band[0] < -fs_hz / 2):
+        edge = f"-{fs_hz / 2:g}..{fs_hz / 2:g}" if complex_input else f"0..{fs_hz / 2:g}"
+        raise CliError(f"--band-hz {band[0]:g}:{band[1]:g} leaves the {edge} Hz of this {fs_hz:g} Hz capture (the "
+                       f"Nyquist frequency is {fs_hz / 2:g} Hz); give a band within it")
 
 
 def _speed(text: str) -> float:
@@ -90,8 +106,14 @@ def _hidden(p: argparse.ArgumentParser, *flags: str, **kw) -> None:
     p.add_argument(*flags, help=argparse.SUPPRESS, default=argparse.SUPPRESS, **kw)
 
 
+#: What argparse takes for a value, not an option, although it begins with "-": a negative number, and a
+#: band that begins below 0 Hz (``--band-hz -20000:20000``, complex baseband), which argparse alone refuses.
+_NEGATIVE_VALUE = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.]+(?:e[-+]?\d+)?:[-+]?[\d.]+(?:e[-+]?\d+)?$", re.IGNORECASE)
+
+
 def add_common(p: argparse.ArgumentParser) -> None:
     """Options shared by ``locate`` and ``listen``."""
+    p._negative_number_matcher = _NEGATIVE_VALUE  # argparse's hook (no option of ours looks like a number)
     p.add_argument("--array", required=True,
                    help="array: preset 'tetra:EDGE_M' (regular tetrahedron, edge in metres, "
                         "channels 0-3 = vertices a-d) or a JSON file {\"positions_m\": [[x, y, z], ...], "
@@ -101,7 +123,8 @@ def add_common(p: argparse.ArgumentParser) -> None:
                    help="ping: one estimate per detected pulse; continuous: one per analysis block; "
                         "auto (default): decide from the first 2 s")
     p.add_argument("--band-hz", dest="band", type=parse_band, metavar="LO:HI",
-                   help="analysis band in Hz, e.g. 300:12000 (default: from the signal's spectrum)")
+                   help="analysis band in Hz, e.g. 300:12000, or about a radio capture's centre frequency, e.g. "
+                        "-20000:20000 (default: from the signal's spectrum)")
     _hidden(p, "--band", dest="band", type=parse_band)
     p.add_argument("--channels", type=parse_channels, metavar="LIST",
                    help="capture channels (0-based) of sensors a, b, c, d, e.g. 4,5,6,7 or 4-7 (default: the "
@@ -174,7 +197,11 @@ def geometry_from_args(args, n_channels: int | None = None) -> solver.ArrayGeome
     return g
 
 
-def options_from_args(args, geometry: solver.ArrayGeometry | None = None) -> LocateOptions:
+def options_from_args(args, geometry: solver.ArrayGeometry | None = None, *,
+                      complex_input: bool = False) -> LocateOptions:
+    """The :class:`LocateOptions` of the parsed arguments; ``complex_input``: the samples are complex baseband
+    (a radio capture), whose band may reach below 0 Hz."""
+    check_band_kind(args.band, complex_input)
     return LocateOptions(
         geometry=geometry_from_args(args) if geometry is None else geometry,
         speed_m_s=args.speed_m_s,
@@ -215,8 +242,10 @@ def add_locate(sub) -> None:
     add_common(p)
     p.add_argument("--iq", choices=IQ_FORMATS,
                    help="CAPTURE is raw interleaved IQ of this format (complex float32, int16 or int8, "
-                        "little-endian, 4 channels); needs --samplerate-hz")
-    p.add_argument("--samplerate-hz", type=float, metavar="FS", help="raw IQ: complex sampling rate in Hz")
+                        "little-endian, 4 channels; rf32, ri16, ri8: real IF samples, located as their analytic "
+                        "signal about --center-hz); needs --samplerate-hz")
+    p.add_argument("--samplerate-hz", type=float, metavar="FS",
+                   help="raw IQ: sampling rate in Hz (complex samples per second for IQ)")
     p.add_argument("--center-hz", type=float, metavar="F",
                    help="radio: centre (tuning) frequency in Hz (a SigMF recording gives it; this overrides)")
     p.add_argument("--signal-hz", type=float, metavar="OFFSET",
@@ -338,10 +367,6 @@ def _why_none(summary: dict, opts: LocateOptions) -> str:
 
 
 def _cmd_locate(args) -> int:
-    import csv
-    import os
-
-    from .cli import dump_json
     from .files import open_capture
 
     check_plot_path(args.plot)
@@ -352,23 +377,36 @@ def _cmd_locate(args) -> int:
         given = [f for f, v in (("--samplerate-hz", args.samplerate_hz), ("--center-hz", args.center_hz),
                                 ("--signal-hz", args.signal_hz)) if v is not None]
         raise CliError(f"{', '.join(given)} are for radio captures: a SigMF recording (.sigmf-meta) or raw IQ "
-                       "with --iq cf32|ci16|ci8")
-    source: str | RadioCapture = args.capture
-    if radio:  # opened first: bad metadata is the one line said
-        rc = (open_iq(args.capture, args.iq, args.samplerate_hz, args.center_hz) if args.iq is not None
-              else open_sigmf(args.capture))
-        fs, n_channels = rc.fs_hz, rc.n_channels
-        if args.center_hz is None and rc.center_hz is not None:
-            args.center_hz = rc.center_hz
-        source = rc
-    else:
+                       f"with --iq {'|'.join(IQ_FORMATS)}")
+    if not radio:
+        check_band_kind(args.band, False)  # before the capture is opened
         resolve_speed(args, "locate")
         with open_capture(args.capture) as f:  # fails early and clearly for a missing or unreadable file
             fs, n_channels = float(f.samplerate), f.channels
-    if radio:
-        resolve_speed(args, "locate", radio=True)
+        return _run_locate(args, args.capture, fs, n_channels, radio)
+    # opened first: bad metadata is the one line said; real IF samples are read as their analytic signal
+    rc = (open_iq(args.capture, args.iq, args.samplerate_hz, args.center_hz, real_as_baseband=True)
+          if args.iq is not None else open_sigmf(args.capture, real_as_baseband=True))
+    with rc:  # closed whatever fails below (the options' checks, the run)
+        if args.center_hz is None and rc.center_hz is not None:
+            args.center_hz = rc.center_hz
+        notice = args.speed_m_s is None and getattr(args, "temperature_c", None) is None
+        resolve_speed(args, "locate", notice=False, radio=True)
+        return _run_locate(args, rc, rc.fs_hz, rc.n_channels, radio, speed_notice=notice)
+
+
+def _run_locate(args, source: str | RadioCapture, fs: float, n_channels: int, radio: bool, *,
+                speed_notice: bool = False) -> int:
+    import csv
+    import os
+
+    from .cli import dump_json
+
     geometry = geometry_from_args(args, n_channels)
-    opts = options_from_args(args, geometry)
+    opts = options_from_args(args, geometry, complex_input=radio)
+    check_band_kind(args.band, radio, fs if radio else None)  # a sound file's is the reader's check
+    if speed_notice:  # the speed-of-light notice, once the options hold (a bad one is then the only line)
+        resolve_speed(argparse.Namespace(**{**vars(args), "speed_m_s": None}), "locate", radio=True)
     chans = list(geometry.channels)
     if n_channels > len(chans) or args.channels is not None:
         names = ", ".join(f"{s}={c}" for s, c in zip(_sensor_names(len(chans)), chans, strict=True))

@@ -12,6 +12,14 @@ Both give a :class:`RadioCapture` that reads in bounded memory, like soundfile's
 blocks: complex128 arrays (n, C) for complex data, float64 for real data; integer
 formats are scaled to full scale 1 (``ci16`` by 1/32768, ``ci8`` by 1/128). What cannot
 be read raises :class:`RadioError` with one line that says why and what to do.
+
+Real samples of a radio (``rf32``, ``ri16``, ``ri8``: a real IF after one mixer) are
+located as complex baseband: ``real_as_baseband=True`` reads them as their analytic
+signal (a streaming FIR Hilbert transformer, :data:`HILBERT_HALF_TAPS`), which is the
+complex baseband of docs/conventions.md section 5 about the frequency of the samples'
+0 Hz (the LO; ``core:frequency`` / ``--center-hz``). Their phase differences are then
+those of the radio frequency; taken as real samples, a component at IF f would read its
+RF phase difference as a delay (f_c + f) / f times too long (docs/method.md section 14.1).
 """
 
 from __future__ import annotations
@@ -27,14 +35,32 @@ from numpy.typing import NDArray
 from .core.options import LocateError
 
 __all__ = ["RadioError", "RadioCapture", "open_sigmf", "open_iq", "is_sigmf_path", "sigmf_paths", "DATATYPES",
-           "IQ_FORMATS", "IqFormat", "RADIO_SPEED_M_S"]
+           "IQ_FORMATS", "IqFormat", "RADIO_SPEED_M_S", "HILBERT_HALF_TAPS", "hilbert_taps"]
 
 #: Speed of light in vacuum, m/s: the default speed for radio captures.
 RADIO_SPEED_M_S = 299_792_458.0
 
-#: ``--iq`` formats: complex interleaved float32, int16, int8 (little-endian).
-IqFormat = Literal["cf32", "ci16", "ci8"]
-IQ_FORMATS: tuple[str, ...] = ("cf32", "ci16", "ci8")
+#: ``--iq`` formats: complex interleaved float32, int16, int8 (little-endian), and real IF
+#: samples of the same types (read as their analytic signal, docs/method.md section 14.1).
+IqFormat = Literal["cf32", "ci16", "ci8", "rf32", "ri16", "ri8"]
+IQ_FORMATS: tuple[str, ...] = ("cf32", "ci16", "ci8", "rf32", "ri16", "ri8")
+
+#: Half length D of the FIR Hilbert transformer (2 D + 1 taps, Kaiser window, beta 8) that turns
+#: real IF samples into their analytic signal: within 0.01 dB of ideal from about 0.02 to 0.48 of
+#: the sampling rate (the IF's band must lie there); the output is aligned with the input.
+HILBERT_HALF_TAPS = 64
+
+
+def hilbert_taps(half: int = HILBERT_HALF_TAPS) -> NDArray[np.float64]:
+    """Taps of a (2 half + 1)-tap Kaiser-windowed (beta 8) Hilbert transformer, centre tap at index ``half``.
+
+    ``x[n - half] + 1j * sum_k h[k] x[n - k]`` is the analytic signal of ``x`` (delayed by ``half``).
+    """
+    k = np.arange(-half, half + 1, dtype=np.float64)
+    h = np.zeros_like(k)
+    odd = (np.abs(k) % 2) == 1
+    h[odd] = 2.0 / (np.pi * k[odd])
+    return h * np.kaiser(2 * half + 1, 8.0)
 
 
 class RadioError(LocateError):
@@ -57,7 +83,8 @@ def _datatypes() -> dict[str, tuple[str, bool, float]]:
 
 #: SigMF datatypes read: numpy element type, complex, scale to full scale 1.
 DATATYPES: dict[str, tuple[str, bool, float]] = _datatypes()
-_IQ_DATATYPE = {"cf32": "cf32_le", "ci16": "ci16_le", "ci8": "ci8"}
+_IQ_DATATYPE = {"cf32": "cf32_le", "ci16": "ci16_le", "ci8": "ci8", "rf32": "rf32_le", "ri16": "ri16_le",
+                "ri8": "ri8"}
 
 
 @dataclass(eq=False)
@@ -78,8 +105,11 @@ class RadioCapture:
     datatype : str
         SigMF datatype (``cf32_le``, ``ci16_le``, ...).
     is_complex : bool
+        :meth:`read` gives complex baseband (complex data, or real data read as baseband).
     format : str
         ``"SigMF"`` or ``"raw IQ"``.
+    real_samples : bool
+        The file holds real samples (``rf32_le``, ``ri16_le``, ...).
     """
 
     path: str
@@ -91,15 +121,21 @@ class RadioCapture:
     is_complex: bool
     format: str
     offset_bytes: int = 0
+    real_samples: bool = False
 
     def __post_init__(self) -> None:
-        elem, _, self._scale = DATATYPES[self.datatype]
+        elem, cplx, self._scale = DATATYPES[self.datatype]
+        self.real_samples = not cplx
         self._dtype = np.dtype(elem)
-        self._per_frame = self.n_channels * (2 if self.is_complex else 1)
+        self._per_frame = self.n_channels * (2 if cplx else 1)
+        self._unsigned = self._dtype.kind == "u"
+        self._done = 0
+        # real data read as baseband: the raw samples not yet output, from D before the next output on
+        self._hilbert = hilbert_taps() if self.is_complex and not cplx else None
+        self._raw_done = 0
+        self._hist = np.zeros((HILBERT_HALF_TAPS, self.n_channels))
         self._fh = open(self.path, "rb")  # noqa: SIM115 (closed by close())
         self._fh.seek(self.offset_bytes)
-        self._done = 0
-        self._unsigned = self._dtype.kind == "u"
 
     @property
     def duration_s(self) -> float:
@@ -111,19 +147,50 @@ class RadioCapture:
 
     def read(self, n: int) -> NDArray:
         """The next ``n`` frames (fewer at the end, none after it): (n, C) complex128 or float64."""
+        if self._hilbert is not None:
+            return self._read_analytic(n)
         n = max(0, min(int(n), self.frames - self._done))
+        x = self._read_raw(n)
+        self._done += x.shape[0]
+        return x
+
+    def _read_raw(self, n: int) -> NDArray:
         raw = np.fromfile(self._fh, dtype=self._dtype, count=n * self._per_frame)
         got = raw.shape[0] // self._per_frame
         raw = raw[: got * self._per_frame]
-        self._done += got
         x = raw.astype(np.float64)
         if self._unsigned:  # offset binary: mid-scale is 0
             x -= float(2 ** (8 * self._dtype.itemsize - 1))
         if self._scale != 1.0:
             x *= self._scale
-        if self.is_complex:
+        if not self.real_samples:
             return x.view(np.complex128).reshape(got, self.n_channels)
         return x.reshape(got, self.n_channels)
+
+    def _read_analytic(self, n: int) -> NDArray[np.complex128]:
+        """Real samples as their analytic signal, aligned with them (zeros beyond both ends of the file)."""
+        from scipy.signal import oaconvolve
+
+        d = HILBERT_HALF_TAPS
+        q = max(0, min(int(n), self.frames - self._done))
+        need = q + 2 * d - self._hist.shape[0]  # raw frames beyond those held
+        parts = [self._hist]
+        if need > 0:
+            take = min(need, self.frames - self._raw_done)
+            raw = self._read_raw(take) if take > 0 else np.zeros((0, self.n_channels))
+            self._raw_done += raw.shape[0]
+            parts += [raw, np.zeros((need - raw.shape[0], self.n_channels))]
+        buf = np.concatenate(parts)
+        if q == 0:
+            self._hist = buf
+            return np.zeros((0, self.n_channels), dtype=np.complex128)
+        assert self._hilbert is not None
+        w = buf[: q + 2 * d]
+        imag = oaconvolve(w, self._hilbert[:, None], mode="valid", axes=0)
+        out = w[d: d + q] + 1j * imag
+        self._hist = buf[q:]
+        self._done += q
+        return out
 
     def close(self) -> None:
         self._fh.close()
@@ -164,8 +231,11 @@ def _frames(path: str, offset: int, trailing: int, per_frame_bytes: int, what: s
     return size // per_frame_bytes
 
 
-def open_sigmf(path: str | os.PathLike) -> RadioCapture:
+def open_sigmf(path: str | os.PathLike, *, real_as_baseband: bool = False) -> RadioCapture:
     """Open a SigMF recording: its ``.sigmf-meta`` or ``.sigmf-data`` path, or the base name.
+
+    ``real_as_baseband``: a recording of real samples is read as their analytic signal,
+    complex baseband about ``core:frequency`` (module docstring); else as float64.
 
     Returns
     -------
@@ -225,30 +295,35 @@ def open_sigmf(path: str | os.PathLike) -> RadioCapture:
     if frames < want:
         raise RadioError(f"SigMF data {data_path!r} holds {frames} samples per channel ({size} bytes of {dt} x {m} "
                          f"channels) but the metadata describes {want}: the file is cut short")
-    return RadioCapture(data_path, float(rate), None if centre is None else float(centre), m, frames, dt, cplx,
-                        "SigMF", header)
+    return RadioCapture(data_path, float(rate), None if centre is None else float(centre), m, frames, dt,
+                        cplx or real_as_baseband, "SigMF", header)
 
 
 def open_iq(path: str | os.PathLike, dtype: IqFormat | str, samplerate_hz: float, center_hz: float | None,
-            channels: int = 4) -> RadioCapture:
-    """Open raw interleaved IQ: ``channels`` complex channels of ``dtype`` (cf32, ci16, ci8), little-endian.
+            channels: int = 4, *, real_as_baseband: bool = False) -> RadioCapture:
+    """Open raw interleaved samples: ``channels`` channels of ``dtype``, little-endian.
 
     Parameters
     ----------
     path : str or path
-        The samples, frame after frame (channel 0 I, Q, channel 1 I, Q, ...).
-    dtype : {"cf32", "ci16", "ci8"}
-        Sample format (the SigMF names ``cf32_le``, ``ci16_le`` are accepted too).
+        The samples, frame after frame (channel 0 I, Q, channel 1 I, Q, ...; real formats
+        one value per channel).
+    dtype : {"cf32", "ci16", "ci8", "rf32", "ri16", "ri8"}
+        Sample format: complex IQ, or real IF samples (the SigMF names ``cf32_le``,
+        ``rf32_le``, ... are accepted too).
     samplerate_hz : float > 0
-        Complex sampling rate, Hz.
+        Sampling rate, Hz (complex samples per second for IQ).
     center_hz : float > 0, optional
-        Centre (tuning) frequency, Hz.
+        Centre (tuning) frequency, Hz: for real samples, the radio frequency of their 0 Hz
+        (the LO).
     channels : int >= 3
         Interleaved channels.
+    real_as_baseband : bool
+        Real formats: read as their analytic signal (complex baseband, module docstring).
     """
     p = os.fspath(path)
     dt = _IQ_DATATYPE.get(str(dtype), str(dtype))
-    if dt not in ("cf32_le", "ci16_le", "ci8"):
+    if dt not in _IQ_DATATYPE.values():
         raise RadioError(f"--iq {dtype!r} is not a raw IQ format; use one of {', '.join(IQ_FORMATS)}")
     try:
         fs = float(samplerate_hz)
@@ -261,7 +336,7 @@ def open_iq(path: str | os.PathLike, dtype: IqFormat | str, samplerate_hz: float
     if int(channels) != channels or channels < 3:
         raise RadioError(f"raw IQ with {channels!r} channels: a tetrahedral array needs 4 (or 3 for the degraded "
                          "mode)")
-    elem, _, _ = DATATYPES[dt]
-    frames = _frames(p, 0, 0, np.dtype(elem).itemsize * 2 * int(channels), "raw IQ file")
-    return RadioCapture(p, fs, None if center_hz is None else float(center_hz), int(channels), frames, dt, True,
-                        "raw IQ")
+    elem, cplx, _ = DATATYPES[dt]
+    frames = _frames(p, 0, 0, np.dtype(elem).itemsize * (2 if cplx else 1) * int(channels), "raw IQ file")
+    return RadioCapture(p, fs, None if center_hz is None else float(center_hz), int(channels), frames, dt,
+                        cplx or real_as_baseband, "raw IQ")

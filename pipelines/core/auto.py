@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 from tetraloc import dsp
 
 from .block import BlockCore
-from .options import Estimate, LocateOptions
+from .options import Estimate, LocateError, LocateOptions
 from .ping import PING_THRESHOLD_DB, narrowband_carrier
 
 __all__ = ["AUTO_DECIDE_S", "REPEAT_MIN_ONSETS", "REPEAT_TOLERANCE", "decide_mode", "CoreStarter"]
@@ -144,6 +144,10 @@ class CoreStarter:
         held = np.concatenate(self._pending) if len(self._pending) > 1 else self._pending[0]
         self._pending.clear()
         self._pending_n = 0
+        band = self.options.band_hz
+        if band is not None and band[0] < 0 and not np.iscomplexobj(held):
+            raise LocateError(f"band {band[0]:g}:{band[1]:g} Hz reaches below 0 Hz, but the samples are real "
+                              "(only complex baseband has negative frequencies); give 0 <= LO < HI")
         # complex baseband (a radio capture) is located block by block: no pulse detector for it yet
         mode = "continuous" if np.iscomplexobj(held) else decide_mode(held[: self.decide_n].astype(np.float64),
                                                                       self.fs)

@@ -31,7 +31,9 @@ class LocateOptions:
         Speed of propagation, m/s.
     mode : {"auto", "ping", "continuous"}
     band_hz : (low_hz, high_hz), optional
-        Analysis band in Hz; default: found from the signal's spectrum.
+        Analysis band in Hz; default: found from the signal's spectrum. Complex baseband
+        (radio captures) may reach below 0 Hz (an interval about the centre frequency);
+        real samples need ``0 <= low_hz``.
     method : {"farfield", "simplex", "exact"}
         Solver (``exact`` also gives range where observable).
     block_s : float > 0
@@ -95,7 +97,7 @@ class LocateOptions:
         capture's metadata or ``--center-hz``. With it, a narrowband emitter's carrier
         phase differences give the delays where the array spans less than half a
         wavelength (docs/method.md section 14); without it only the envelope (GCC)
-        delays are measured. Also lets ``band_hz`` be a baseband interval below 0 Hz.
+        delays are measured.
     signal_hz : float, optional
         Radio captures: the emitter's offset from ``center_hz``, Hz (baseband, may be
         negative); default: the strongest emitter, found from each block's spectrum.
@@ -148,9 +150,10 @@ class LocateOptions:
             raise LocateError(f"method must be one of {', '.join(solver.METHODS)}; got {self.method!r}")
         if self.band_hz is not None:
             lo, hi = self.band_hz
-            radio = self.center_hz is not None  # a baseband interval may reach below 0 Hz
-            if not ((radio or 0 <= lo) and lo < hi):
-                raise LocateError(f"band must be LO:HI in Hz with 0 <= LO < HI; got {lo:g}:{hi:g}")
+            # a complex-baseband interval may reach below 0 Hz; real samples are refused one at the core's start
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise LocateError(f"band must be LO:HI in Hz with LO < HI (and 0 <= LO for real samples); got "
+                                  f"{lo:g}:{hi:g}")
         if not self.block_s > 0:
             raise LocateError(f"block length must be > 0 s; got {self.block_s}")
         if self.integrate_s is not None and not (self.integrate_s >= self.block_s
