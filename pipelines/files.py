@@ -250,8 +250,8 @@ def locate_file(
         another centre frequency).
     """
     if isinstance(path, RadioCapture) or is_sigmf_path(path):
-        yield from _locate_radio(path if isinstance(path, RadioCapture) else open_sigmf(path), options,
-                                 read_block_s=read_block_s, progress=progress, summary=summary)
+        f = path if isinstance(path, RadioCapture) else open_sigmf(path, real_as_baseband=True)
+        yield from _locate_radio(f, options, read_block_s=read_block_s, progress=progress, summary=summary)
         return
     f = open_capture(path)
     with f:

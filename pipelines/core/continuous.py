@@ -21,6 +21,7 @@ from tetraloc import dsp
 
 from .buffer import SampleBuffer
 from .options import Estimate
+from .squelch import BlockSquelch
 from .shared import (
     CoreSetup,
     SphereRefiner,
@@ -116,6 +117,8 @@ class ContinuousEstimator:
         self._env_noise: float | None = None
         self._env_rearm = 0
         self._onsets: list[int] = []
+        #: ``squelch_db``: a closed block is "no source" before its GCC (docs/method.md section 14.9)
+        self.squelch = None if setup.o.squelch_db is None else BlockSquelch(setup, self.block_n)
 
     def drain(self, buf: SampleBuffer, final: bool) -> list[Estimate]:
         """Estimates of every block complete in ``buf`` (and of the last partial one when ``final``)."""
@@ -326,7 +329,7 @@ class ContinuousEstimator:
         if silent:
             est.status, est.reason = "no_source", "silence: no signal on any channel"
             return none
-        if why:
+        if why or (self.squelch is not None and (why := self.squelch.closed(x[:, use], start))):
             est.status, est.reason = "no_source", why
             return none
         if np.iscomplexobj(x):  # a radio capture: GCC on complex baseband, carrier phase (method.md section 14)

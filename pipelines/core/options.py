@@ -31,7 +31,9 @@ class LocateOptions:
         Speed of propagation, m/s.
     mode : {"auto", "ping", "continuous"}
     band_hz : (low_hz, high_hz), optional
-        Analysis band in Hz; default: found from the signal's spectrum.
+        Analysis band in Hz; default: found from the signal's spectrum. Complex baseband
+        (radio captures) may reach below 0 Hz (an interval about the centre frequency);
+        real samples need ``0 <= low_hz``.
     method : {"farfield", "simplex", "exact"}
         Solver (``exact`` also gives range where observable).
     block_s : float > 0
@@ -95,10 +97,19 @@ class LocateOptions:
         capture's metadata or ``--center-hz``. With it, a narrowband emitter's carrier
         phase differences give the delays where the array spans less than half a
         wavelength (docs/method.md section 14); without it only the envelope (GCC)
-        delays are measured. Also lets ``band_hz`` be a baseband interval below 0 Hz.
+        delays are measured.
     signal_hz : float, optional
         Radio captures: the emitter's offset from ``center_hz``, Hz (baseband, may be
         negative); default: the strongest emitter, found from each block's spectrum.
+    squelch_db : float > 0, optional
+        Continuous mode: a squelch for a keyed (push-to-talk) channel that is mostly
+        silence. A block whose envelope power is less than ``squelch_db`` over the noise
+        floor (the least block power of the last 30 s; docs/method.md section 14.9) is
+        "no source" before any delay is estimated, its reason giving the levels; open, it
+        closes 3 dB lower (or at half of ``squelch_db``). Off by default: the floor is
+        learnt from silent blocks, so an emitter on from the first block would be
+        squelched until its first pause, and the detection test already rejects noise
+        alone at ``pfa``.
     height_m : float, optional
         The source's height above the array, metres (altimeter, a known flight level;
         negative below): fills ``range_m`` from the elevation, ``height / sin(el)``
@@ -129,6 +140,7 @@ class LocateOptions:
     center_hz: float | None = None
     signal_hz: float | None = None
     height_m: float | None = None
+    squelch_db: float | None = None
 
     def __post_init__(self):
         solver.check_speed(self.speed_m_s)
@@ -138,9 +150,10 @@ class LocateOptions:
             raise LocateError(f"method must be one of {', '.join(solver.METHODS)}; got {self.method!r}")
         if self.band_hz is not None:
             lo, hi = self.band_hz
-            radio = self.center_hz is not None  # a baseband interval may reach below 0 Hz
-            if not ((radio or 0 <= lo) and lo < hi):
-                raise LocateError(f"band must be LO:HI in Hz with 0 <= LO < HI; got {lo:g}:{hi:g}")
+            # a complex-baseband interval may reach below 0 Hz; real samples are refused one at the core's start
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise LocateError(f"band must be LO:HI in Hz with LO < HI (and 0 <= LO for real samples); got "
+                                  f"{lo:g}:{hi:g}")
         if not self.block_s > 0:
             raise LocateError(f"block length must be > 0 s; got {self.block_s}")
         if self.integrate_s is not None and not (self.integrate_s >= self.block_s
@@ -166,6 +179,10 @@ class LocateOptions:
         if self.signal_hz is not None and self.center_hz is None:
             raise LocateError(f"--signal-hz {self.signal_hz:g} is an offset from the centre frequency of a radio "
                               "capture: give --center-hz too (a SigMF capture has it in its metadata)")
+        if self.squelch_db is not None and not (isinstance(self.squelch_db, (int, float))
+                                                and math.isfinite(self.squelch_db) and self.squelch_db > 0):
+            raise LocateError(f"squelch level (--squelch-db) must be a positive number of dB over the noise floor; "
+                              f"got {self.squelch_db!r}")
         if not (isinstance(self.pfa, (int, float)) and 0 < self.pfa < 0.5):
             raise LocateError(f"pfa must be a false-alarm probability per block in (0, 0.5); got {self.pfa!r}")
 
