@@ -86,7 +86,7 @@ def effective_frequencies(n_samples: int, fs_hz: float, band_hz: tuple[float, fl
 
 def peak_threshold(n_samples: int, fs_hz: float, band_hz: tuple[float, float],
                    max_lag_samples: ArrayLike, *, weighting: str = "scot", pfa: float = 1e-3,
-                   taper: float = 0.1) -> float:
+                   taper: float = 0.1, envelope: bool = False) -> float:
     """The mean GCC peak over the pairs that independent noise exceeds with probability ``pfa``.
 
     Parameters
@@ -104,6 +104,11 @@ def peak_threshold(n_samples: int, fs_hz: float, band_hz: tuple[float, float],
         False-alarm probability per block.
     taper : float in [0, 1]
         Tukey taper fraction of the block.
+    envelope : bool
+        The peak is the maximum of ``|r|`` of a complex-baseband correlation (a Rayleigh
+        envelope per lag, whose level crossings follow Rice's envelope formula), not of a
+        real one; give the complex block as a real one of twice the samples at twice the
+        rate with the band ``(0, width)`` (the same degrees of freedom and spread).
 
     Returns
     -------
@@ -121,9 +126,9 @@ def peak_threshold(n_samples: int, fs_hz: float, band_hz: tuple[float, float],
     >>> round(peak_threshold(4800, 48_000.0, (300.0, 800.0), [16.0] * 6), 3)
     0.234
     """
-    sigma, crossings = _standard(n_samples, fs_hz, band_hz, max_lag_samples, weighting, taper)
+    sigma, crossings = _standard(n_samples, fs_hz, band_hz, max_lag_samples, weighting, taper, bool(envelope))
     p = _check_pfa(pfa)
-    return sigma * _mean_max_quantile(crossings, p)
+    return sigma * _mean_max_quantile(crossings, p, bool(envelope))
 
 
 def peak_false_alarm(statistic: float, n_samples: int, fs_hz: float, band_hz: tuple[float, float],
@@ -246,24 +251,35 @@ def _taper_efficiency(taper: float, n: int) -> float:
     return float(np.sum(w2) ** 2 / (n * np.sum(w2 * w2)))
 
 
-def _standard(n_samples, fs_hz, band_hz, max_lag_samples, weighting, taper) -> tuple[float, tuple[float, ...]]:
-    """(sigma of one lag's correlation, each pair's mean upcrossings of level 0 over its lags)."""
+def _standard(n_samples, fs_hz, band_hz, max_lag_samples, weighting, taper,
+              envelope: bool = False) -> tuple[float, tuple[float, ...]]:
+    """(sigma of one lag's correlation, each pair's mean upcrossings of level 0 over its lags);
+    ``envelope``: sigma per quadrature, and the crossing factor ``T sqrt(2 pi) sd_f`` of Rice's
+    envelope formula ``N(u) = T sqrt(2 pi) sd_f (u / sigma) exp(-u^2 / (2 sigma^2))``, sd_f the
+    spread of the band's frequencies about their mean."""
     n, fs, lo, hi = _check_block_band(n_samples, fs_hz, band_hz)
     k = effective_frequencies(n, fs, (lo, hi), weighting=weighting, taper=taper)
     lags = np.asarray(max_lag_samples, dtype=np.float64).reshape(-1)
     if lags.size == 0 or not np.all(np.isfinite(lags)) or np.any(lags < 0):
         raise InputError(f"max_lag_samples must be one finite lag bound >= 0 per pair, in samples; got {lags!r}")
     f_rms = math.sqrt((hi**3 - lo**3) / (3.0 * (hi - lo)))
+    if envelope:  # a complex band of this width about its centre: the spread, times sqrt(2 pi)
+        f_rms = math.sqrt(2.0 * math.pi) * (hi - lo) / math.sqrt(12.0)
     crossings = 2.0 * lags * f_rms / fs  # T f_rms / fs with T = 2 L
     q = np.exp(np.round(np.log(np.maximum(crossings, 1e-6)) / _N_QUANTUM) * _N_QUANTUM)
     return math.sqrt(1.0 / (2.0 * k)), tuple(sorted(float(c) for c in q))
 
 
-def _pair_max_density(crossings: float) -> NDArray[np.float64]:
-    """Density of one pair's standardised maximum on the grid (normalised to sum 1)."""
+def _pair_max_density(crossings: float, envelope: bool = False) -> NDArray[np.float64]:
+    """Density of one pair's standardised maximum on the grid (normalised to sum 1); ``envelope``:
+    of ``|r|`` (Rayleigh per lag, Rice's envelope upcrossings)."""
     v = _grid()
-    phi = 0.5 * special.erfc(-v / math.sqrt(2.0))  # the first lag below the level
-    cdf = phi * np.exp(-crossings * np.exp(-0.5 * v * v))  # and no upcrossing after it
+    if envelope:
+        w = np.maximum(v, 0.0)
+        cdf = -np.expm1(-0.5 * w * w) * np.exp(-crossings * w * np.exp(-0.5 * w * w))
+    else:
+        phi = 0.5 * special.erfc(-v / math.sqrt(2.0))  # the first lag below the level
+        cdf = phi * np.exp(-crossings * np.exp(-0.5 * v * v))  # and no upcrossing after it
     pmf = np.diff(np.concatenate([[0.0], cdf]))
     pmf[-1] += 1.0 - cdf[-1]
     return np.maximum(pmf, 0.0)
@@ -275,11 +291,12 @@ def _grid() -> NDArray[np.float64]:
 
 
 @functools.lru_cache(maxsize=256)
-def _mean_max_tail(crossings: Sequence[float]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _mean_max_tail(crossings: Sequence[float],
+                   envelope: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(grid of the mean of the pairs' standardised maxima, P(mean >= value)) for these pairs."""
     pmf = np.ones(1)
     for c in crossings:
-        pmf = np.convolve(pmf, _pair_max_density(c))
+        pmf = np.convolve(pmf, _pair_max_density(c, envelope))
     p = len(crossings)
     v = (p * _GRID_LO + _GRID_STEP * np.arange(pmf.size)) / p
     tail = np.cumsum(pmf[::-1])[::-1]
@@ -290,8 +307,8 @@ def _mean_max_tail(crossings: Sequence[float]) -> tuple[NDArray[np.float64], NDA
 
 
 @functools.lru_cache(maxsize=1024)
-def _mean_max_quantile(crossings: tuple[float, ...], pfa: float) -> float:
-    v, tail = _mean_max_tail(crossings)
+def _mean_max_quantile(crossings: tuple[float, ...], pfa: float, envelope: bool = False) -> float:
+    v, tail = _mean_max_tail(crossings, envelope)
     # tail decreases with v: interpolate log(tail) for where it crosses pfa
     i = int(np.searchsorted(-tail, -pfa))
     if i <= 0:

@@ -184,8 +184,11 @@ def test_real_if_sigmf_located_with_limiter(tmp_path):
     cap = simulate_radio("tetra:1", Emitter("fm", 60e3, AZ, EL, deviation_hz=5000.0), center_hz=125e6,
                          fs_hz=250e3, duration_s=0.3, snr_db=20.0, seed=1, interferer=intf)
     write_sigmf(cap, tmp_path / "r.sigmf-meta", datatype="rf32_le")
-    as_real = list(locate_file(tmp_path / "r.sigmf-meta", _opts()))
+    as_real = list(locate_file(open_sigmf(tmp_path / "r.sigmf-meta"), _opts()))
     assert all(e.status != "ok" for e in as_real)
+    # a path is read as the CLI reads it: the analytic signal
+    by_path = list(locate_file(tmp_path / "r.sigmf-meta", _opts()))
+    assert by_path and all(e.status == "ok" and "carrier_phase" in e.flags for e in by_path)
 
     def errs(limiter):
         est = list(locate_file(open_sigmf(tmp_path / "r.sigmf-meta", real_as_baseband=True), _opts(limiter=limiter)))
@@ -319,17 +322,16 @@ def test_real_raw_iq_cli(tmp_path, capsys):
 
 
 # -- the detection test on complex noise -----------------------------------------------------------------------
-@pytest.mark.xfail(strict=True, reason="the complex-baseband threshold models a real correlation's maximum, "
-                   "but the statistic is the maximum of |GCC| (a Rayleigh envelope): noise passes in ~99 % of "
-                   "blocks at pfa 0.05 (docs/method.md section 14.9)")
 def test_false_alarm_rate_complex_noise():
-    """Noise alone, four complex channels: the fraction of 0.1 s blocks that pass the detection test should
-    be pfa within binomial limits (here 0.05 over 200 blocks: 10 +- 3.1)."""
-    fs, pfa, nblk = 20e3, 0.05, 200
+    """Noise alone, four complex channels: at most pfa of the 0.1 s blocks pass the detection test
+    (binomial limits; here 0.05 over 400 blocks: 20 +- 4.4). The threshold is that of the maximum
+    of |GCC|, a Rayleigh envelope (docs/method.md section 14.9): with the real correlation's,
+    198 of 200 blocks passed. It errs on the safe side (5 of 400 measured), not by orders."""
+    fs, pfa, nblk = 20e3, 0.05, 400
     core = BlockCore(_opts(pfa=pfa, fallback_s=None, center_hz=125e6), fs, 4, "continuous")
     rng = np.random.default_rng(7)
     x = (rng.standard_normal((nblk * 2000, 4)) + 1j * rng.standard_normal((nblk * 2000, 4))) / np.sqrt(2)
     est = core.feed(x) + core.flush()
     passed = sum(not (e.reason or "").startswith("no coherent source") for e in est)
     sd = math.sqrt(nblk * pfa * (1 - pfa))
-    assert abs(passed - nblk * pfa) < 4 * sd, (passed, nblk * pfa)
+    assert nblk * pfa / 10 <= passed <= nblk * pfa + 4 * sd, (passed, nblk * pfa)

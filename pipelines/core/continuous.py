@@ -412,7 +412,7 @@ class ContinuousEstimator:
         if threshold is None:
             threshold = self._thresholds[key] = dsp.peak_threshold(
                 2 * n, 2 * fs, (0.0, max(float(key[3]), 1.0)), self.max_lags_s(use) * 2 * fs,
-                weighting=s.o.weighting, pfa=pfa)
+                weighting=s.o.weighting, pfa=pfa, envelope=True)  # the peak is the maximum of |GCC|
         if not peak > threshold:
             est.status = "no_source"
             est.reason = (f"{NO_COHERENT_SOURCE} (mean GCC peak {peak:.3f}; noise alone exceeds {threshold:.3f} "
