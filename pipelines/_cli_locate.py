@@ -224,6 +224,7 @@ def options_from_args(args, geometry: solver.ArrayGeometry | None = None, *,
         signal_hz=getattr(args, "signal_hz", None),
         height_m=args.height_m,
         squelch_db=getattr(args, "squelch_db", None),
+        gate_s=getattr(args, "gate_s", None),
     )
 
 
@@ -255,6 +256,10 @@ def add_locate(sub) -> None:
                    help="continuous mode: a squelch for a keyed (push-to-talk) channel: blocks whose power is less "
                         "than DB over the noise floor (the quietest block of the last 30 s) give no_source without "
                         "a delay estimate; open, it closes 3 dB lower (default: off)")
+    p.add_argument("--gate-s", type=float, metavar="S",
+                   help="radio, with --squelch-db: on the block where the squelch opens (a key-up), take the delays "
+                        "from the S seconds after the first arrival on the complex envelope, before later multipath "
+                        "(default: the whole block)")
     p.add_argument("--plot", metavar="FILE.png",
                    help="write bearing and elevation against time and a sky plot to FILE.png")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on the terminal")

@@ -146,6 +146,42 @@ def test_complex_envelope_gate_rejects_multipath():
         dsp.first_arrivals(x, fs, mode="zero_crossing")
 
 
+def test_key_up_gate_in_locate_keeps_the_direct_path():
+    """``gate_s`` with the squelch: the key-up block's carrier phases come from the first microseconds
+    after the first arrival, before a reflection 3 us later (0.8 of the direct amplitude): 0.16 deg off
+    (measured); over the whole block, or a 10 us gate, the two paths fit no single direction."""
+    fs, fc, fo, bn = 10e6, 125e6, 0.4e6, 10_000
+    g = solver.load_array("tetra:1")
+    pos = g.centred_m
+    tau = -(pos @ solver.direction_vector(AZ, EL)) / C
+    tau_r = -(pos @ solver.direction_vector(math.radians(250.0), math.radians(-30.0))) / C + 3e-6
+    n, t0 = 5 * bn, 3 * bn + 4000  # three blocks of noise, then the key-up inside the fourth
+    t = np.arange(n) / fs
+    rng = np.random.default_rng(3)
+
+    def path(delays, a, ph):
+        on = (t[:, None] - t0 / fs - delays[None, :]) >= 0
+        return a * on * np.exp(2j * np.pi * fo * (t[:, None] - delays[None, :]) - 2j * np.pi * fc * delays[None, :]
+                               + 1j * ph)
+
+    x = path(tau, 1.0, 0.0) + path(tau_r, 0.8, 1.0)
+    x += 0.02 * (rng.standard_normal(x.shape) + 1j * rng.standard_normal(x.shape))
+
+    def key_up(**kw):
+        o = _opts(center_hz=fc, signal_hz=fo, block_s=bn / fs, fallback_s=None, squelch_db=6.0, **kw)
+        core = BlockCore(o, fs, 4, "continuous")
+        est = core.feed(x) + core.flush()
+        assert [e.status for e in est[:3]] == ["no_source"] * 3  # squelched noise
+        return est[3]
+
+    gated, whole, late = key_up(gate_s=2e-6), key_up(), key_up(gate_s=1e-5)
+    assert gated.status == "ok" and "gated" in gated.flags and _angle_err(gated) < 0.5, _angle_err(gated)
+    # the whole block, and a gate long enough to hold the reflection, fit no single direction
+    assert whole.status == late.status == "no_source" and "inconsistent" in whole.flags + late.flags
+    with pytest.raises(LocateError, match="give squelch_db too"):
+        _opts(gate_s=1e-6)
+
+
 # -- real IF samples --------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("fmt, elem, scale", [("rf32", "<f4", 1.0), ("ri16", "<i2", 2.0 ** -15),
                                                ("ri8", "i1", 2.0 ** -7)])

@@ -65,6 +65,9 @@ CYCLE_TRACK_MAX_S = 5.0
 #: block's two chances together pass noise alone in at most 1.1 ``pfa`` of blocks.
 FALLBACK_PFA = 0.1
 
+#: Fewest samples of a key-up's gate (``gate_s``) that replace the block's.
+GATE_MIN_SAMPLES = 8
+
 #: Onset windows (docs/method.md section 8.11): a rise of the channels' energy this far (dB)
 #: over its tracked floor starts a sound whose first milliseconds are direct sound.
 ONSET_DB = 12.0
@@ -391,8 +394,16 @@ class ContinuousEstimator:
         """
         s = self.setup
         fs = s.fs
-        n = x.shape[0]
         none = (est, None, None, None, None, None, None)
+        if s.o.gate_s is not None and self.squelch is not None and self.squelch.just_opened \
+                and s.o.center_hz is not None:  # the carrier phase over a few microseconds; the envelope has none
+            # a key-up: the direct path's first arrival, before later multipath (docs/method.md section 14.9)
+            gt = dsp.gate(x[:, np.flatnonzero(use)], fs, s.transit_s, margin_s=2.0 / fs, window_s=s.o.gate_s,
+                          smooth_s=max(2.0 / fs, 0.1 * s.o.gate_s))  # the edge within a tenth of the gate
+            if gt is not None and gt.stop - gt.start >= GATE_MIN_SAMPLES:
+                x = x[gt.start:gt.stop]
+                est.flags = [*est.flags, "gated"]
+        n = x.shape[0]
         plan, cols = self.baseband_plan(n, use)
         y = x[:, cols]
         if s.o.limiter:
@@ -413,7 +424,7 @@ class ContinuousEstimator:
             threshold = self._thresholds[key] = dsp.peak_threshold(
                 2 * n, 2 * fs, (0.0, max(float(key[3]), 1.0)), self.max_lags_s(use) * 2 * fs,
                 weighting=s.o.weighting, pfa=pfa, envelope=True)  # the peak is the maximum of |GCC|
-        if not peak > threshold:
+        if not peak > threshold and "gated" not in est.flags:  # a key-up's gate: the squelch and the edge detected it
             est.status = "no_source"
             est.reason = (f"{NO_COHERENT_SOURCE} (mean GCC peak {peak:.3f}; noise alone exceeds {threshold:.3f} "
                           f"in {s.o.pfa:g} of blocks)")

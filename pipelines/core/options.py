@@ -110,6 +110,12 @@ class LocateOptions:
         learnt from silent blocks, so an emitter on from the first block would be
         squelched until its first pause, and the detection test already rejects noise
         alone at ``pfa``.
+    gate_s : float > 0, optional
+        Radio captures with ``squelch_db``: on the block where the squelch opens (a
+        transmitter's key-up), the delays come from the ``gate_s`` seconds after the
+        first arrival on the complex envelope (plus the array's transit), not the whole
+        block, so that multipath arriving later than ``gate_s`` is outside the gate
+        (docs/method.md section 14.9); flag ``gated``.
     height_m : float, optional
         The source's height above the array, metres (altimeter, a known flight level;
         negative below): fills ``range_m`` from the elevation, ``height / sin(el)``
@@ -141,6 +147,7 @@ class LocateOptions:
     signal_hz: float | None = None
     height_m: float | None = None
     squelch_db: float | None = None
+    gate_s: float | None = None
 
     def __post_init__(self):
         solver.check_speed(self.speed_m_s)
@@ -179,6 +186,13 @@ class LocateOptions:
         if self.signal_hz is not None and self.center_hz is None:
             raise LocateError(f"--signal-hz {self.signal_hz:g} is an offset from the centre frequency of a radio "
                               "capture: give --center-hz too (a SigMF capture has it in its metadata)")
+        if self.gate_s is not None:
+            if not (isinstance(self.gate_s, (int, float)) and math.isfinite(self.gate_s) and self.gate_s > 0):
+                raise LocateError(f"gate_s must be a duration in seconds > 0 (the gate after a key-up's first "
+                                  f"arrival), or None; got {self.gate_s!r}")
+            if self.squelch_db is None:
+                raise LocateError("gate_s gates the block where the squelch opens: give squelch_db too "
+                                  "(--squelch-db DB --gate-s S)")
         if self.squelch_db is not None and not (isinstance(self.squelch_db, (int, float))
                                                 and math.isfinite(self.squelch_db) and self.squelch_db > 0):
             raise LocateError(f"squelch level (--squelch-db) must be a positive number of dB over the noise floor; "

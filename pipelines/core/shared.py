@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Any
 from dataclasses import dataclass
 
 import numpy as np
@@ -342,18 +343,18 @@ def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s, far) -> tuple[N
 @dataclass(frozen=True)
 class NearCheck:
     """:func:`near_field`'s answer: ``test`` the exact solve within the options' range limits
-    (its near solution flags the row ``near_field``), and the bracketed solve's direction
-    (``ok``, ``azimuth``, ``elevation``, radians; per row, or scalars for one row), whose
-    difference from the far-field direction widens the row's uncertainty."""
+    (its near solution flags the row ``near_field``), and the curvature profile's widest
+    direction (``ok``, ``azimuth``, ``elevation``, radians; arrays per row, or scalars for one
+    row), whose difference from the far-field direction widens the row's uncertainty."""
 
-    test: object
-    ok: object
-    azimuth: object
-    elevation: object
+    test: solver.Solution
+    ok: Any
+    azimuth: Any
+    elevation: Any
 
 
 #: Flags set before the solve that :func:`fill_full` keeps.
-_FRONT_END_FLAGS = ("carrier_phase", "cycles_resolved", "cycles_tracked", "cycles_ambiguous")
+_FRONT_END_FLAGS = ("carrier_phase", "cycles_resolved", "cycles_tracked", "cycles_ambiguous", "gated")
 
 
 def fill_full(est: Estimate, method: str, s, i: int | None, near=None) -> Estimate:

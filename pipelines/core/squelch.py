@@ -39,13 +39,17 @@ class BlockSquelch:
             history=max(1, int(round(SQUELCH_HISTORY_S * setup.fs / block_n))))
         self._last_start = -1
         self._last: dsp.SquelchDecision | None = None
+        #: the block decided last opened the squelch (the one before it was closed): a key-up
+        self.just_opened = False
 
     def closed(self, x: NDArray, start: int) -> str | None:
         """None when the squelch is open for the window ``x`` (samples of the sensors in use) starting at
         sample ``start``; else the reason of its "no source" estimate."""
         if start > self._last_start or self._last is None:
+            was_open = self._last is not None and self._last.open
             self._last = self.squelch.update(x)
             self._last_start = start
+            self.just_opened = self._last.open and not was_open
         d = self._last
         if d.open:
             return None
