@@ -227,7 +227,8 @@ def _add_synth(sub) -> None:
         p.add_argument("--signal", required=True, metavar="{" + ",".join(SIGNAL_KINDS) + "}",
                        help="source waveform: ping (tone burst), chirp (linear sweep pulses), noise "
                             "(band-limited Gaussian, continuous), wav (a mono file given by --source-wav); "
-                            "radio (OUT.sigmf-meta): cw, am (speech-like voice) or fm"),
+                            "radio (OUT.sigmf-meta): cw, am (speech-like voice), fm, or noise (a wideband "
+                            "reference, with --reference)"),
         p.add_argument("--f0-hz", type=number("Hz"),
                        help="ping: carrier frequency in Hz (required); chirp: start frequency in Hz (required)"),
         p.add_argument("--f1-hz", type=number("Hz"),
@@ -301,6 +302,15 @@ def _add_synth(sub) -> None:
         p.add_argument("--interferer-hz", type=number("Hz"),
                        help="radio: the interferer's offset from --center-hz in Hz (default the emitter's + 1000: "
                             "two carriers exactly on one frequency beat coherently over a whole block)"),
+        p.add_argument("--reference", action="store_const", const=True, default=None,
+                       help="radio: a common reference split to every channel (the same samples, no direction), "
+                            "for `tetraloc calibrate --phase-cal`; --phase-offsets-deg and --channel-delays-s "
+                            "are what it measures"),
+        p.add_argument("--channel-delays-s", metavar="A,B,C,D",
+                       help="radio: per-channel group delays after the mixer in seconds (receivers; default 0)"),
+        p.add_argument("--key-s", metavar="ON,OFF",
+                       help="radio: key the emitter on for ON seconds and off for OFF, repeatedly (push-to-talk; "
+                            "default: always on)"),
         p.add_argument("--datatype", metavar="{cf32_le,ci16_le,ci8,rf32_le,...}",
                        help="radio: SigMF sample format (default cf32_le; real ones write the in-phase part)"),
     ]
@@ -323,6 +333,9 @@ def _cmd_synth(args) -> int:
                 continue
             v = getattr(args, act.dest)
             if v is None:
+                continue
+            if v is True:  # a flag
+                words.append(act.option_strings[0])
                 continue
             if act.dest == "band_hz":  # LO:HI, as --band-hz is spelled everywhere
                 v = f"{v[0]!r}:{v[1]!r}"
@@ -396,6 +409,19 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _four_numbers(text: str | None, option: str, unit: str, count: int = 4) -> tuple[float, ...] | None:
+    """``A,B,C,D`` (``count`` comma-separated numbers) of a radio synth option, or None."""
+    if text is None:
+        return None
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != count or not all(math.isfinite(x) for x in v):
+        raise CliError(f"{option} {text!r}: give {count} comma-separated numbers ({unit})")
+    return v
+
+
 def _synth_radio(args, canonical: Callable[[], list[str]]) -> int:
     """``tetraloc synth OUT.sigmf-meta``: a four-channel SigMF capture of a narrowband emitter."""
     import shlex
@@ -407,9 +433,9 @@ def _synth_radio(args, canonical: Callable[[], list[str]]) -> int:
     resolve_speed(args, "synth", notice=False, radio=True)
     if args.center_hz is None:
         raise CliError("a radio capture (OUT.sigmf-meta) needs --center-hz F, the centre (tuning) frequency in Hz")
-    if args.signal not in R.RADIO_SIGNALS:
+    if args.signal not in R.RADIO_SIGNALS and not (args.reference and args.signal == "noise"):
         raise CliError(f"--signal {args.signal!r} is not a radio emitter; for OUT.sigmf-meta choose one of "
-                       f"{', '.join(R.RADIO_SIGNALS)}")
+                       f"{', '.join(R.RADIO_SIGNALS)} (or noise, a wideband reference, with --reference)")
     if not math.isinf(args.range_m):
         raise CliError("radio captures are plane waves for now: leave out --range-m")
     meta, data = sigmf_paths(args.out)
@@ -425,9 +451,14 @@ def _synth_radio(args, canonical: Callable[[], list[str]]) -> int:
         except ValueError:
             raise CliError(f"--phase-offsets-deg {args.phase_offsets_deg!r}: give four comma-separated numbers "
                            "(degrees)") from None
+    delays = _four_numbers(args.channel_delays_s, "--channel-delays-s", "seconds")
+    key = _four_numbers(args.key_s, "--key-s", "seconds", count=2)
+    if key is not None and not (key[0] > 0 and key[1] >= 0):
+        raise CliError(f"--key-s {args.key_s!r}: give ON > 0 and OFF >= 0 seconds, e.g. --key-s 0.5,0.5")
     dev = 5000.0 if args.deviation_hz is None else args.deviation_hz
     off = 0.0 if args.signal_hz is None else args.signal_hz
-    emitter = R.Emitter(args.signal, off, math.radians(args.azimuth_deg), math.radians(args.elevation_deg), 1.0, dev)
+    emitter = R.Emitter(args.signal, off, math.radians(args.azimuth_deg), math.radians(args.elevation_deg), 1.0, dev,
+                        **({} if key is None else {"key_on_s": key[0], "key_off_s": key[1]}))
     intf = None
     if args.interferer is not None:
         if args.interferer not in R.RADIO_SIGNALS:
@@ -439,7 +470,7 @@ def _synth_radio(args, canonical: Callable[[], list[str]]) -> int:
         intf = R.Emitter(args.interferer, ioff, math.radians(az), math.radians(el), 10.0 ** (db / 20.0), dev)
     cap = R.simulate_radio(args.array, emitter, center_hz=args.center_hz, fs_hz=args.fs, duration_s=args.duration_s,
                            snr_db=args.snr_db, phase_offsets_deg=offsets, interferer=intf, seed=args.seed,
-                           speed_m_s=args.speed_m_s)
+                           speed_m_s=args.speed_m_s, channel_delays_s=delays, reference=bool(args.reference))
     R.write_sigmf(cap, meta, datatype=args.datatype or "cf32_le", command=shlex.join(canonical()))
     from .simulate import truth_path
 

@@ -195,3 +195,32 @@ def test_cli_bad_references_give_one_line(tmp_path, capsys):
     _one_line_error(capsys, ["calibrate", "--phase-cal", str(tmp_path / "real.sigmf-meta"), "--array", ARRAY],
                     "holds real samples")
     _one_line_error(capsys, ["calibrate", "--array", ARRAY], "or --phase-cal")
+
+
+def test_phase_calibration_from_the_command_line_alone(tmp_path, capsys):
+    """The whole flow from the CLI: ``tetraloc synth --reference`` writes a common-reference capture with
+    per-channel phases and delays, ``calibrate --phase-cal`` measures them, and a CW source with the same
+    receivers is located with the calibrated array (and is ~170 deg off, inconsistent, without it)."""
+    rx = ["--phase-offsets-deg", "0,35,-110,160", "--channel-delays-s", "0,4e-7,-1.2e-6,2e-6"]
+    common = ["--array", "tetra:1", "--center-hz", "125e6", "--samplerate-hz", "250e3", "--duration-s", "0.3",
+              "--snr-db", "20", *rx]
+    ref, cw, cal = (str(tmp_path / n) for n in ("ref.sigmf-meta", "cw.sigmf-meta", "cal.json"))
+    assert main(["synth", ref, "--signal", "noise", "--reference", "--azimuth-deg", "0", "--elevation-deg", "0",
+                 "--seed", "1", *common]) == 0
+    with open(tmp_path / "ref.json") as f:  # the truth file's command re-makes the capture, flags included
+        assert "--reference --channel-delays-s 0,4e-7,-1.2e-6,2e-6" in json.load(f)["command"]
+    assert main(["calibrate", "--phase-cal", ref, "--array", "tetra:1", "--out", cal]) == 0
+    got = solver.load_array(cal)
+    assert np.degrees(got.phase_offsets_rad) == pytest.approx([0, 35, -110, 160], abs=0.2)
+    assert main(["synth", cw, "--signal", "cw", "--signal-hz", "20000", "--azimuth-deg", "40", "--elevation-deg",
+                 "20", "--seed", "2", *common]) == 0
+    capsys.readouterr()
+
+    def located(array):
+        assert main(["locate", cw, "--array", array, "--json"]) == 0
+        return [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+
+    good, bad = located(cal), located("tetra:1")
+    assert len(good) == 3 and all(e["status"] == "ok" for e in good)
+    assert max(abs(e["azimuth_deg"] - 40) + abs(e["elevation_deg"] - 20) for e in good) < 0.2
+    assert all(abs(e["azimuth_deg"] - 40) > 90 for e in bad)

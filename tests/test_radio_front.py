@@ -371,3 +371,24 @@ def test_false_alarm_rate_complex_noise():
     passed = sum(not (e.reason or "").startswith("no coherent source") for e in est)
     sd = math.sqrt(nblk * pfa * (1 - pfa))
     assert nblk * pfa / 10 <= passed <= nblk * pfa + 4 * sd, (passed, nblk * pfa)
+
+
+def test_synth_keyed_emitter_and_its_bad_options(tmp_path, capsys):
+    """``tetraloc synth --key-s ON,OFF`` keys the emitter (the squelch's test case from the command line);
+    malformed --key-s / --channel-delays-s get one line and exit 2."""
+    out = str(tmp_path / "k.sigmf-meta")
+    base = ["synth", out, "--array", "tetra:1", "--signal", "am", "--signal-hz", "10000", "--azimuth-deg", "40",
+            "--elevation-deg", "20", "--center-hz", "125e6", "--samplerate-hz", "50e3", "--duration-s", "1",
+            "--snr-db", "10", "--seed", "3"]
+    assert main([*base, "--key-s", "0.5,0.5"]) == 0
+    with open(tmp_path / "k.json") as f:
+        truth = json.load(f)
+    assert truth["emitter"]["key_on_s"] == 0.5 and truth["emitter"]["key_off_s"] == 0.5
+    x = open_sigmf(out).read(50_000)
+    p = np.mean(np.abs(x) ** 2, axis=1)
+    assert np.mean(p[5_000:20_000]) > 5 * np.mean(p[30_000:45_000])  # on, then off
+    capsys.readouterr()
+    for opt, val, word in [("--key-s", "0.5", "2 comma-separated"), ("--key-s", "0,1", "ON > 0"),
+                           ("--channel-delays-s", "1,2,x,4", "4 comma-separated")]:
+        assert main([*base, "--force", opt, val]) == 2
+        _one_line(capsys, opt, word)
