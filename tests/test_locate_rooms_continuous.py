@@ -109,6 +109,18 @@ def test_curvature_too_weak_for_the_test_is_still_in_the_std():
     assert 0.4 <= rms_z <= 2.0, f"RMS error/std {rms_z:.2f}"
 
 
+def test_std_scales_with_how_badly_the_delays_fit_a_plane_wave():
+    """A speech-like source 2 m from a 0.05 m array in a room of RT60 0.4 s (DRR -2 dB): the
+    reverberation's errors in the delays are larger than the GCC noise the std comes from, and
+    the far-field fit's chi-squared says so; its Birge ratio scales the std (docs/method.md
+    section 7.3). RMS error/std 3.7 without it."""
+    sc = rooms.scene(10000, 0.4, 0.05, 2.0, "speechlike", duration_s=2.0)
+    ok, err, z = _errors_and_z(_run(sc), sc)
+    assert len(ok) >= 15
+    rms_z = float(np.sqrt(np.mean(z**2)))
+    assert 0.5 <= rms_z <= 2.5, f"RMS error/std {rms_z:.2f}"
+
+
 @pytest.mark.parametrize("min_range_m, lo, hi", [(0.0, 0.1, 0.5), (50.0, 0.6, 2.0)])
 def test_curvature_profile_floor_is_min_range(min_range_m, lo, hi):
     """A plane wave in free field from a direction (az 117, el 0) where a 0.1 m tetrahedron's

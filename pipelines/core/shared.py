@@ -263,10 +263,10 @@ def near_field(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s, metho
                                    min_range_m=o.min_range_m, max_range_m=o.max_range_m)
     test = solver.solve_delays(d, g, o.speed_m_s, "exact", sigma_s=sigma_s,
                                min_range_m=o.min_range_m, max_range_m=o.max_range_m)
-    ok, az, el = _curvature_profile(o, np.atleast_2d(d), g, sigma_s, far)
+    ok, az, el, b = _curvature_profile(o, np.atleast_2d(d), g, sigma_s, far)
     if d.ndim == 1:
-        return NearCheck(test, bool(ok[0]), float(az[0]), float(el[0]))
-    return NearCheck(test, ok, az, el)
+        return NearCheck(test, bool(ok[0]), float(az[0]), float(el[0]), float(b[0]))
+    return NearCheck(test, ok, az, el, b)
 
 
 def _fixed_range_fit(meas: NDArray, sigma: NDArray, g, r: float, az: NDArray, el: NDArray,
@@ -294,11 +294,13 @@ def _fixed_range_fit(meas: NDArray, sigma: NDArray, g, r: float, az: NDArray, el
     return a, e, np.sum(f * f, axis=1)
 
 
-def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s, far) -> tuple[NDArray, NDArray, NDArray]:
+def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s,
+                       far) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     """Per row, the direction farthest from the far-field one among the exact model's fits at
     fixed ranges from :data:`NEAR_CHECK_MIN_APERTURES` apertures out to the far field that fit
     the delays within one unit of chi-squared of the best (a profile likelihood over the
-    curvature): (found, azimuth, elevation), radians (docs/method.md section 4.5)."""
+    curvature): (found, azimuth, elevation), radians (docs/method.md section 4.5); and the
+    Birge ratio ``sqrt(max(1, chi2))`` of the far-field fit (one degree of freedom; section 7.3)."""
     n = d.shape[0]
     c = o.speed_m_s
     sig = np.broadcast_to(np.asarray(sigma_s, dtype=np.float64), (n,))
@@ -311,7 +313,8 @@ def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s, far) -> tuple[N
         return np.sum(e * e, axis=1) / (sig * c) ** 2
 
     u_far = np.nan_to_num(np.atleast_2d(far.direction))
-    best = np.where(ok_far, chi2(solver.far_field_range_differences(u_far, g)), np.inf)
+    chi_far = chi2(solver.far_field_range_differences(u_far, g))
+    best = np.where(ok_far, chi_far, np.inf)
     r_min = max(o.min_range_m, NEAR_CHECK_MIN_APERTURES * g.aperture_m)
     fits = []
     az_far = np.atleast_1d(far.azimuth)
@@ -337,7 +340,7 @@ def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s, far) -> tuple[N
         d_az = np.maximum(d_az, da)
         d_el = np.maximum(d_el, de)
         found |= keep
-    return found, az0 + d_az, el0 + d_el
+    return found, az0 + d_az, el0 + d_el, np.sqrt(np.maximum(1.0, np.where(ok_far, chi_far, 1.0)))
 
 
 @dataclass(frozen=True)
@@ -351,6 +354,8 @@ class NearCheck:
     ok: Any
     azimuth: Any
     elevation: Any
+    #: the far-field fit's Birge ratio, ``sqrt(max(1, chi2))``, which scales its noise std
+    birge: Any = 1.0
 
 
 #: Flags set before the solve that :func:`fill_full` keeps.
@@ -384,6 +389,9 @@ def fill_full(est: Estimate, method: str, s, i: int | None, near=None) -> Estima
     if near is None:
         return est
     if isinstance(near, NearCheck):
+        birge = float(at(near.birge)) if np.ndim(near.birge) else float(near.birge)
+        est.azimuth_std_deg *= birge  # delays that fit a plane wave worse than their noise says
+        est.elevation_std_deg *= birge
         test = near.test
         wide = (float(at(near.azimuth)), float(at(near.elevation))) if bool(at(near.ok)) else None
     else:
