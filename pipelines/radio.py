@@ -337,6 +337,10 @@ def open_iq(path: str | os.PathLike, dtype: IqFormat | str, samplerate_hz: float
         raise RadioError(f"raw IQ with {channels!r} channels: a tetrahedral array needs 4 (or 3 for the degraded "
                          "mode)")
     elem, cplx, _ = DATATYPES[dt]
-    frames = _frames(p, 0, 0, np.dtype(elem).itemsize * (2 if cplx else 1) * int(channels), "raw IQ file")
+    per_frame = np.dtype(elem).itemsize * (2 if cplx else 1) * int(channels)
+    frames = _frames(p, 0, 0, per_frame, "raw IQ file")
+    if os.path.getsize(p) % per_frame:
+        raise RadioError(f"raw IQ file {p!r} holds {os.path.getsize(p)} bytes, not a whole number of {per_frame}-byte "
+                         f"frames ({channels} channels of {dtype}): check --iq and the channel count")
     return RadioCapture(p, fs, None if center_hz is None else float(center_hz), int(channels), frames, dt,
                         cplx or real_as_baseband, "raw IQ")

@@ -392,3 +392,13 @@ def test_synth_keyed_emitter_and_its_bad_options(tmp_path, capsys):
                            ("--channel-delays-s", "1,2,x,4", "4 comma-separated")]:
         assert main([*base, "--force", opt, val]) == 2
         _one_line(capsys, opt, word)
+
+
+def test_raw_iq_not_a_whole_number_of_frames_is_refused(tmp_path, capsys):
+    """A raw IQ file whose size is no whole number of frames is a wrong --iq format or channel count:
+    one line and exit 2 (it was cut to whole frames without a word)."""
+    p = tmp_path / "odd.iq"
+    (np.random.default_rng(1).standard_normal(8 * 1000 + 3) * 0.1).astype("<f4").tofile(p)
+    assert main(["locate", str(p), "--iq", "cf32", "--samplerate-hz", "1e5", "--center-hz", "1e8",
+                 "--array", "tetra:1"]) == 2
+    _one_line(capsys, "not a whole number", "32-byte frames", "--iq")
