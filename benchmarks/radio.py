@@ -19,8 +19,8 @@ The bound (docs/method.md section 14.6): each channel's carrier phase has varian
 least-squares bound ``solver.angular_rms_bound``. Printed per case: blocks located, RMS
 angular error of the blocks whose whole cycles are right (deg), the bound (deg), their
 ratio, the RMS over all blocks, the blocks with wrong whole cycles, the blocks flagged
-``cycles_ambiguous`` (and how many of those are wrong), those chosen by tracking
-(``cycles_tracked``), and the RMS error over the RMS reported std (1 when the std is
+``cycle_ambiguous`` (and how many of those are wrong), those chosen by tracking
+(``cycle_tracked``), and the RMS error over the RMS reported std (1 when the std is
 honest; over the right, unflagged blocks). Quick: four fixed directions, 0.6 s each; full:
 40 random directions, 2 s each.
 
@@ -109,11 +109,11 @@ def run_case(name: str, quick: bool = False, directions=None, duration_s: float 
                 e2_all.append(a * a)
                 bad = math.degrees(a) > _WRONG_CYCLES_DEG
                 wrong += bad
-                flagged = "cycles_ambiguous" in e.flags
+                flagged = "cycle_ambiguous" in e.flags
                 if flagged:
                     amb += 1
                     amb_wrong += bad
-                tracked += "cycles_tracked" in e.flags
+                tracked += "cycle_tracked" in e.flags
                 if not bad:
                     e2.append(a * a)
                     bounds.append(bound * bound)

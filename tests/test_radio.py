@@ -127,8 +127,8 @@ def test_fm_by_envelope_gcc(tmp_path):
     cap = _cap("fm", edge=60.0, fs=1e6, offset=0.0, dev=300e3, dur=0.3, snr=10.0)
     write_sigmf(cap, tmp_path / "fm.sigmf-meta")
     est = _locate(tmp_path / "fm.sigmf-meta", 60.0)
-    assert all(e.status == "ok" and {"carrier_phase", "cycles_resolved"} <= set(e.flags) for e in est)
-    assert not any("cycles_ambiguous" in e.flags for e in est)
+    assert all(e.status == "ok" and {"carrier_phase", "cycle_resolved"} <= set(e.flags) for e in est)
+    assert not any("cycle_ambiguous" in e.flags for e in est)
     errs = [_angle_err(e) for e in est]
     assert max(errs) < 0.01, errs  # measured 0.0003-0.0012 deg (seeds 1-3); the envelope alone: ~1 deg
 

@@ -48,8 +48,8 @@ def test_two_wavelength_tetra_resolves(tmp_path):
     est = _locate(tmp_path, 2.0 * LAM, 40.0, 20.0)
     assert len(est) == 5
     for e in est:
-        assert e.status == "ok" and {"carrier_phase", "cycles_resolved"} <= set(e.flags), (e.flags, e.reason)
-        assert "cycles_ambiguous" not in e.flags
+        assert e.status == "ok" and {"carrier_phase", "cycle_resolved"} <= set(e.flags), (e.flags, e.reason)
+        assert "cycle_ambiguous" not in e.flags
     errs = [_err_deg(e, 40.0, 20.0) for e in est]
     bound = _bound_deg(2.0 * LAM, 2500, 10.0)  # 0.041 deg
     assert max(errs) < 4.0 * bound, (errs, bound)
@@ -65,7 +65,7 @@ def test_edge_direction_is_ambiguous(tmp_path):
     est = _locate(tmp_path, 2.0 * LAM, 0.0, 0.0, dur=0.3)
     assert est
     for e in est:
-        assert e.status == "ok" and "cycles_ambiguous" in e.flags, e.flags
+        assert e.status == "ok" and "cycle_ambiguous" in e.flags, e.flags
         assert "not unique" in e.reason and "runner-up" in e.reason
         assert max(e.azimuth_std_deg, e.elevation_std_deg) > 30.0  # not the 0.04 deg of the phase noise
 
@@ -191,11 +191,11 @@ def test_tracking_carries_a_unique_pick(tmp_path, monkeypatch):
         return list(locate_file(tmp_path / "t.sigmf-meta", LocateOptions(g, C, mode="continuous")))
 
     est = run()
-    assert all("cycles_ambiguous" not in e.flags for e in est[:2])
-    assert sum("cycles_tracked" in e.flags for e in est) >= 3
+    assert all("cycle_ambiguous" not in e.flags for e in est[:2])
+    assert sum("cycle_tracked" in e.flags for e in est) >= 3
     assert all(_err_deg(e, 10.0, 0.0) < 1.0 for e in est), [(e.azimuth_deg, e.flags) for e in est]
     monkeypatch.setattr(cc, "CYCLE_TRACK_MAX_S", -1.0)  # no tracking: each block on its own
     alone = run()
-    assert not any("cycles_tracked" in e.flags for e in alone)
-    assert sum("cycles_ambiguous" in e.flags for e in alone) >= 3
+    assert not any("cycle_tracked" in e.flags for e in alone)
+    assert sum("cycle_ambiguous" in e.flags for e in alone) >= 3
     assert any(_err_deg(e, 10.0, 0.0) > 30.0 for e in alone)  # measured: two blocks at azimuth 269 deg

@@ -462,7 +462,7 @@ class ContinuousEstimator:
         on a large array they weigh nothing and the far-field consistency alone decides). A
         pick that is not unique on its own is retried with the direction of the last unique
         pick of these sensors as a prior (tracking, :data:`CYCLE_TRACK_SIGMA_DEG`); one that
-        still is not is flagged ``cycles_ambiguous`` and its standard deviation covers the
+        still is not is flagged ``cycle_ambiguous`` and its standard deviation covers the
         runner-up.
         """
         s = self.setup
@@ -507,11 +507,11 @@ class ContinuousEstimator:
                           "fit the array's geometry")
             return None
         u = _direction(pinv, res.delays_s)
-        est.flags = [*est.flags, "carrier_phase", "cycles_resolved"]
+        est.flags = [*est.flags, "carrier_phase", "cycle_resolved"]
         if res.margin >= CYCLE_AMBIGUOUS_MARGIN:
             self._cycle_track[key] = (u, est.time_s)
             if tracked:
-                est.flags = [*est.flags, "cycles_tracked"]
+                est.flags = [*est.flags, "cycle_tracked"]
                 est.reason = ("whole cycles: not unique by the far-field consistency alone; chosen with the "
                               "direction of the previous blocks as a prior")
         elif res.runner_up_delays_s is not None:
@@ -522,7 +522,7 @@ class ContinuousEstimator:
             p2 = 1.0 / (1.0 + np.exp(0.5 * res.margin))
             k_ang = np.sqrt(2.0 / 3.0) * c * float(np.linalg.norm(pinv))  # total angular RMS per unit delay noise
             sigma = float(np.sqrt(sigma * sigma + p2 * (angle / k_ang) ** 2))
-            est.flags = [*est.flags, "cycles_ambiguous"]
+            est.flags = [*est.flags, "cycle_ambiguous"]
             est.reason = (f"whole cycles not unique: the runner-up (score margin {res.margin:.2f}, "
                           f"{CYCLE_AMBIGUOUS_MARGIN:g} needed) points {np.degrees(angle):.1f} deg away, likelihood "
                           f"{p2:.2f}; the std includes it")
