@@ -16,14 +16,8 @@ from tetraloc.pipelines.locate import LocateOptions
 from tetraloc.pipelines.radio import RadioError, open_iq, open_sigmf
 from tetraloc.pipelines.simulate.radio import Emitter, simulate_radio, write_sigmf
 
-C = 299_792_458.0
-AZ, EL = math.radians(40.0), math.radians(20.0)
-
-
-def _angle_err(e, az_deg=40.0, el_deg=20.0) -> float:
-    u = solver.direction_vector(math.radians(e.azimuth_deg), math.radians(e.elevation_deg))
-    v = solver.direction_vector(math.radians(az_deg), math.radians(el_deg))
-    return math.degrees(math.acos(min(1.0, float(np.dot(u, v)))))
+from radio_signals import AZ, EL, C
+from radio_signals import angle_err as _angle_err
 
 
 def _cap(kind="cw", edge=1.0, fs=250e3, offset=10e3, dur=0.3, snr=20.0, **kw):
