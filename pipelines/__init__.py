@@ -17,10 +17,13 @@ simulate_capture, write_capture
     Simulated captures (``tetraloc synth``).
 run_sweep, plot_sweep
     The paper's simulation protocol (``tetraloc sweep``).
+batch, BatchError
+    An archive of captures on a Dask cluster, resumable (``tetraloc batch``; needs ``tetraloc[batch]``).
 calibrate_captures, Calibration
     Channel order, delay offsets and scale from captures of known sources (``tetraloc calibrate``).
 """
 
+from .batch import BatchError, batch
 from .calibrate import Calibration, CalibrationError, calibrate_captures
 from .files import locate_blocks, locate_file, open_capture
 from .locate import BlockCore, Estimate, LocateError, LocateOptions
@@ -64,6 +67,8 @@ __all__ = [
     "SweepResult",
     "SweepRow",
     "PAPER_DISTANCES_M",
+    "batch",
+    "BatchError",
     "calibrate_captures",
     "Calibration",
     "CalibrationError",

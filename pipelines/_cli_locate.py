@@ -20,8 +20,9 @@ from .scale import capture_scale
 if TYPE_CHECKING:
     from matplotlib.projections.polar import PolarAxes
 
-__all__ = ["add_locate", "add_common", "options_from_args", "parse_band", "parse_channels", "check_plot_path",
-           "print_table_header", "format_row", "clip_note", "plot_estimates", "CSV_FIELDS", "csv_row",
+__all__ = ["add_locate", "add_common", "add_radio_tuning", "options_from_args", "parse_band", "parse_channels",
+           "check_plot_path", "print_table_header", "format_row", "clip_note", "plot_estimates", "CSV_FIELDS",
+           "csv_row",
            "run_warnings", "check_band_kind"]
 
 #: ``--format`` choices of locate and listen: a table for people, JSON lines or CSV for programs
@@ -111,8 +112,9 @@ def _hidden(p: argparse.ArgumentParser, *flags: str, **kw) -> None:
 _NEGATIVE_VALUE = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.]+(?:e[-+]?\d+)?:[-+]?[\d.]+(?:e[-+]?\d+)?$", re.IGNORECASE)
 
 
-def add_common(p: argparse.ArgumentParser) -> None:
-    """Options shared by ``locate`` and ``listen``."""
+def add_common(p: argparse.ArgumentParser, output_format: bool = True) -> None:
+    """Options shared by ``locate``, ``listen`` and ``batch``; ``output_format``: with locate's ``--format``
+    (table, jsonl, csv), which ``batch`` replaces with its own."""
     p._negative_number_matcher = _NEGATIVE_VALUE  # argparse's hook (no option of ours looks like a number)
     p.add_argument("--array", required=True,
                    help="array: preset 'tetra:EDGE_M' (regular tetrahedron, edge in metres, "
@@ -170,11 +172,12 @@ def add_common(p: argparse.ArgumentParser) -> None:
                    help="the source's height above the array in metres (negative below; e.g. from an altimeter): "
                         "range = H / sin(elevation) where the method gives none (not within 1 degree of the "
                         "horizon)")
-    p.add_argument("--format", choices=FORMATS, default="table",
-                   help="table (default), jsonl (one JSON object per estimate per line; --json is short for "
-                        "it) or csv (one header line, one row per estimate, for spreadsheets)")
-    p.add_argument("--json", dest="format", action="store_const", const="jsonl", help=argparse.SUPPRESS)
-    p.add_argument("--csv", dest="format", action="store_const", const="csv", help=argparse.SUPPRESS)
+    if output_format:
+        p.add_argument("--format", choices=FORMATS, default="table",
+                       help="table (default), jsonl (one JSON object per estimate per line; --json is short for "
+                            "it) or csv (one header line, one row per estimate, for spreadsheets)")
+        p.add_argument("--json", dest="format", action="store_const", const="jsonl", help=argparse.SUPPRESS)
+        p.add_argument("--csv", dest="format", action="store_const", const="csv", help=argparse.SUPPRESS)
 
 
 def geometry_from_args(args, n_channels: int | None = None) -> solver.ArrayGeometry:
@@ -228,6 +231,23 @@ def options_from_args(args, geometry: solver.ArrayGeometry | None = None, *,
     )
 
 
+def add_radio_tuning(p: argparse.ArgumentParser) -> None:
+    """The radio options of ``locate`` and ``batch``: centre frequency, emitter offset, squelch and key-up gate."""
+    p.add_argument("--center-hz", type=float, metavar="F",
+                   help="radio: centre (tuning) frequency in Hz (a SigMF recording gives it; this overrides)")
+    p.add_argument("--signal-hz", type=float, metavar="OFFSET",
+                   help="radio: the emitter's offset from the centre frequency in Hz (default: the strongest "
+                        "emitter in each block's spectrum)")
+    p.add_argument("--squelch-db", type=float, metavar="DB",
+                   help="continuous mode: a squelch for a keyed (push-to-talk) channel: blocks whose power is less "
+                        "than DB over the noise floor (the quietest block of the last 30 s) give no_source without "
+                        "a delay estimate; open, it closes 3 dB lower (default: off)")
+    p.add_argument("--gate-s", type=float, metavar="S",
+                   help="radio, with --squelch-db: on the block where the squelch opens (a key-up), take the delays "
+                        "from the S seconds after the first arrival on the complex envelope, before later multipath "
+                        "(default: the whole block)")
+
+
 def add_locate(sub) -> None:
     p = sub.add_parser(
         "locate",
@@ -247,19 +267,7 @@ def add_locate(sub) -> None:
                         "signal about --center-hz); needs --samplerate-hz")
     p.add_argument("--samplerate-hz", type=float, metavar="FS",
                    help="raw IQ: sampling rate in Hz (complex samples per second for IQ)")
-    p.add_argument("--center-hz", type=float, metavar="F",
-                   help="radio: centre (tuning) frequency in Hz (a SigMF recording gives it; this overrides)")
-    p.add_argument("--signal-hz", type=float, metavar="OFFSET",
-                   help="radio: the emitter's offset from the centre frequency in Hz (default: the strongest "
-                        "emitter in each block's spectrum)")
-    p.add_argument("--squelch-db", type=float, metavar="DB",
-                   help="continuous mode: a squelch for a keyed (push-to-talk) channel: blocks whose power is less "
-                        "than DB over the noise floor (the quietest block of the last 30 s) give no_source without "
-                        "a delay estimate; open, it closes 3 dB lower (default: off)")
-    p.add_argument("--gate-s", type=float, metavar="S",
-                   help="radio, with --squelch-db: on the block where the squelch opens (a key-up), take the delays "
-                        "from the S seconds after the first arrival on the complex envelope, before later multipath "
-                        "(default: the whole block)")
+    add_radio_tuning(p)
     p.add_argument("--plot", metavar="FILE.png",
                    help="write bearing and elevation against time and a sky plot to FILE.png")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on the terminal")

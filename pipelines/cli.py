@@ -492,6 +492,12 @@ def _add_listen(sub) -> None:
     add_listen(sub)
 
 
+def _add_batch(sub) -> None:
+    from ._cli_batch import add_batch
+
+    add_batch(sub)
+
+
 def _add_calibrate(sub) -> None:
     from ._cli_calibrate import add_calibrate
 
@@ -516,8 +522,8 @@ def _add_sonar(sub) -> None:
     add_sonar(sub)
 
 
-_COMMANDS: list[Callable] = [_add_calibrate, _add_demo, _add_devices, _add_listen, _add_locate, _add_pulse, _add_sonar,
-                             _add_sweep, _add_synth]
+_COMMANDS: list[Callable] = [_add_batch, _add_calibrate, _add_demo, _add_devices, _add_listen, _add_locate,
+                             _add_pulse, _add_sonar, _add_sweep, _add_synth]
 
 
 def build_parser() -> argparse.ArgumentParser:

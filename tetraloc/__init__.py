@@ -76,6 +76,7 @@ _API = {
     "simulate_capture": "pipelines",
     "write_capture": "pipelines",
     "run_sweep": "pipelines",
+    "batch": "pipelines",
 }
 _SUBPACKAGES = ("solver", "dsp", "pipelines")
 
@@ -85,7 +86,7 @@ __all__ = [  # written out (not built from _API) so that linters and type checke
     "range_from_height", "angular_rms_bound", "direction_vector", "GeometryError",
     "LocateOptions", "Estimate", "locate_file", "locate_blocks", "open_capture", "LocateError", "LiveStream",
     "LiveEstimate", "listen", "input_devices", "StreamError", "DeviceLostError",
-    "simulate_capture", "write_capture", "run_sweep",
+    "simulate_capture", "write_capture", "run_sweep", "batch",
 ]
 
 if TYPE_CHECKING:
@@ -98,6 +99,7 @@ if TYPE_CHECKING:
         LocateError,
         LocateOptions,
         StreamError,
+        batch,
         input_devices,
         listen,
         locate_blocks,
