@@ -271,7 +271,7 @@ def _run_span(capture: str, options: LocateOptions, out_dir: str, fmt: str, span
             info: dict = {}
             if handed is None:
                 head = f.read(min(frames, int(round(AUTO_DECIDE_S * fs))), dtype="float64", always_2d=True)
-                mode = options.mode if options.mode != "auto" else decide_mode(head, fs)
+                mode: Any = options.mode if options.mode != "auto" else decide_mode(head, fs)
                 f.seek(0)
                 opts = dataclasses.replace(options, mode=mode)
             else:
@@ -543,7 +543,7 @@ def _run(client, todo: list[str], options: LocateOptions, out: str, fmt: str, sp
     def span_n_guess(p: str) -> int:
         import soundfile as sf
 
-        return int(round(span_s * sf.info(p).samplerate))  # type: ignore[operator]
+        return int(round(float(span_s or 0.0) * sf.info(p).samplerate))
 
     first = []
     for p in todo:

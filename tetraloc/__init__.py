@@ -99,7 +99,6 @@ if TYPE_CHECKING:
         LocateError,
         LocateOptions,
         StreamError,
-        batch,
         input_devices,
         listen,
         locate_blocks,
@@ -109,6 +108,7 @@ if TYPE_CHECKING:
         simulate_capture,
         write_capture,
     )
+    from .pipelines.batch import batch
     from .solver import (
         ArrayGeometry,
         GeometryError,
