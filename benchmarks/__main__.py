@@ -1,6 +1,6 @@
 """Run every benchmark and write latest.json, report.md and the plots.
 
-    python -m benchmarks [--quick] [--out benchmarks/results] [--core 1] [--parts 1,2,3,4,5,6]
+    python -m benchmarks [--quick] [--out benchmarks/results] [--core 1] [--parts 1,2,3,4,5,6,7]
 
 Everything runs on one core (``--core``, default 1; every subprocess inherits
 the affinity) with BLAS / OpenMP / numba threads = 1. ``--quick`` uses fewer
@@ -537,8 +537,9 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer trials; finishes in a few minutes")
     ap.add_argument("--out", default=os.path.join(HERE, "results"), help="output folder")
     ap.add_argument("--core", type=int, default=1, help="the one CPU core everything runs on (default 1)")
-    ap.add_argument("--parts", default="1,2,3,4,5,6",
-                    help="comma-separated subset of 1,2,3,4,5,6 (5: rigid sphere, 6: radio carrier phase)")
+    ap.add_argument("--parts", default="1,2,3,4,5,6,7",
+                    help="comma-separated subset of 1,2,3,4,5,6,7 (5: rigid sphere, 6: radio carrier phase, 7: batch "
+                         "on 1 and 2 Dask workers, which use every core)")
     ap.add_argument("--render", action="store_true",
                     help="measure nothing: rewrite the findings, report.md and README_performance.md from the "
                          "latest.json in --out (after a change to the report's text)")
@@ -599,6 +600,19 @@ def main(argv=None) -> int:
         res["timings_s"]["radio"] = time.perf_counter() - t
         print(radio.table(res["radio"]), flush=True)
         log("part 6 (radio carrier phase) done")
+    if 7 in parts:  # batch throughput on a Dask LocalCluster (issue 14); skipped without dask[distributed]
+        import importlib.util
+
+        if importlib.util.find_spec("distributed") is None:
+            log("part 7 (batch) skipped: pip install 'tetraloc[batch]'")
+        else:
+            from benchmarks import batch as batch_bench
+
+            t = time.perf_counter()
+            res["batch"] = batch_bench.run(quick=args.quick)
+            res["timings_s"]["batch"] = time.perf_counter() - t
+            print(batch_bench.table(res["batch"]), flush=True)
+            log("part 7 (batch) done")
     res["runtime_s"] = time.perf_counter() - t0
     res["findings"] = findings(res)
     with open(os.path.join(args.out, "latest.json"), "w") as fh:
