@@ -803,6 +803,29 @@ def _face_rows(r, face_pinv, normal, out_up, out_down, out_flags):
         out_flags[n] = flag
 
 
+def _profile_rows(r, pos, sq, kappas, start, iters, out_dir, out_rss):
+    """The exact model fitted with the inverse range held at each of ``kappas`` (1/m), the
+    direction alone free, damped Gauss-Newton from the row's ``start`` direction: per row and
+    inverse range, the direction ``out_dir[n, j]`` and the whitened residual sum of squares
+    ``out_rss[n, j]`` (m^2; NaN where the fit fails). Rows are range differences (m)."""
+    m = r.shape[1]
+    work = np.empty(12)
+    for n in prange(r.shape[0]):
+        rc = r[n]
+        for j in range(kappas.shape[0]):
+            if not (start[n, 0] == start[n, 0]):
+                out_dir[n, j, 0] = np.nan
+                out_dir[n, j, 1] = np.nan
+                out_dir[n, j, 2] = np.nan
+                out_rss[n, j] = np.nan
+                continue
+            _exact_refine(rc, pos, sq, m, start[n, 0], start[n, 1], start[n, 2], kappas[j], True, iters, work)
+            out_dir[n, j, 0] = work[0]
+            out_dir[n, j, 1] = work[1]
+            out_dir[n, j, 2] = work[2]
+            out_rss[n, j] = work[4]
+
+
 def _compile(fn, parallel):
     if parallel:
         # numba's on-disk cache is keyed by the function's qualified name, not by the
@@ -832,3 +855,4 @@ farfield = (_compile(_farfield_rows, False), _compile(_farfield_rows, True))
 simplex = (_compile(_simplex_rows, False), _compile(_simplex_rows, True))
 exact = (_compile(_exact_rows, False), _compile(_exact_rows, True))
 face = (_compile(_face_rows, False), _compile(_face_rows, True))
+profile = (_compile(_profile_rows, False), _compile(_profile_rows, True))

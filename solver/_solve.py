@@ -26,6 +26,7 @@ __all__ = [
     "range_from_height",
     "angular_rms_bound",
     "warmup",
+    "fixed_range_fits",
 ]
 
 Method = Literal["simplex", "farfield", "exact"]
@@ -527,6 +528,61 @@ def solve_delays(
     r, single = _check_rows(delays_s, geometry.n_sensors, "delays_s", "seconds")
     sig = None if sigma_s is None else c * np.asarray(sigma_s, dtype=np.float64)
     return solve(r[0] * c if single else r * c, geometry, method, sigma_m=sig, **kwargs)
+
+
+def fixed_range_fits(
+    range_diffs_m: ArrayLike,
+    geometry: ArrayGeometry,
+    ranges_m: ArrayLike,
+    start_directions: ArrayLike,
+    *,
+    iterations: int = 8,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The exact model (docs/method.md section 4.2) fitted with the source's range held fixed.
+
+    For each row and each range, the direction alone is fitted (damped Gauss-Newton from the
+    row's start direction): the curvature profile of section 4.5 -- which directions the
+    delays allow for a source at that range.
+
+    Parameters
+    ----------
+    range_diffs_m : array_like, shape (N, M) or (M,)
+        Range differences (delay times speed), metres; any common offset.
+    geometry : ArrayGeometry
+    ranges_m : array_like, shape (K,)
+        Source ranges from the centroid, metres, each > 0 (inf: the far field).
+    start_directions : array_like, shape (N, 3) or (3,)
+        Unit vectors to start from (e.g. the far-field answer), array frame.
+    iterations : int >= 1
+        Gauss-Newton iterations.
+
+    Returns
+    -------
+    directions : ndarray, shape (N, K, 3) (or (K, 3) for one row)
+        Unit vectors; NaN where the fit failed.
+    rss_m2 : ndarray, shape (N, K) (or (K,))
+        Residual sum of squares with the common offset removed, m^2 (divide by the range
+        differences' noise variance for chi-squared).
+    """
+    if not isinstance(geometry, ArrayGeometry):
+        raise InputError(f"geometry must be an ArrayGeometry (e.g. regular_tetrahedron(0.5)); got {geometry!r}")
+    r, single = _check_rows(range_diffs_m, geometry.n_sensors, "range_diffs_m", "metres")
+    rng = np.asarray(ranges_m, dtype=np.float64).reshape(-1)
+    if rng.size == 0 or not np.all(rng > 0) or np.any(np.isnan(rng)):
+        raise InputError(f"ranges_m must be one or more ranges > 0 in metres (inf for the far field); got {ranges_m!r}")
+    u0 = np.asarray(start_directions, dtype=np.float64)
+    u0 = np.ascontiguousarray(u0.reshape(1, 3) if single else u0)
+    if u0.shape != (r.shape[0], 3):
+        raise InputError(f"start_directions must be one unit vector per row, shape ({r.shape[0]}, 3); "
+                         f"got shape {np.shape(start_directions)}")
+    if int(iterations) != iterations or iterations < 1:
+        raise InputError(f"iterations must be an integer >= 1; got {iterations!r}")
+    s = np.ascontiguousarray(geometry.centred_m)
+    out_dir = np.empty((r.shape[0], rng.size, 3))
+    out_rss = np.empty((r.shape[0], rng.size))
+    _pick(K.profile, r.shape[0] * rng.size, None)(
+        np.ascontiguousarray(r), s, np.sum(s * s, axis=1), 1.0 / rng, u0, int(iterations), out_dir, out_rss)
+    return (out_dir[0], out_rss[0]) if single else (out_dir, out_rss)
 
 
 def _face_normal(geometry: ArrayGeometry, sensors: list[int]) -> NDArray[np.float64]:

@@ -269,31 +269,6 @@ def near_field(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s, metho
     return NearCheck(test, ok, az, el, b)
 
 
-def _fixed_range_fit(meas: NDArray, sigma: NDArray, g, r: float, az: NDArray, el: NDArray,
-                     iterations: int = 6) -> tuple[NDArray, NDArray, NDArray]:
-    """Gauss-Newton fit of a source at range ``r`` (m) to the range differences ``meas`` (N, M), from
-    (az, el) (rad): the direction and its chi-squared (common offset removed, noise ``sigma`` m)."""
-    def resid(a, e):
-        u = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
-        res = meas - solver.range_differences(g.centroid_m + r * u, g)
-        return (res - res.mean(axis=1, keepdims=True)) / sigma[:, None]
-
-    h = 1e-6
-    a, e = az.copy(), el.copy()
-    for _ in range(iterations):
-        f = resid(a, e)
-        ja = (resid(a + h, e) - f) / h
-        je = (resid(a, e + h) - f) / h
-        s11, s12, s22 = np.sum(ja * ja, 1), np.sum(ja * je, 1), np.sum(je * je, 1)
-        b1, b2 = -np.sum(ja * f, 1), -np.sum(je * f, 1)
-        det = s11 * s22 - s12 * s12
-        det = np.where(det > 0, det, np.inf)
-        a = a + (s22 * b1 - s12 * b2) / det
-        e = np.clip(e + (s11 * b2 - s12 * b1) / det, -np.pi / 2, np.pi / 2)
-    f = resid(a, e)
-    return a, e, np.sum(f * f, axis=1)
-
-
 def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s,
                        far) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     """Per row, the direction farthest from the far-field one among the exact model's fits at
@@ -316,17 +291,20 @@ def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s,
     chi_far = chi2(solver.far_field_range_differences(u_far, g))
     best = np.where(ok_far, chi_far, np.inf)
     r_min = max(o.min_range_m, NEAR_CHECK_MIN_APERTURES * g.aperture_m)
-    fits = []
     az_far = np.atleast_1d(far.azimuth)
     el_far = np.atleast_1d(far.elevation)
-    for j in range(PROFILE_POINTS, 0, -1):
-        r = r_min * PROFILE_POINTS / j  # kappa = j / (PROFILE_POINTS r_min)
-        if r >= o.max_range_m:
-            continue
-        az, el, x2 = _fixed_range_fit(meas, sig * c, g, r, az_far, el_far)
-        x2 = np.where(ok_far, x2, np.inf)
-        fits.append((x2, az, el))
-        best = np.minimum(best, x2)
+    ranges = np.array([r_min * PROFILE_POINTS / j for j in range(PROFILE_POINTS, 0, -1)])  # even in 1/range
+    ranges = ranges[ranges < o.max_range_m]
+    fits = []
+    if ranges.size:
+        u, rss = solver.fixed_range_fits(meas, g, ranges, u_far)
+        for j in range(ranges.size):
+            x2 = rss[:, j] / (sig * c) ** 2
+            x2 = np.where(ok_far & np.isfinite(x2), x2, np.inf)
+            az = np.arctan2(u[:, j, 1], u[:, j, 0])
+            el = np.arcsin(np.clip(u[:, j, 2], -1.0, 1.0))
+            fits.append((x2, az, el))
+            best = np.minimum(best, x2)
     found = np.zeros(n, dtype=bool)
     d_az = np.zeros(n)
     d_el = np.zeros(n)
