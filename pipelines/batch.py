@@ -60,6 +60,10 @@ SQUELCH_LEAD_S = 31.0
 _MANIFEST_VERSION = 1
 
 
+#: glibc's trim threshold in the local cluster's workers, bytes (Dask's default, 64 KiB, slows the core).
+WORKER_MALLOC_TRIM = 1 << 28
+
+
 class BatchError(InputError):
     """A batch that cannot start or go on: no captures, other options than the manifest's, no Dask."""
 
@@ -366,9 +370,15 @@ def _client(workers: int | None, scheduler: str | None):
     n = workers if workers is not None else max(1, os.cpu_count() or 1)
     if int(n) != n or n < 1:
         raise BatchError(f"workers must be a positive number of processes; got {workers!r}")
-    cluster = LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True,
-                           env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
-                           dashboard_address=":0", silence_logs=40)
+    import dask
+
+    # Dask spawns its workers with MALLOC_TRIM_THRESHOLD_=65536, so that glibc hands every freed
+    # block of more than 64 KiB back to the system: each analysis block's new arrays then
+    # page-fault afresh, and the core ran 2.5 times slower in a worker than in one process
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM}):
+        cluster = LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True,
+                               env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
+                               dashboard_address=":0", silence_logs=40)
     return Client(cluster), cluster
 
 
