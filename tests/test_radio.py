@@ -202,3 +202,20 @@ def test_synth_cli_and_iq_locate(tmp_path, capsys):
     rows = [json.loads(r) for r in capsys.readouterr().out.splitlines()]
     assert len(rows) == 3 and all(r["status"] == "ok" and "carrier_phase" in r["flags"] for r in rows)
     assert all(abs(r["azimuth_deg"] - 40) < 1 and abs(r["elevation_deg"] - 20) < 1 for r in rows)
+
+
+def test_carrier_phase_std_is_the_scatter(tmp_path):
+    """The std of carrier-phase directions is the noise's: RMS error over RMS std near 1 over 20 blocks
+    (AM voice on the airfield's 1 m array, from az 117, el 0, where a tetrahedron's curvature is
+    almost all tilt). Radio emitters are taken as far: the rooms' curvature
+    profile (docs/method.md section 4.5), whose floor of ten apertures would be 10 m here, once
+    widened these stds to 3-12 times the scatter."""
+    cap = simulate_radio("tetra:1", Emitter("am", 2000.0, math.radians(117.0), 0.0), center_hz=121.5e6,
+                         fs_hz=25e3, duration_s=2.0, snr_db=10.0, seed=5)
+    write_sigmf(cap, tmp_path / "am.sigmf-meta")
+    est = [e for e in _locate(tmp_path / "am.sigmf-meta", 1.0) if e.status == "ok"]
+    assert len(est) >= 18 and all("carrier_phase" in e.flags for e in est)
+    err = np.array([[e.azimuth_deg - 117.0, e.elevation_deg] for e in est])
+    std = np.array([[e.azimuth_std_deg, e.elevation_std_deg] for e in est])
+    ratio = float(np.sqrt(np.mean(err**2)) / np.sqrt(np.mean(std**2)))
+    assert 0.5 < ratio < 2.0, ratio

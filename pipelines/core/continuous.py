@@ -234,15 +234,16 @@ class ContinuousEstimator:
             if r[1] is not None:
                 est, use, delays, sigma, peak, at_bound, spec = r
                 if int(use.sum()) >= 4:
-                    pending.setdefault(use.tobytes(), []).append(r)
+                    pending.setdefault((use.tobytes(), bool(np.iscomplexobj(blk[0]))), []).append(r)
                 else:
                     _finish(solve(setup, delays, use, sigma, est), peak, at_bound)
-        for group in pending.values():
+        for (_, radio), group in pending.items():
             use = group[0][1]
             d = np.stack([g[2] for g in group])
             sig = np.array([g[3] for g in group])
             method, sol = solve_full(setup, d, use, sig)
-            near = near_field(setup, d, use, sig, method, sol)
+            # the curvature profile's floor (ten apertures) is a room's prior; radio emitters are far
+            near = near_field(setup, d, use, sig, method, None if radio else sol)
             for i, (est, _, _, _, peak, at_bound, spec) in enumerate(group):
                 est = fill_full(est, method, sol, i, near)
                 if self.sphere is not None:
