@@ -211,7 +211,7 @@ class ContinuousEstimator:
         """
         setup = self.setup
         out: list[Estimate] = []
-        pending: dict[bytes, list] = {}
+        pending: dict[tuple[bytes, bool], list] = {}
         integrated: list[Estimate] = []
         onsets: list[Estimate] = []
         for blk in blocks:
