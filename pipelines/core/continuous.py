@@ -152,24 +152,19 @@ class ContinuousEstimator:
         e1 = buf.n_fed // L  # envelope steps complete
         if e1 - 1 <= self._env_next:
             return
+        if np.iscomplexobj(buf.data):  # radio captures: keyed emitters have their own squelch
+            self._env_next = e1 - 1
+            return
         if self._env_noise is None:  # the floor starts from the first block, however the samples arrive
             if buf.n_fed < self.block_n or buf.start > 0:
                 return
-            first = buf.take(0, self.block_n)
-            if np.iscomplexobj(first):
-                self._env_next = e1 - 1
-                return
-            env0 = dsp.block_energy(first, L)
+            env0 = dsp.block_energy(buf.take(0, self.block_n), L)
             med = np.median(np.stack([env0[:-2], env0[1:-1], env0[2:]]), axis=0) if env0.size >= 3 else env0
             self._env_noise = max(float(np.percentile(med, 25.0)), 1e-300)
         e0 = max(self._env_next - _ONSET_MAX_BACK - 1, -(-buf.start // L))
         if e0 >= e1:
             return
-        x = buf.take(e0 * L, e1 * L)
-        if np.iscomplexobj(x):  # radio captures: keyed emitters have their own squelch
-            self._env_next = e1 - 1
-            return
-        env = dsp.block_energy(x, L)
+        env = dsp.block_energy(buf.take(e0 * L, e1 * L), L)
         det = dsp.detect_block_onsets(
             env, self.setup.fs, L, start=max(0, self._env_next - e0), stop=e1 - 1 - e0, threshold_db=ONSET_DB,
             noise_tau_s=_ONSET_NOISE_TAU_S, hold_blocks=max(1, int(round(0.05 * self.setup.fs / L))),

@@ -229,8 +229,6 @@ def solve_full(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s):
 
 #: Fixed ranges of the curvature profile, evenly spaced in inverse range (docs/method.md section 4.5).
 PROFILE_POINTS = 8
-#: Relative width of each fixed-range bracket.
-PROFILE_SLACK = 5e-4
 #: The near-field check looks no nearer than this many apertures (nearer, four sensors admit spurious
 #: near solutions a few array sizes away for far sources; docs/method.md section 4.5).
 NEAR_CHECK_MIN_APERTURES = 10.0
@@ -246,11 +244,10 @@ def near_field(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s, metho
     curve (flag ``near_field``) and adds the difference of the two directions to
     the far-field row's reported uncertainty, instead of choosing one answer.
 
-    ``far``: the far-field :class:`~tetraloc.solver.Solution` of the same rows. With it, each
-    row's exact solve is bracketed between :data:`NEAR_CHECK_MIN_APERTURES` apertures and the
-    range at which the curvature bias falls to the row's direction noise, so that curvature
-    too weak for the likelihood test (section 4.3) but larger than the noise is still
-    covered by the reported uncertainty; without it the options' range limits are used.
+    ``far``: the far-field :class:`~tetraloc.solver.Solution` of the same rows. With it the
+    answer is a :class:`NearCheck`: also the curvature profile (:func:`_curvature_profile`),
+    which covers curvature too weak for the likelihood test (section 4.3) but larger than the
+    noise, and the far-field fit's Birge ratio (section 7.3); without it the exact solve alone.
     """
     if method == "exact" or setup.o.geometry.is_rigid_sphere:  # a sphere array's answer is the model fit's
         return None
@@ -258,23 +255,21 @@ def near_field(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s, metho
     idx = np.nonzero(use)[0]
     g = sensor_geometry(setup, idx)
     d = _acoustic(setup, delays_s, idx)
-    if far is None:
-        return solver.solve_delays(d, g, o.speed_m_s, "exact", sigma_s=sigma_s,
-                                   min_range_m=o.min_range_m, max_range_m=o.max_range_m)
     test = solver.solve_delays(d, g, o.speed_m_s, "exact", sigma_s=sigma_s,
                                min_range_m=o.min_range_m, max_range_m=o.max_range_m)
-    ok, az, el, b = _curvature_profile(o, np.atleast_2d(d), g, sigma_s, far)
+    if far is None:
+        return test
+    d_az, d_el, birge = _curvature_profile(o, np.atleast_2d(d), g, sigma_s, far)
     if d.ndim == 1:
-        return NearCheck(test, bool(ok[0]), float(az[0]), float(el[0]), float(b[0]))
-    return NearCheck(test, ok, az, el, b)
+        return NearCheck(test, float(d_az[0]), float(d_el[0]), float(birge[0]))
+    return NearCheck(test, d_az, d_el, birge)
 
 
-def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s,
-                       far) -> tuple[NDArray, NDArray, NDArray, NDArray]:
-    """Per row, the direction farthest from the far-field one among the exact model's fits at
-    fixed ranges from :data:`NEAR_CHECK_MIN_APERTURES` apertures out to the far field that fit
-    the delays within one unit of chi-squared of the best (a profile likelihood over the
-    curvature): (found, azimuth, elevation), radians (docs/method.md section 4.5); and the
+def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s, far) -> tuple[NDArray, NDArray, NDArray]:
+    """Per row, how far (azimuth and elevation apart, radians) from the far-field direction the
+    exact model's fits lie at fixed ranges from :data:`NEAR_CHECK_MIN_APERTURES` apertures out
+    to the far field that fit the delays within one unit of chi-squared of the best (a profile
+    likelihood over the curvature; docs/method.md section 4.5; 0 where none does); and the
     Birge ratio ``sqrt(max(1, chi2))`` of the far-field fit (one degree of freedom; section 7.3)."""
     n = d.shape[0]
     c = o.speed_m_s
@@ -305,35 +300,27 @@ def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s,
             el = np.arcsin(np.clip(u[:, j, 2], -1.0, 1.0))
             fits.append((x2, az, el))
             best = np.minimum(best, x2)
-    found = np.zeros(n, dtype=bool)
     d_az = np.zeros(n)
     d_el = np.zeros(n)
-    az0, el0 = az_far, el_far
     for x2, az, el in fits:
         keep = ok_far & (x2 <= best + 1.0)
-        if not keep.any():
-            continue
-        da = np.where(keep, np.abs((az - az0 + np.pi) % (2 * np.pi) - np.pi), 0.0)
-        de = np.where(keep, np.abs(el - el0), 0.0)
-        d_az = np.maximum(d_az, da)
-        d_el = np.maximum(d_el, de)
-        found |= keep
-    return found, az0 + d_az, el0 + d_el, np.sqrt(np.maximum(1.0, np.where(ok_far, chi_far, 1.0)))
+        d_az = np.maximum(d_az, np.where(keep, np.abs((az - az_far + np.pi) % (2 * np.pi) - np.pi), 0.0))
+        d_el = np.maximum(d_el, np.where(keep, np.abs(el - el_far), 0.0))
+    return d_az, d_el, np.sqrt(np.maximum(1.0, np.where(ok_far, chi_far, 1.0)))
 
 
 @dataclass(frozen=True)
 class NearCheck:
     """:func:`near_field`'s answer: ``test`` the exact solve within the options' range limits
-    (its near solution flags the row ``near_field``), and the curvature profile's widest
-    direction (``ok``, ``azimuth``, ``elevation``, radians; arrays per row, or scalars for one
-    row), whose difference from the far-field direction widens the row's uncertainty."""
+    (its near solution flags the row ``near_field``), the curvature profile's widest departures
+    from the far-field direction (``d_az``, ``d_el``, radians), which widen the row's
+    uncertainty, and the far-field fit's Birge ratio ``sqrt(max(1, chi2))``, which scales its
+    noise std; arrays per row, or scalars for one row."""
 
     test: solver.Solution
-    ok: Any
-    azimuth: Any
-    elevation: Any
-    #: the far-field fit's Birge ratio, ``sqrt(max(1, chi2))``, which scales its noise std
-    birge: Any = 1.0
+    d_az: Any
+    d_el: Any
+    birge: Any
 
 
 #: Flags set before the solve that :func:`fill_full` keeps.
@@ -367,22 +354,21 @@ def fill_full(est: Estimate, method: str, s, i: int | None, near=None) -> Estima
     if near is None:
         return est
     if isinstance(near, NearCheck):
-        birge = float(at(near.birge)) if np.ndim(near.birge) else float(near.birge)
+        birge = float(at(near.birge))
         est.azimuth_std_deg *= birge  # delays that fit a plane wave worse than their noise says
         est.elevation_std_deg *= birge
         test = near.test
-        wide = (float(at(near.azimuth)), float(at(near.elevation))) if bool(at(near.ok)) else None
     else:
-        test, wide = near, None
+        test = near
     d_az = d_el = 0.0
     if bool(at(test.ok)) and not int(at(test.flags)) & solver.flags.FARFIELD_FALLBACK:
         d_az = (math.degrees(float(at(test.azimuth))) - est.azimuth_deg + 180.0) % 360.0 - 180.0
         d_el = math.degrees(float(at(test.elevation))) - est.elevation_deg
         if d_az or d_el:
             est.flags = [*flags, "near_field"]
-    if wide is not None:  # curvature within the bracket, too weak for the test but above the noise
-        d_az = max(abs(d_az), abs((math.degrees(wide[0]) - est.azimuth_deg + 180.0) % 360.0 - 180.0))
-        d_el = max(abs(d_el), abs(math.degrees(wide[1]) - est.elevation_deg))
+    if isinstance(near, NearCheck):  # curvature too weak for the test but above the noise
+        d_az = max(abs(d_az), math.degrees(float(at(near.d_az))))
+        d_el = max(abs(d_el), math.degrees(float(at(near.d_el))))
     est.azimuth_std_deg = math.hypot(est.azimuth_std_deg, d_az)
     est.elevation_std_deg = math.hypot(est.elevation_std_deg, d_el)
     return est
