@@ -37,21 +37,16 @@ def make_archive(folder: str, n_files: int, seconds: float, fs_hz: float = 48000
 
 
 def _timed(n_workers: int, paths: list[str], work: str) -> dict:
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     import tetraloc
     from tetraloc.pipelines import LocateOptions
 
     opts = LocateOptions(tetraloc.load_array("tetra:0.1"), speed_m_s=343.0, mode="continuous")
-    import dask
-
-    from tetraloc.pipelines.batch import WORKER_MALLOC_TRIM
+    from tetraloc.pipelines.batch import local_cluster
 
     t0 = time.perf_counter()
-    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM}), \
-            LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                         env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}, silence_logs=50) as lc, \
-            Client(lc):
+    with local_cluster(n_workers, dashboard=False, silence_logs=50) as lc, Client(lc):
         startup = time.perf_counter() - t0
         warm: dict = {}
         tetraloc.batch(paths, opts, os.path.join(work, f"warm{n_workers}"), scheduler=lc.scheduler_address,

@@ -45,8 +45,8 @@ from .files import locate_file, open_capture
 from .locate import AUTO_DECIDE_S, BlockCore, CoreStarter, LocateError, LocateOptions, decide_mode
 from .radio import is_sigmf_path
 
-__all__ = ["batch", "expand_captures", "print_progress", "BatchError", "MANIFEST_NAME", "SPAN_LEAD_S", "SQUELCH_LEAD_S",
-           "Format"]
+__all__ = ["batch", "local_cluster", "expand_captures", "print_progress", "BatchError", "MANIFEST_NAME",
+           "SPAN_LEAD_S", "SQUELCH_LEAD_S", "Format"]
 
 Format = Literal["jsonl", "parquet"]
 
@@ -354,7 +354,7 @@ def _load_manifest(path: str, record: dict, force: bool) -> dict | None:
 
 def _client(workers: int | None, scheduler: str | None):
     try:
-        from distributed import Client, LocalCluster
+        from distributed import Client
     except ImportError:
         raise BatchError("tetraloc batch runs on Dask: pip install 'tetraloc[batch]' (dask[distributed], "
                          "pyarrow)") from None
@@ -370,16 +370,23 @@ def _client(workers: int | None, scheduler: str | None):
     n = workers if workers is not None else max(1, os.cpu_count() or 1)
     if int(n) != n or n < 1:
         raise BatchError(f"workers must be a positive number of processes; got {workers!r}")
+    cluster = local_cluster(int(n))
+    return Client(cluster), cluster
+
+
+def local_cluster(n_workers: int, *, dashboard: bool = True, silence_logs: int = 40):
+    """The ``dask.distributed.LocalCluster`` that ``batch`` starts: ``n_workers`` processes of one
+    thread each, one numba thread each, and glibc's trim threshold at :data:`WORKER_MALLOC_TRIM`."""
     import dask
+    from distributed import LocalCluster
 
     # Dask spawns its workers with MALLOC_TRIM_THRESHOLD_=65536, so that glibc hands every freed
     # block of more than 64 KiB back to the system: each analysis block's new arrays then
     # page-fault afresh, and the core ran 2.5 times slower in a worker than in one process
     with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM}):
-        cluster = LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True,
-                               env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
-                               dashboard_address=":0", silence_logs=40)
-    return Client(cluster), cluster
+        return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                            env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
+                            dashboard_address=":0" if dashboard else None, silence_logs=silence_logs)
 
 
 def batch(
