@@ -410,7 +410,7 @@ def _cmd_synth(args) -> int:
 
 
 def _four_numbers(text: str | None, option: str, unit: str, count: int = 4) -> tuple[float, ...] | None:
-    """``A,B,C,D`` (``count`` comma-separated numbers) of a radio synth option, or None."""
+    """``A,B,C,D`` (``count`` comma-separated finite numbers) of a radio synth option, or None."""
     if text is None:
         return None
     try:
@@ -444,13 +444,7 @@ def _synth_radio(args, canonical: Callable[[], list[str]]) -> int:
     parent = os.path.dirname(os.path.abspath(meta))
     if not os.path.isdir(parent):
         raise CliError(f"cannot write {meta!r}: directory {parent!r} does not exist")
-    offsets = None
-    if args.phase_offsets_deg is not None:
-        try:
-            offsets = tuple(float(v) for v in args.phase_offsets_deg.split(","))
-        except ValueError:
-            raise CliError(f"--phase-offsets-deg {args.phase_offsets_deg!r}: give four comma-separated numbers "
-                           "(degrees)") from None
+    offsets = _four_numbers(args.phase_offsets_deg, "--phase-offsets-deg", "degrees")
     delays = _four_numbers(args.channel_delays_s, "--channel-delays-s", "seconds")
     key = _four_numbers(args.key_s, "--key-s", "seconds", count=2)
     if key is not None and not (key[0] > 0 and key[1] >= 0):
