@@ -492,11 +492,18 @@ def _scot_channels(X, smooth, reg, k_lo, k_hi, yr, yi, ya):
     h = smooth // 2  # the window is k - h .. k + r (scipy's for even widths too)
     r = smooth - 1 - h
     pw = np.empty(nk)
+    xr = np.empty(nk)
+    xi = np.empty(nk)
     inv = 1.0 / smooth
     for c in range(nc):
         tot = 0.0
+        for k in range(nk):  # the channel's bins into contiguous rows
+            a = X[k, c].real
+            b = X[k, c].imag
+            xr[k] = a
+            xi[k] = b
         for k in range(nk):
-            v = X[k, c].real * X[k, c].real + X[k, c].imag * X[k, c].imag
+            v = xr[k] * xr[k] + xi[k] * xi[k]
             pw[k] = v
             tot += v
         e = reg * tot / nk
@@ -505,12 +512,14 @@ def _scot_channels(X, smooth, reg, k_lo, k_hi, yr, yi, ya):
         s = 0.0  # running sum over the clamped window k - h .. k + r
         for d in range(k_lo - h, k_lo + r + 1):
             s += pw[min(max(d, 0), nk - 1)]
-        for k in range(k_lo, k_hi + 1):
-            u = 1.0 / math.sqrt(s * inv + e)
-            yr[c, k - k_lo] = X[k, c].real * u
-            yi[c, k - k_lo] = X[k, c].imag * u
-            ya[c, k - k_lo] = math.sqrt(pw[k]) * u
+        for k in range(k_lo, k_hi + 1):  # the sums first (a sequential chain), into ya
+            ya[c, k - k_lo] = s
             s += pw[min(k + r + 1, nk - 1)] - pw[max(k - h, 0)]
+        for k in range(k_lo, k_hi + 1):  # then the square roots and divisions, which vectorise
+            u = 1.0 / math.sqrt(ya[c, k - k_lo] * inv + e)
+            yr[c, k - k_lo] = xr[k] * u
+            yi[c, k - k_lo] = xi[k] * u
+            ya[c, k - k_lo] = math.sqrt(pw[k]) * u
 
 
 def _vertex(r, p, arg, n):
@@ -559,26 +568,6 @@ def _pair_window_max(r, p, a, b, n):
     return m, arg
 
 
-def _joint_sum(r, n, d1, d2, d3, h):
-    """Sum over the six pairs of four channels of each pair's largest value within +-h of
-    the lag its channel delays (0, d1, d2, d3) give: (0,1) -d1, (0,2) -d2, (0,3) -d3,
-    (1,2) d1-d2, (1,3) d1-d3, (2,3) d2-d3."""
-    t = 0.0
-    lags = (-d1, -d2, -d3, d1 - d2, d1 - d3, d2 - d3)
-    for p in range(6):
-        c = lags[p]
-        if h == 0:
-            t += r[p, c % n]
-        else:
-            m = -np.inf
-            for lag in range(c - h, c + h + 1):
-                v = r[p, lag % n]
-                if v > m:
-                    m = v
-            t += m
-    return t
-
-
 def _joint_peaks(r, bounds, tau0, start):
     """Choose the six pairs' integer peaks of four channels jointly.
 
@@ -601,6 +590,23 @@ def _joint_peaks(r, bounds, tau0, start):
         lim[p] = L
     big = max(lim[0], max(lim[1], lim[2]))
     step = 1 + big // 12
+    h = step - 1
+    # each pair's correlation over the lags -w..w the search reads, unwrapped (``direct``), and
+    # max-pooled over +-h (``pooled``): the same values as a window maximum at every visit
+    w = max(max(lim[3], lim[4]), lim[5]) + step
+    w = max(w, big)
+    direct = np.empty((6, 2 * w + 1))
+    pooled = np.empty((6, 2 * w + 1))
+    for p in range(6):
+        for c in range(-w, w + 1):
+            direct[p, c + w] = r[p, c % n]
+        for c in range(-w, w + 1):
+            m = -np.inf
+            for lag in range(c - h, c + h + 1):
+                v = direct[p, lag + w] if -w <= lag <= w else r[p, lag % n]
+                if v > m:
+                    m = v
+            pooled[p, c + w] = m
     best = -np.inf
     b1 = b2 = b3 = 0
     for q1 in range(-(lim[0] // step), lim[0] // step + 1):
@@ -613,7 +619,13 @@ def _joint_peaks(r, bounds, tau0, start):
                 d3 = q3 * step
                 if abs(d1 - d3) > lim[4] + step or abs(d2 - d3) > lim[5] + step:
                     continue
-                t = _joint_sum(r, n, d1, d2, d3, step - 1)
+                t = 0.0  # the pairs' window maxima, added in pair order
+                t += pooled[0, w - d1]
+                t += pooled[1, w - d2]
+                t += pooled[2, w - d3]
+                t += pooled[3, w + d1 - d2]
+                t += pooled[4, w + d1 - d3]
+                t += pooled[5, w + d2 - d3]
                 if t > best:
                     best = t
                     b1, b2, b3 = d1, d2, d3
@@ -627,7 +639,13 @@ def _joint_peaks(r, bounds, tau0, start):
                 for d3 in range(max(-lim[2], c3 - step), min(lim[2], c3 + step) + 1):
                     if abs(d1 - d3) > lim[4] or abs(d2 - d3) > lim[5]:
                         continue
-                    t = _joint_sum(r, n, d1, d2, d3, 0)
+                    t = 0.0
+                    t += direct[0, w - d1]
+                    t += direct[1, w - d2]
+                    t += direct[2, w - d3]
+                    t += direct[3, w + d1 - d2]
+                    t += direct[4, w + d1 - d3]
+                    t += direct[5, w + d2 - d3]
                     if t > best:
                         best = t
                         b1, b2, b3 = d1, d2, d3
@@ -1064,28 +1082,35 @@ def _compile(fn):
     return njit(fastmath=FASTMATH, cache=CACHE, nogil=True)(fn)
 
 
+def _compile_vec(fn, **options):
+    """:func:`_compile` with numpy's error model: a float division by zero gives inf or NaN
+    instead of raising, so that loops with a division or a square root vectorise (numba's
+    Python error model guards every ``/`` with a branch). For kernels whose divisors are
+    positive by construction: the results are the same."""
+    return njit(fastmath=FASTMATH, cache=CACHE, nogil=True, error_model="numpy", **options)(fn)
+
+
 _interp_corr = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_corr)
 _even_step = njit(fastmath=FASTMATH, cache=CACHE)(_even_step)
 _interp_corr4 = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_corr4)
 _pair_window_max = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_pair_window_max)
 _vertex = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_vertex)
-_joint_sum = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_joint_sum)
-_scot_channels = njit(fastmath=FASTMATH, cache=CACHE)(_scot_channels)
+_scot_channels = _compile_vec(_scot_channels)
 _sos_init = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_sos_init)
 _sos_step = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_sos_step)
 
-health_stats = _compile(_health_stats)
+health_stats = _compile_vec(_health_stats)
 detect_onsets = _compile(_detect_onsets)
 first_crossings = _compile(_first_crossings)
 zero_crossings_after = _compile(_zero_crossings_after)
 gcc_refine = _compile(_gcc_refine)
-gcc_refine_fast = _compile(_gcc_refine_fast)
-whitened_spectra = _compile(_whitened_spectra)
-lag_peaks = _compile(_lag_peaks)
-joint_peaks = _compile(_joint_peaks)
-band_edges = _compile(_band_edges)
-coherent_band = _compile(_coherent_band)
-demean_taper = _compile(_demean_taper)
+gcc_refine_fast = _compile_vec(_gcc_refine_fast)
+whitened_spectra = _compile_vec(_whitened_spectra)
+lag_peaks = _compile_vec(_lag_peaks)
+joint_peaks = _compile_vec(_joint_peaks)
+band_edges = _compile_vec(_band_edges)
+coherent_band = _compile_vec(_coherent_band)
+demean_taper = _compile_vec(_demean_taper)
 cycle_search = _compile(_cycle_search)
 block_energy = _compile(_block_energy)
 detect_blocks = _compile(_detect_blocks)
