@@ -478,10 +478,14 @@ def _whitened_spectra(X, pi, pj, k_lo, k_hi, zero_last, reg, psi, ps_re, ps_im, 
         if k_lo == 0 and top >= 0:
             acc -= psi0
         norm[p] = acc if acc > 0.0 else 1.0
+        q0 = (k_lo + step - 1) // step  # the bins that are multiples of step: q0 * step .. q1 * step
+        q1 = top // step if top >= 0 else -1
         for q in range(psi.shape[1]):
-            psi[p, q] = 0.0
-        for k in range(((k_lo + step - 1) // step) * step, top + 1, step):  # the bins that are multiples of step
-            psi[p, k // step] = complex(ps_re[p, k - k_lo], ps_im[p, k - k_lo])
+            if q < q0 or q > q1:
+                psi[p, q] = 0.0
+        for q in range(q0, q1 + 1):
+            k = q * step - k_lo
+            psi[p, q] = complex(ps_re[p, k], ps_im[p, k])
 
 
 def _scot_channels(X, smooth, reg, k_lo, k_hi, yr, yi, ya):
@@ -671,15 +675,17 @@ def _demean_taper(x, cols, taper, y, yt):
     n = x.shape[0]
     nc = cols.shape[0]
     mu = np.zeros(nc)
-    for i in range(n):  # row by row (x is C-ordered): each channel's sum in the same order
+    for i in range(n):  # the columns gathered row by row (x is C-ordered), each channel summed in order
         for c in range(nc):
-            mu[c] += x[i, cols[c]]
+            v = x[i, cols[c]]
+            y[i, c] = v
+            mu[c] += v
     for c in range(nc):
         mu[c] = mu[c] / n
-    for i in range(n):
+    for i in range(n):  # contiguous rows of y: vectorises
         t = taper[i]
         for c in range(nc):
-            v = x[i, cols[c]] - mu[c]
+            v = y[i, c] - mu[c]
             y[i, c] = v
             yt[i, c] = v * t
 

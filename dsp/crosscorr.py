@@ -166,9 +166,10 @@ def _band_mask(freqs_hz, band_hz, fs):
 
 @functools.lru_cache(maxsize=64)
 def _band_mask_cached(nk, nfft, fs, band_hz):
+    """The read-only band mask of an rfft's nk bins and its :func:`_mask_run`."""
     m = _band_mask(np.arange(nk) * fs / nfft, band_hz, fs)
     m.flags.writeable = False
-    return m
+    return m, _mask_run(m)
 
 
 def _weighted_cross_spectra(X, pairs, weighting, smooth_bins):
@@ -285,7 +286,8 @@ def _taper_cached(taper, n):
     return t
 
 
-def _whitened_sinc(X, pairs, mask, nfft, bounds, half_search=False, weighting="phat", smooth=1, joint=False):
+def _whitened_sinc(X, pairs, mask, nfft, bounds, half_search=False, weighting="phat", smooth=1, joint=False,
+                   run=False):
     """PHAT or SCOT weighting and sinc refinement in two kernels: :func:`_weighted_cross_spectra`
     and :func:`_delays_from_spectra` for ``weighting="phat"`` or ``"scot"`` (``smooth``: the
     SCOT smoothing width in bins), ``refine="sinc"`` (same arithmetic up to round-off),
@@ -295,17 +297,20 @@ def _whitened_sinc(X, pairs, mask, nfft, bounds, half_search=False, weighting="p
     of every other bin (nfft / 2 points: r[l] + r[l + nfft / 2], the correlation plus
     its value half a transform away, at the far end of the lags: noise level for a
     whitened GCC), half the inverse transform's work. The sinc refinement still uses
-    every bin, so the delay is the same maximum unless the integer peak changes."""
-    idx = np.flatnonzero(mask)
+    every bin, so the delay is the same maximum unless the integer peak changes.
+
+    ``run``: :func:`_mask_run` of ``mask`` when the caller has it (False: found here)."""
+    if run is False:
+        run = _mask_run(mask)
     nk = X.shape[0]
     npair = pairs.shape[0]
-    if idx.size == 0 or idx[-1] - idx[0] + 1 != idx.size:  # not one run of bins: general path
+    if run is None:  # not one run of bins: general path
         psi = _weighted_cross_spectra(X, pairs, weighting, smooth)
         psi = np.where(mask[None, :], psi, 0.0)
         if nfft % 2 == 0:
             psi[:, -1] = 0.0
         return _delays_from_spectra(psi, nfft, bounds, "sinc")
-    k_lo, k_hi = int(idx[0]), int(idx[-1])
+    k_lo, k_hi = run
     step = 2 if half_search and nfft % 2 == 0 else 1
     psi = np.empty((npair, (nk + step - 1) // step), dtype=np.complex128)
     ps_re = np.empty((npair, k_hi - k_lo + 1))
@@ -326,6 +331,12 @@ def _whitened_sinc(X, pairs, mask, nfft, bounds, half_search=False, weighting="p
                       _REFINE_TOL, tau, val)
     at_bound = np.abs(tau) >= bounds - 1e-9
     return tau, val / norm, at_bound
+
+
+def _mask_run(mask):
+    """(first, last) bin of a band mask that is one run of bins, else None."""
+    idx = np.flatnonzero(mask)
+    return None if idx.size == 0 or idx[-1] - idx[0] + 1 != idx.size else (int(idx[0]), int(idx[-1]))
 
 
 @functools.lru_cache(maxsize=32)
@@ -459,9 +470,9 @@ def _pair_delays_spectrum(X, nfft, n, fs, pairs, bounds, w, band_hz, refine="sin
     a checked weighting). One transform serves a caller that also needs the spectrum.
     ``half_search``: see :func:`_whitened_sinc` (PHAT or SCOT with sinc only)."""
     if w in ("phat", "scot") and refine == "sinc":
-        mask = _band_mask_cached(X.shape[0], nfft, fs, None if band_hz is None else tuple(band_hz))
+        mask, run = _band_mask_cached(X.shape[0], nfft, fs, None if band_hz is None else tuple(band_hz))
         tau, peak, at_bound = _whitened_sinc(X, pairs, mask, nfft, bounds, half_search, w,
-                                             _smooth_bins(smooth_bins, nfft, n), joint)
+                                             _smooth_bins(smooth_bins, nfft, n), joint, run)
         return PairDelays(tau / fs, peak, at_bound, pairs.copy(), w)
     freqs = np.arange(X.shape[0]) * fs / nfft
     mask = _band_mask(freqs, band_hz, fs)
