@@ -560,7 +560,8 @@ class GccPlan:
         if x.ndim != 2 or x.shape[0] != self.n_samples:
             raise InputError(f"block has shape {x.shape}; this plan is for ({self.n_samples}, n_inputs) blocks "
                              "(make a plan per block length with gcc_plan())")
-        if cols.shape != (self.n_channels,) or (cols.size and not 0 <= cols.min() <= cols.max() < x.shape[1]):
+        cl = cols.tolist()  # a few indices: Python's min and max cost less than numpy's
+        if cols.shape != (self.n_channels,) or (cl and not 0 <= min(cl) <= max(cl) < x.shape[1]):
             raise InputError(f"columns must be {self.n_channels} column indices of the block's {x.shape[1]} "
                              f"inputs; got {cols.tolist()}")
         y = np.empty((self.n_samples, self.n_channels))

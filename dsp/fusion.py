@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -243,9 +244,9 @@ def fuse_complete_pairs(pair_delays_s: NDArray[np.float64]) -> tuple[NDArray[np.
                          "leaves NaN pairs out)")
     a, pinv = _complete_design(_n_channels_for(d.shape[0]))[:2]
     delays = pinv @ d
-    delays -= delays.mean()
+    delays -= np.add.reduce(delays) / delays.shape[0]  # the mean, without np.mean's per-call overhead
     res = d - a @ delays
-    return delays, float(np.sqrt(np.mean(res**2)))
+    return delays, math.sqrt(np.add.reduce(res * res) / res.shape[0])
 
 
 def far_field_consistency(

@@ -31,6 +31,7 @@ from .shared import (
     fill_full,
     gcc_channel_sigma_s,
     gcc_lag_speed,
+    mean_of_few,
     near_field,
     offset_spread_s,
     solve,
@@ -348,7 +349,7 @@ class ContinuousEstimator:
         # the detection test, on the pairs' values at the delays chosen jointly: at most their
         # own largest ones, for which the threshold holds (a diffuse field's peaks, scattered
         # over the lags, rarely line up into one set of channel delays)
-        peak = float(np.mean(pd.peak))
+        peak = mean_of_few(pd.peak)
         threshold = self.threshold(n, use, band, pfa, diffuse)
         if not peak > threshold:
             est.status = "no_source"

@@ -31,6 +31,7 @@ __all__ = [
     "fill_full",
     "near_field",
     "gcc_channel_sigma_s",
+    "mean_of_few",
     "consistency_factor",
     "hann",
     "offset_spread_s",
@@ -416,12 +417,19 @@ def gcc_channel_sigma_s(peak: NDArray, n: int, band: tuple[float, float], fs: fl
     the strong ones: :data:`_GCC_SIGMA_CAL_PHAT` scales its figure to the
     errors measured over simulated captures.
     """
-    rho = float(np.clip(np.mean(peak), 1e-3, 1.0 - 1e-6))
+    rho = min(max(mean_of_few(peak), 1e-3), 1.0 - 1e-6)
     lo, hi = band[0] / fs, band[1] / fs
     sum_w2 = max(n * (2.0 * math.pi) ** 2 * (hi**3 - lo**3) / 3.0, 1e-12)
     var_pair = (1.0 - rho * rho) / (rho * rho * sum_w2)  # samples^2
     cal = _GCC_SIGMA_CAL_PHAT if weighting == "phat" else 1.0
     return max(cal * math.sqrt(var_pair / 2.0) / fs, residual_s, 1e-6 / fs)
+
+
+def mean_of_few(v: NDArray) -> float:
+    """The mean of a few values, as ``float(np.mean(v))`` gives for fewer than eight (numpy's
+    sum is then sequential), without its per-call overhead."""
+    a = v.tolist() if isinstance(v, np.ndarray) else list(v)
+    return sum(a) / len(a) if len(a) < 8 else float(np.mean(v))
 
 
 def consistency_factor(est: Estimate) -> float:
