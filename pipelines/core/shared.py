@@ -291,22 +291,19 @@ def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s, far) -> tuple[N
     el_far = np.atleast_1d(far.elevation)
     ranges = np.array([r_min * PROFILE_POINTS / j for j in range(PROFILE_POINTS, 0, -1)])  # even in 1/range
     ranges = ranges[ranges < o.max_range_m]
-    fits = []
-    if ranges.size:
-        u, rss = solver.fixed_range_fits(meas, g, ranges, u_far)
-        for j in range(ranges.size):
-            x2 = rss[:, j] / (sig * c) ** 2
-            x2 = np.where(ok_far & np.isfinite(x2), x2, np.inf)
-            az = np.arctan2(u[:, j, 1], u[:, j, 0])
-            el = np.arcsin(np.clip(u[:, j, 2], -1.0, 1.0))
-            fits.append((x2, az, el))
-            best = np.minimum(best, x2)
     d_az = np.zeros(n)
     d_el = np.zeros(n)
-    for x2, az, el in fits:
-        keep = ok_far & (x2 <= best + 1.0)
-        d_az = np.maximum(d_az, np.where(keep, np.abs((az - az_far + np.pi) % (2 * np.pi) - np.pi), 0.0))
-        d_el = np.maximum(d_el, np.where(keep, np.abs(el - el_far), 0.0))
+    if ranges.size:  # every range at once, (n, ranges): the same elementwise arithmetic as one by one
+        u, rss = solver.fixed_range_fits(meas, g, ranges, u_far)
+        x2 = rss / ((sig * c) ** 2)[:, None]
+        x2 = np.where(ok_far[:, None] & np.isfinite(x2), x2, np.inf)
+        az = np.arctan2(u[:, :, 1], u[:, :, 0])
+        el = np.arcsin(np.clip(u[:, :, 2], -1.0, 1.0))
+        best = np.minimum(best, np.min(x2, axis=1))
+        keep = ok_far[:, None] & (x2 <= best[:, None] + 1.0)
+        d_az = np.maximum(d_az, np.max(np.where(
+            keep, np.abs((az - az_far[:, None] + np.pi) % (2 * np.pi) - np.pi), 0.0), axis=1))
+        d_el = np.maximum(d_el, np.max(np.where(keep, np.abs(el - el_far[:, None]), 0.0), axis=1))
     return d_az, d_el, np.sqrt(np.maximum(1.0, np.where(ok_far, chi_far, 1.0)))
 
 
