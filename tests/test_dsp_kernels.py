@@ -163,3 +163,69 @@ def test_cycle_search_matches_brute_force():
     assert stats[0] == pytest.approx(costs[0][0], rel=1e-9)
     assert stats[1] == pytest.approx(costs[1][0], rel=1e-9)
     assert stats[2] == pytest.approx(costs[0][2], rel=1e-9)
+
+
+def _ref_joint_peaks(r, bounds, tau0, start):
+    """The documented joint search of four channels' six pair peaks, each window maximum
+    taken afresh at every candidate (plain Python): coarse steps over max-pooled
+    correlations, then single samples about the best; pairs more than a sample away move."""
+    n = r.shape[1]
+    lim = [min(int(np.floor(b)) + 1, n // 2 - 1) for b in bounds]
+    step = 1 + max(lim[:3]) // 12
+
+    def value(p, c, h):
+        return max(r[p, lag % n] for lag in range(c - h, c + h + 1))
+
+    def total(d1, d2, d3, h):
+        return sum(value(p, c, h) for p, c in enumerate((-d1, -d2, -d3, d1 - d2, d1 - d3, d2 - d3)))
+
+    best, b = -np.inf, (0, 0, 0)
+    for d1, d2, d3 in itertools.product(*(range(-(lim[k] // step) * step, lim[k] // step * step + 1, step)
+                                          for k in range(3))):
+        if abs(d1 - d2) > lim[3] + step or abs(d1 - d3) > lim[4] + step or abs(d2 - d3) > lim[5] + step:
+            continue
+        t = total(d1, d2, d3, step - 1)
+        if t > best:
+            best, b = t, (d1, d2, d3)
+    if step > 1:
+        c, best = b, -np.inf
+        for d1, d2, d3 in itertools.product(*(range(max(-lim[k], c[k] - step), min(lim[k], c[k] + step) + 1)
+                                              for k in range(3))):
+            if abs(d1 - d2) > lim[3] or abs(d1 - d3) > lim[4] or abs(d2 - d3) > lim[5]:
+                continue
+            t = total(d1, d2, d3, 0)
+            if t > best:
+                best, b = t, (d1, d2, d3)
+    d1, d2, d3 = b
+    tau0, start = tau0.copy(), start.copy()
+    for p, c in enumerate((-d1, -d2, -d3, d1 - d2, d1 - d3, d2 - d3)):
+        if abs(tau0[p] - c) <= 1.0:
+            continue
+        lags = list(range(max(c - 1, -lim[p]), min(c + 1, lim[p]) + 1))
+        if not lags:
+            continue
+        arg = lags[int(np.argmax([r[p, lag % n] for lag in lags]))]
+        ym, y0, yp = (r[p, (arg + k) % n] for k in (-1, 0, 1))
+        den = ym - 2.0 * y0 + yp
+        tau0[p], start[p] = arg, arg + (float(np.clip(0.5 * (ym - yp) / den, -0.5, 0.5)) if den < 0 else 0.0)
+    return tau0, start
+
+
+@pytest.mark.parametrize("seed,bound", [(1, 3.5), (2, 14.2), (3, 25.0)])
+def test_joint_peaks_matches_reference(seed, bound):
+    """The kernel's pooled window maxima choose what re-scanning every window chooses."""
+    rng = np.random.default_rng(seed)
+    n = 128
+    r = 0.2 * rng.standard_normal((6, n))
+    d = rng.integers(-int(bound) // 2, int(bound) // 2 + 1, 3)
+    for p, c in enumerate((-d[0], -d[1], -d[2], d[0] - d[1], d[0] - d[2], d[1] - d[2])):
+        r[p, c % n] += 1.0
+    r[1, 5 % n] += 2.5  # one pair's stronger reflection, away from the consistent lag
+    bounds = np.full(6, bound)
+    tau0 = np.empty(6)
+    start = np.empty(6)
+    K.lag_peaks(r, bounds, tau0, start)
+    ref_tau0, ref_start = _ref_joint_peaks(r, bounds, tau0, start)
+    K.joint_peaks(r, bounds, tau0, start)
+    np.testing.assert_array_equal(tau0, ref_tau0)
+    np.testing.assert_allclose(start, ref_start, rtol=0, atol=1e-12)
