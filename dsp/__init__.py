@@ -263,3 +263,7 @@ __all__ += [
     "PHASE_CAL_MIN_COHERENCE",
     "PHASE_CAL_BAND_DB",
 ]
+
+from .steered import LOBE_LOW_HZ, LOBE_MIN_SEPARATION_DEG, LOBE_RATIO, LobeCheck, steered_lobe_check  # noqa: E402
+
+__all__ += ["LobeCheck", "steered_lobe_check", "LOBE_RATIO", "LOBE_MIN_SEPARATION_DEG", "LOBE_LOW_HZ"]

@@ -48,6 +48,11 @@ MIN_CONSISTENCY = 0.5
 #: How the reason of a block that failed the detection test begins (the blocks the fallback
 #: window is tried on; the other "no source" reasons -- silence, dead channels -- are not retried).
 NO_COHERENT_SOURCE = "no coherent source"
+#: Blocks whose mean GCC peak is below this have their pair peaks checked against the plane-wave
+#: steered response (dsp.steered_lobe_check); stronger blocks are left alone (their GCC lobe is clear).
+LOBE_CHECK_PEAK = 0.5
+#: Flag of an estimate whose pair peaks were chosen again at the steered response's maximum.
+LOBE_RESOLVED = "lobe_resolved"
 
 #: Radio whole cycles (docs/method.md section 14.5): a pick whose runner-up scores less than this
 #: much worse (chi-square units: the runner-up's likelihood above about 0.12) is not unique.
@@ -355,13 +360,20 @@ class ContinuousEstimator:
             est.reason = (f"{NO_COHERENT_SOURCE} (mean GCC peak {peak:.3f}; noise or a diffuse field alone exceeds "
                           f"{threshold:.3f} in {s.o.pfa:g} of blocks)")
             return none
-        d = pd.delays_s
+        d, pk, weighting = pd.delays_s, pd.peak, s.o.weighting
+        if self.sphere is None and cols.shape[0] == 4 and peak < LOBE_CHECK_PEAK:
+            # a weak, reverberant block: are the pairs' peaks on the steered response's main lobe?
+            # (docs/method.md section 8.12)
+            lobe = dsp.steered_lobe_check(X, plan.nfft, fs, band, s.pos[use], s.o.speed_m_s, d)
+            if lobe is not None:
+                d, pk, weighting = lobe.delays_s, lobe.peak, "phat"
+                est.flags = [*est.flags, LOBE_RESOLVED]
         if np.isfinite(d).all():
             delays, residual = dsp.fuse_complete_pairs(d)
         else:
             fused = dsp.fuse_pair_delays(d)
             delays, residual = fused.delays_s, float(fused.residual_rms_s)
-        sigma = gcc_channel_sigma_s(pd.peak, n, band, fs, residual, s.o.weighting)
+        sigma = gcc_channel_sigma_s(pk, n, band, fs, residual, weighting)
         spec = None
         if self.sphere is not None:
             spec = plan.cross_spectra(y * plan.taper[:, None] if s.o.limiter else yt, band)

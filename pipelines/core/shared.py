@@ -324,7 +324,7 @@ class NearCheck:
 
 
 #: Flags set before the solve that :func:`fill_full` keeps.
-_FRONT_END_FLAGS = ("carrier_phase", "cycle_resolved", "cycle_tracked", "cycle_ambiguous", "gated")
+_FRONT_END_FLAGS = ("carrier_phase", "cycle_resolved", "cycle_tracked", "cycle_ambiguous", "gated", "lobe_resolved")
 
 
 def fill_full(est: Estimate, method: str, s, i: int | None, near=None) -> Estimate:
