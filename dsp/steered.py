@@ -84,23 +84,23 @@ def _sphere(n: int) -> NDArray[np.float64]:
     return np.stack([r * np.cos(ph), r * np.sin(ph), z], axis=1)
 
 
-def _correlations(W: NDArray, mask: NDArray, nfft: int, lag_n: int, oversample: int = _OVERSAMPLE,
-                  step: int = 1) -> NDArray[np.float64]:
-    """Normalised correlations of the unit cross-spectra ``W`` (P, bins) on ``mask``'s bins at
-    lags ``-lag_n .. lag_n`` samples in steps of 1/oversample, shape (P, 2 lag_n oversample + 1).
-
-    ``step`` 2 takes every other bin of the zero-padded spectrum: the correlation of period
-    nfft / 2 that they make differs from the block's own only where the lag reaches the
-    tapered block's far edge, not at the few lags a small array needs."""
-    Wm = np.where(mask[None, :], W, 0.0)[:, ::step]
-    period = nfft // step
+def _correlations(W: NDArray, mask: NDArray, period: int, lag_n: int, oversample: int) -> NDArray[np.float64]:
+    """Normalised correlations of the unit cross-spectra ``W`` (P, bins; bin k at k / period
+    cycles per sample) on ``mask``'s bins, at lags ``-lag_n .. lag_n`` samples in steps of
+    1 / oversample: shape (P, 2 lag_n oversample + 1)."""
     n_up = period * oversample
     Y = np.zeros((W.shape[0], n_up // 2 + 1), complex)
-    k = min(Wm.shape[1], Y.shape[1])
-    Y[:, :k] = Wm[:, :k]
-    r = sfft.irfft(Y, n_up, axis=1, workers=1) * (n_up / (2.0 * max(int(mask[::step].sum()), 1)))
+    k = min(W.shape[1], Y.shape[1])
+    Y[:, :k] = np.where(mask[None, :k], W[:, :k], 0.0)
+    r = sfft.irfft(Y, n_up, axis=1, workers=1) * (n_up / (2.0 * max(int(mask[:k].sum()), 1)))
     k = lag_n * oversample
     return np.concatenate([r[:, n_up - k:], r[:, :k + 1]], axis=1)
+
+
+def _unit_cross(X: NDArray, pairs: NDArray) -> NDArray[np.complex128]:
+    """The pairs' cross-spectra of ``X`` (bins, channels) at unit modulus, shape (P, bins)."""
+    W = (X[:, pairs[:, 0]] * np.conj(X[:, pairs[:, 1]])).T
+    return W / np.maximum(np.abs(W), 1e-300)
 
 
 def _interp(r: NDArray, lags_n: NDArray, lag_n: int, oversample: int = _OVERSAMPLE) -> NDArray[np.float64]:
@@ -117,13 +117,12 @@ def _interp(r: NDArray, lags_n: NDArray, lag_n: int, oversample: int = _OVERSAMP
 def _local(u: NDArray, step_deg: float) -> NDArray[np.float64]:
     """``u`` and its neighbours on a 5 x 5 patch of tangent steps ``step_deg`` apart."""
     a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(u, a)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(u, e1)
-    s = np.radians(step_deg) * np.arange(-2, 3)
-    g = u[None, None, :] + s[:, None, None] * e1 + s[None, :, None] * e2
-    g = g.reshape(-1, 3)
-    return g / np.linalg.norm(g, axis=1)[:, None]
+    e1 = a - (a @ u) * u
+    e1 /= math.sqrt(e1 @ e1)
+    e2 = np.array([u[1] * e1[2] - u[2] * e1[1], u[2] * e1[0] - u[0] * e1[2], u[0] * e1[1] - u[1] * e1[0]])
+    s = math.radians(step_deg) * np.arange(-2.0, 3.0)
+    g = (u[None, None, :] + s[:, None, None] * e1 + s[None, :, None] * e2).reshape(-1, 3)
+    return g / np.sqrt((g * g).sum(axis=1))[:, None]
 
 
 def steered_lobe_check(
@@ -185,14 +184,16 @@ def steered_lobe_check(
     pairs = channel_pairs(4)
     D = pos[pairs[:, 1]] - pos[pairs[:, 0]]  # tau_ij(u) = D_ij . u / c
     steer = D * (fs_hz / speed_m_s)  # samples per unit direction
-    lag_n = int(math.ceil(np.abs(steer).sum(axis=1).max())) + 2
-    f = np.arange(X.shape[0]) * (fs_hz / nfft)
-    W = X[:, pairs[:, 0]] * np.conj(X[:, pairs[:, 1]])
-    W = (W / np.maximum(np.abs(W), 1e-300)).T
+    lag_n = int(math.ceil(np.linalg.norm(steer, axis=1).max())) + 2
+    # the search: every other bin of the zero-padded spectrum (their correlation, of period
+    # nfft / 2, differs from the block's own only where a lag reaches the tapered block's far
+    # edge, not at the few lags a small array needs), up to the band's top, twice oversampled
     top = min(band_hz[1], LOBE_HIGH_FRACTION * fs_hz)
-    broad = (f >= min(low_hz, band_hz[0])) & (f <= top) & (f > 0)
+    n_top = int(top * nfft / fs_hz) // 2 + 1
+    f2 = np.arange(n_top) * (2.0 * fs_hz / nfft)
+    W2 = _unit_cross(X[:2 * n_top:2], pairs)
     os_s = _OVERSAMPLE_SEARCH
-    r = _correlations(W, broad, nfft, lag_n, os_s, step=2)
+    r = _correlations(W2, (f2 >= min(low_hz, band_hz[0])) & (f2 <= top) & (f2 > 0), nfft // 2, lag_n, os_s)
     # the GCC answer as a direction: least squares of the pair delays
     u0, *_ = np.linalg.lstsq(steer, d * fs_hz, rcond=None)
     nu = float(np.linalg.norm(u0))
@@ -216,7 +217,10 @@ def steered_lobe_check(
     if rat >= ratio or sep < min_separation_deg:
         return None
     # the analysis band's correlations: each pair's peak nearest the maximum's lag
-    rb = _correlations(W, (f >= band_hz[0]) & (f <= band_hz[1]) & (f > 0) & (f < fs_hz / 2), nfft, lag_n)
+    n_hi = min(X.shape[0], int(band_hz[1] * nfft / fs_hz) + 2)
+    f = np.arange(n_hi) * (fs_hz / nfft)
+    rb = _correlations(_unit_cross(X[:n_hi], pairs), (f >= band_hz[0]) & (f <= band_hz[1]) & (f > 0)
+                       & (f < fs_hz / 2), nfft, lag_n, _OVERSAMPLE)
     lags = steer @ best
     os_ = _OVERSAMPLE
     tau = np.empty(6)
