@@ -33,6 +33,7 @@ from ._flags import (
 
 TWO_PI = 2.0 * math.pi
 EPS = 2.220446049250313e-16  # float64 machine epsilon
+DBL_MAX = 1.7976931348623157e308  # largest finite float64
 #: A range is reported when the inverse range exceeds this many of its standard
 #: deviations; below, only the direction is (a false range 1 time in 3.5 million for
 #: Gaussian noise). A near solution that fits better than the far field by this
@@ -72,23 +73,25 @@ _ATAN_P = (
 
 
 def _atan2(y, x):
-    """atan2 to within about one ulp, with no call into libm.
+    """atan2 to within about one ulp, with no call into libm and no branch.
 
     numba's math.atan2 calls the C library once per element, which costs more
     than numpy's vectorised arctan2; this polynomial form inlines into the
-    kernels instead (benchmarks/solver_throughput.py times the solvers). Checked
-    against numpy.arctan2 in tests/test_kernels_atan.py.
+    kernels instead (benchmarks/solver_throughput.py times the solvers). The
+    octant reduction is written with selects, so that a loop over rows compiles
+    to SIMD code (a data-dependent branch per octant was mispredicted half the
+    time and kept the loop scalar); the arithmetic is the same as with branches,
+    to the bit. Checked against numpy.arctan2 in tests/test_kernels_atan.py.
     """
     ax = abs(x)
     ay = abs(y)
     swap = ay > ax
     num = ax if swap else ay
     den = ay if swap else ax
-    if den == 0.0:
-        a = 0.0
-    else:
-        a = num / den
+    a = num / (den if den != 0.0 else 1.0)  # atan2(0, 0) = 0
     big = a > _TAN_PI_8
+    # both reductions are computed and one is kept: a division costs less than a branch
+    # that the data decide
     t = (a - 1.0) / (a + 1.0) if big else a
     z = t * t
     p = _ATAN_P[11]
@@ -104,13 +107,17 @@ def _atan2(y, x):
     p = p * z + _ATAN_P[1]
     p = p * z + _ATAN_P[0]
     r = t + t * z * p
-    if big:
-        r += _PI_4
-    if swap:
-        r = _PI_2 - r
-    if x < 0.0:
-        r = math.pi - r
+    r = r + _PI_4 if big else r
+    r = _PI_2 - r if swap else r
+    r = math.pi - r if x < 0.0 else r
     return math.copysign(r, y)
+
+
+def _azimuth(x, y):
+    """Azimuth of (x, y) in [0, 2 pi), radians."""
+    az = _atan2(y, x)
+    az = az + TWO_PI if az < 0.0 else az
+    return az - TWO_PI if az >= TWO_PI else az
 
 
 def _row_is_finite(r, n, m):
@@ -126,12 +133,7 @@ def _write_direction(x, y, z, n, out_dir, out_az, out_el):
     out_dir[n, 0] = x
     out_dir[n, 1] = y
     out_dir[n, 2] = z
-    az = _atan2(y, x)
-    if az < 0.0:
-        az += TWO_PI
-    if az >= TWO_PI:
-        az -= TWO_PI
-    out_az[n] = az
+    out_az[n] = _azimuth(x, y)
     out_el[n] = _atan2(z, math.sqrt(x * x + y * y))
 
 
@@ -197,6 +199,218 @@ def _farfield_rows(r, pinv, gram, tol, out_dir, out_az, out_el, out_q, out_flags
         q = ss / _quad(ux, uy, uz, gram)
         out_q[n] = q
         out_flags[n] = INCONSISTENT if abs(q - 1.0) > tol else 0
+
+
+def _finite4(r0, r1, r2, r3):
+    """All four values finite (not NaN, not +-inf), without a branch."""
+    return (abs(r0) <= DBL_MAX) & (abs(r1) <= DBL_MAX) & (abs(r2) <= DBL_MAX) & (abs(r3) <= DBL_MAX)
+
+
+def _farfield4_rows(r, pinv, gram, tol, out_dir, out_az, out_el, out_q, out_flags):
+    """_farfield_rows for four sensors, written so that the loop over rows compiles to SIMD code.
+
+    Same arithmetic, row by row, as _farfield_rows; the differences are in how it is
+    spelled for the compiler: the four sensors and the constants are unrolled into
+    scalars, the 2-D arrays are read and written through flat views (so that the
+    distance between rows is a constant and the loop has no unknown memory
+    dependence), the divisions need no zero check (numpy error model) and the
+    NaN rows are chosen with selects instead of a branch out of the loop.
+    """
+    nrows = r.shape[0]
+    rf = r.reshape(nrows * 4)
+    df = out_dir.reshape(nrows * 3)
+    p00 = pinv[0, 0]
+    p01 = pinv[0, 1]
+    p02 = pinv[0, 2]
+    p03 = pinv[0, 3]
+    p10 = pinv[1, 0]
+    p11 = pinv[1, 1]
+    p12 = pinv[1, 2]
+    p13 = pinv[1, 3]
+    p20 = pinv[2, 0]
+    p21 = pinv[2, 1]
+    p22 = pinv[2, 2]
+    p23 = pinv[2, 3]
+    g00 = gram[0, 0]
+    g01 = gram[0, 1]
+    g02 = gram[0, 2]
+    g10 = gram[1, 0]
+    g11 = gram[1, 1]
+    g12 = gram[1, 2]
+    g20 = gram[2, 0]
+    g21 = gram[2, 1]
+    g22 = gram[2, 2]
+    for n in prange(nrows):
+        r0 = rf[4 * n]
+        r1 = rf[4 * n + 1]
+        r2 = rf[4 * n + 2]
+        r3 = rf[4 * n + 3]
+        finite = _finite4(r0, r1, r2, r3)
+        mean = (r0 + r1 + r2 + r3) / 4.0
+        v0 = r0 - mean
+        v1 = r1 - mean
+        v2 = r2 - mean
+        v3 = r3 - mean
+        ss = v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3
+        ux = -(_dot4(p00, p01, p02, p03, v0, v1, v2, v3))
+        uy = -(_dot4(p10, p11, p12, p13, v0, v1, v2, v3))
+        uz = -(_dot4(p20, p21, p22, p23, v0, v1, v2, v3))
+        norm = math.sqrt(ux * ux + uy * uy + uz * uz)
+        good = finite & (norm > 0.0)
+        ux /= norm
+        uy /= norm
+        uz /= norm
+        az = _azimuth(ux, uy)
+        el = _atan2(uz, math.sqrt(ux * ux + uy * uy))
+        quad = (
+            ux * (g00 * ux + g01 * uy + g02 * uz)
+            + uy * (g10 * ux + g11 * uy + g12 * uz)
+            + uz * (g20 * ux + g21 * uy + g22 * uz)
+        )
+        q = ss / quad
+        df[3 * n] = ux if good else np.nan
+        df[3 * n + 1] = uy if good else np.nan
+        df[3 * n + 2] = uz if good else np.nan
+        out_az[n] = az if good else np.nan
+        out_el[n] = el if good else np.nan
+        out_q[n] = q if good else np.nan
+        flag = INCONSISTENT if abs(q - 1.0) > tol else 0
+        out_flags[n] = flag if good else (DEGENERATE if finite else INVALID)
+
+
+def _dot4(a0, a1, a2, a3, v0, v1, v2, v3):
+    """a . v for four components, in order."""
+    return a0 * v0 + a1 * v1 + a2 * v2 + a3 * v3
+
+
+def _pick4(k, a0, a1, a2, a3):
+    """The k-th of four values (k in 0..3), with selects."""
+    return a0 if k == 0 else (a1 if k == 1 else (a2 if k == 2 else a3))
+
+
+def _face_coefs(face_pinv, k):
+    """face_pinv[k] as a flat tuple of 12 (row-major), for the loop to hold in registers."""
+    return (
+        face_pinv[k, 0, 0], face_pinv[k, 0, 1], face_pinv[k, 0, 2], face_pinv[k, 0, 3],
+        face_pinv[k, 1, 0], face_pinv[k, 1, 1], face_pinv[k, 1, 2], face_pinv[k, 1, 3],
+        face_pinv[k, 2, 0], face_pinv[k, 2, 1], face_pinv[k, 2, 2], face_pinv[k, 2, 3],
+    )
+
+
+def _simplex4_rows(
+    r, axes, radii, face_pinv, gram, up_mode, tol, out_dir, out_az, out_el, out_q, out_flags, out_up,
+    out_face,
+):
+    """The paper's direct method (docs/method.md section 2), written in the array frame.
+
+    axes : (4, 3) unit vectors from the centroid to each vertex.  radii : (4,)
+    their distances.  face_pinv : (4, 3, 4) for each up vertex k, the
+    pseudo-inverse of the opposite face's vertices about the face centre, placed
+    in the columns of the face's sensors (column k is zero): ``-face_pinv[k] @ r``
+    is the source direction projected on the face plane (Eq. 10-13).
+    up_mode : -1 for the best-range vertex (the paper's Section 6; docs/method.md
+    section 2.5), else the fixed up vertex.
+
+    _simplex_rows written, like _farfield4_rows, so that the loop over rows compiles to
+    SIMD code: the up vertex's constants are chosen with selects (_pick4) from scalars
+    held out of the loop, and the NaN rows with selects instead of a branch.
+    """
+    nrows = r.shape[0]
+    rf = r.reshape(nrows * 4)
+    df = out_dir.reshape(nrows * 3)
+    f0 = _face_coefs(face_pinv, 0)
+    f1 = _face_coefs(face_pinv, 1)
+    f2 = _face_coefs(face_pinv, 2)
+    f3 = _face_coefs(face_pinv, 3)
+    ra0 = radii[0]
+    ra1 = radii[1]
+    ra2 = radii[2]
+    ra3 = radii[3]
+    a0x, a0y, a0z = axes[0, 0], axes[0, 1], axes[0, 2]
+    a1x, a1y, a1z = axes[1, 0], axes[1, 1], axes[1, 2]
+    a2x, a2y, a2z = axes[2, 0], axes[2, 1], axes[2, 2]
+    a3x, a3y, a3z = axes[3, 0], axes[3, 1], axes[3, 2]
+    g00, g01, g02 = gram[0, 0], gram[0, 1], gram[0, 2]
+    g10, g11, g12 = gram[1, 0], gram[1, 1], gram[1, 2]
+    g20, g21, g22 = gram[2, 0], gram[2, 1], gram[2, 2]
+    for n in prange(nrows):
+        r0 = rf[4 * n]
+        r1 = rf[4 * n + 1]
+        r2 = rf[4 * n + 2]
+        r3 = rf[4 * n + 3]
+        finite = _finite4(r0, r1, r2, r3)
+        mean = 0.25 * (r0 + r1 + r2 + r3)  # Eq. 7 offset: P at infinity
+        v0 = r0 - mean
+        v1 = r1 - mean
+        v2 = r2 - mean
+        v3 = r3 - mean
+        ss = v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3
+        # Eq. 8: elevation of the source over the plane normal to vertex k's axis; the
+        # best vertex is the first one nearest its equator
+        e0 = abs(v0 / ra0)
+        e1 = abs(v1 / ra1)
+        e2 = abs(v2 / ra2)
+        e3 = abs(v3 / ra3)
+        kb = 0
+        eb = e0
+        kb = 1 if e1 < eb else kb
+        eb = e1 if e1 < eb else eb
+        kb = 2 if e2 < eb else kb
+        eb = e2 if e2 < eb else eb
+        kb = 3 if e3 < eb else kb
+        up = kb if up_mode < 0 else up_mode
+        s = -_pick4(up, v0, v1, v2, v3) / _pick4(up, ra0, ra1, ra2, ra3)
+        clipped = (s > 1.0) | (s < -1.0)
+        s = 1.0 if s > 1.0 else (-1.0 if s < -1.0 else s)
+        c = math.sqrt(1.0 - s * s)
+        # Eq. 9-13: bearing in the face plane.
+        hx = -_pick4(
+            up, _dot4(f0[0], f0[1], f0[2], f0[3], v0, v1, v2, v3), _dot4(f1[0], f1[1], f1[2], f1[3], v0, v1, v2, v3),
+            _dot4(f2[0], f2[1], f2[2], f2[3], v0, v1, v2, v3), _dot4(f3[0], f3[1], f3[2], f3[3], v0, v1, v2, v3),
+        )
+        hy = -_pick4(
+            up, _dot4(f0[4], f0[5], f0[6], f0[7], v0, v1, v2, v3), _dot4(f1[4], f1[5], f1[6], f1[7], v0, v1, v2, v3),
+            _dot4(f2[4], f2[5], f2[6], f2[7], v0, v1, v2, v3), _dot4(f3[4], f3[5], f3[6], f3[7], v0, v1, v2, v3),
+        )
+        hz = -_pick4(
+            up, _dot4(f0[8], f0[9], f0[10], f0[11], v0, v1, v2, v3),
+            _dot4(f1[8], f1[9], f1[10], f1[11], v0, v1, v2, v3),
+            _dot4(f2[8], f2[9], f2[10], f2[11], v0, v1, v2, v3),
+            _dot4(f3[8], f3[9], f3[10], f3[11], v0, v1, v2, v3),
+        )
+        ax = _pick4(up, a0x, a1x, a2x, a3x)
+        ay = _pick4(up, a0y, a1y, a2y, a3y)
+        az = _pick4(up, a0z, a1z, a2z, a3z)
+        along = hx * ax + hy * ay + hz * az
+        hx -= along * ax
+        hy -= along * ay
+        hz -= along * az
+        hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+        # Eq. 14 (corrected): magnitude of the angle to the face plane, arccos(1/S).
+        face = _atan2(math.sqrt(1.0 - hn * hn), hn) if hn < 1.0 else 0.0
+        has_h = hn > 0.0
+        ux = s * ax + c * hx / hn if has_h else s * ax
+        uy = s * ay + c * hy / hn if has_h else s * ay
+        uz = s * az + c * hz / hn if has_h else s * az
+        good = finite & (has_h | (c < 1e-12))
+        azi = _azimuth(ux, uy)
+        el = _atan2(uz, math.sqrt(ux * ux + uy * uy))
+        quad = (
+            ux * (g00 * ux + g01 * uy + g02 * uz)
+            + uy * (g10 * ux + g11 * uy + g12 * uz)
+            + uz * (g20 * ux + g21 * uy + g22 * uz)
+        )
+        q = ss / quad
+        df[3 * n] = ux if good else np.nan
+        df[3 * n + 1] = uy if good else np.nan
+        df[3 * n + 2] = uz if good else np.nan
+        out_az[n] = azi if good else np.nan
+        out_el[n] = el if good else np.nan
+        out_q[n] = q if good else np.nan
+        out_face[n] = face if finite else np.nan
+        out_up[n] = up if finite else -1
+        flag = (CLIPPED if clipped else 0) | (INCONSISTENT if abs(q - 1.0) > tol else 0)
+        out_flags[n] = flag if good else (DEGENERATE if finite else INVALID)
 
 
 def _simplex_rows(
@@ -834,11 +1048,19 @@ def _compile(fn, parallel):
         fn = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_parallel",
                                 fn.__defaults__, fn.__closure__)
         fn.__qualname__ = fn.__name__
-    return njit(fastmath=FASTMATH, cache=CACHE, parallel=parallel, nogil=True)(fn)
+    # numpy's error model: a division by zero gives inf or NaN, which the kernels check
+    # for, instead of a test and branch before every division (which also kept loops
+    # from compiling to SIMD code)
+    return njit(fastmath=FASTMATH, cache=CACHE, parallel=parallel, nogil=True, error_model="numpy")(fn)
 
 
-_inline = njit(fastmath=FASTMATH, cache=CACHE, inline="always")
+_inline = njit(fastmath=FASTMATH, cache=CACHE, inline="always", error_model="numpy")
 _atan2 = _inline(_atan2)
+_azimuth = _inline(_azimuth)
+_finite4 = _inline(_finite4)
+_dot4 = _inline(_dot4)
+_pick4 = _inline(_pick4)
+_face_coefs = _inline(_face_coefs)
 _row_is_finite = _inline(_row_is_finite)
 _write_direction = _inline(_write_direction)
 _invalidate = _inline(_invalidate)
@@ -852,7 +1074,9 @@ _exact_refine = _inline(_exact_refine)
 
 #: (serial, parallel) builds of each row kernel
 farfield = (_compile(_farfield_rows, False), _compile(_farfield_rows, True))
+farfield4 = (_compile(_farfield4_rows, False), _compile(_farfield4_rows, True))
 simplex = (_compile(_simplex_rows, False), _compile(_simplex_rows, True))
+simplex4 = (_compile(_simplex4_rows, False), _compile(_simplex4_rows, True))
 exact = (_compile(_exact_rows, False), _compile(_exact_rows, True))
 face = (_compile(_face_rows, False), _compile(_face_rows, True))
 profile = (_compile(_profile_rows, False), _compile(_profile_rows, True))

@@ -34,6 +34,13 @@ METHODS: tuple[Method, ...] = get_args(Method)
 
 #: Rows from which the parallel build of a kernel is used.
 PARALLEL_MIN_ROWS = 20_000
+#: Rows from which ``farfield`` and ``simplex`` on four sensors run the kernels written for
+#: SIMD code (solver._kernels._farfield4_rows, _simplex4_rows; about 4x the rows per second).
+#: Smaller batches -- a pipeline's blocks -- keep the row-by-row kernels. Both compute the same
+#: formulas; the compiler orders the sums of the unrolled four-sensor form differently, so the
+#: two agree to round-off (a few ulps of a direction), not to the bit, as the serial and
+#: parallel builds of a kernel never did either.
+SIMD_MIN_ROWS = PARALLEL_MIN_ROWS
 #: Default tolerance on the far-field consistency ratio before a row is flagged.
 CONSISTENCY_TOL = 0.25
 
@@ -246,14 +253,15 @@ def _run(
         out["alt_range_m"] = np.empty(n)
     if n == 0:
         return out
+    simd = m == 4 and n >= SIMD_MIN_ROWS
     if method == "farfield":
-        _pick(K.farfield, n, parallel)(
+        _pick(K.farfield4 if simd else K.farfield, n, parallel)(
             r, prep.pinv, prep.gram, tol, out["direction"], out["azimuth"], out["elevation"], out["consistency"],
             out["flags"],
         )
     elif method == "simplex":
         axes, radii, face_pinv = _prepared_simplex(geometry)
-        _pick(K.simplex, n, parallel)(
+        _pick(K.simplex4 if simd else K.simplex, n, parallel)(
             r, axes, radii, face_pinv, prep.gram, up, tol, out["direction"], out["azimuth"],
             out["elevation"], out["consistency"], out["flags"], out["up_vertex"],
             out["face_elevation"],
