@@ -113,6 +113,49 @@ def _atan2(y, x):
     return math.copysign(r, y)
 
 
+def _atan2_simd(y, x):
+    """_atan2 with one division instead of two, for the SIMD kernels (_farfield4_rows,
+    _simplex4_rows): above tan(pi/8) the reduced argument (a - 1) / (a + 1), a = num / den,
+    is taken as (num - den) / (num + den), which rounds once instead of twice (about 20 % off
+    a far-field row). Held to the same few ulps of numpy.arctan2 as _atan2
+    (tests/test_kernels_atan.py), but not the same bits.
+    """
+    ax = abs(x)
+    ay = abs(y)
+    swap = ay > ax
+    num = ax if swap else ay
+    den = ay if swap else ax
+    big = num > _TAN_PI_8 * den
+    tn = num - den if big else num
+    td = num + den if big else (den if den != 0.0 else 1.0)  # atan2(0, 0) = 0 / 1
+    t = tn / td
+    z = t * t
+    p = _ATAN_P[11]
+    p = p * z + _ATAN_P[10]
+    p = p * z + _ATAN_P[9]
+    p = p * z + _ATAN_P[8]
+    p = p * z + _ATAN_P[7]
+    p = p * z + _ATAN_P[6]
+    p = p * z + _ATAN_P[5]
+    p = p * z + _ATAN_P[4]
+    p = p * z + _ATAN_P[3]
+    p = p * z + _ATAN_P[2]
+    p = p * z + _ATAN_P[1]
+    p = p * z + _ATAN_P[0]
+    r = t + t * z * p
+    r = r + _PI_4 if big else r
+    r = _PI_2 - r if swap else r
+    r = math.pi - r if x < 0.0 else r
+    return math.copysign(r, y)
+
+
+def _azimuth_simd(x, y):
+    """_azimuth with _atan2_simd."""
+    az = _atan2_simd(y, x)
+    az = az + TWO_PI if az < 0.0 else az
+    return az - TWO_PI if az >= TWO_PI else az
+
+
 def _azimuth(x, y):
     """Azimuth of (x, y) in [0, 2 pi), radians."""
     az = _atan2(y, x)
@@ -260,8 +303,8 @@ def _farfield4_rows(r, pinv, gram, tol, out_dir, out_az, out_el, out_q, out_flag
         ux /= norm
         uy /= norm
         uz /= norm
-        az = _azimuth(ux, uy)
-        el = _atan2(uz, math.sqrt(ux * ux + uy * uy))
+        az = _azimuth_simd(ux, uy)
+        el = _atan2_simd(uz, math.sqrt(ux * ux + uy * uy))
         quad = (
             ux * (g00 * ux + g01 * uy + g02 * uz)
             + uy * (g10 * ux + g11 * uy + g12 * uz)
@@ -387,14 +430,14 @@ def _simplex4_rows(
         hz -= along * az
         hn = math.sqrt(hx * hx + hy * hy + hz * hz)
         # Eq. 14 (corrected): magnitude of the angle to the face plane, arccos(1/S).
-        face = _atan2(math.sqrt(1.0 - hn * hn), hn) if hn < 1.0 else 0.0
+        face = _atan2_simd(math.sqrt(1.0 - hn * hn), hn) if hn < 1.0 else 0.0
         has_h = hn > 0.0
         ux = s * ax + c * hx / hn if has_h else s * ax
         uy = s * ay + c * hy / hn if has_h else s * ay
         uz = s * az + c * hz / hn if has_h else s * az
         good = finite & (has_h | (c < 1e-12))
-        azi = _azimuth(ux, uy)
-        el = _atan2(uz, math.sqrt(ux * ux + uy * uy))
+        azi = _azimuth_simd(ux, uy)
+        el = _atan2_simd(uz, math.sqrt(ux * ux + uy * uy))
         quad = (
             ux * (g00 * ux + g01 * uy + g02 * uz)
             + uy * (g10 * ux + g11 * uy + g12 * uz)
@@ -1056,6 +1099,8 @@ def _compile(fn, parallel):
 
 _inline = njit(fastmath=FASTMATH, cache=CACHE, inline="always", error_model="numpy")
 _atan2 = _inline(_atan2)
+_atan2_simd = _inline(_atan2_simd)
+_azimuth_simd = _inline(_azimuth_simd)
 _azimuth = _inline(_azimuth)
 _finite4 = _inline(_finite4)
 _dot4 = _inline(_dot4)

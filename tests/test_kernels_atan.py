@@ -1,4 +1,5 @@
-"""The kernels' inline atan2 against numpy.arctan2 (the reference)."""
+"""The kernels' inline atan2 (and the SIMD kernels' one-division form) against numpy.arctan2
+(the reference)."""
 
 import numpy as np
 import pytest
@@ -16,9 +17,24 @@ def _atan2_array(y, x, out):
         out[i] = K._atan2(y[i], x[i])
 
 
+@njit
+def _atan2_simd_array(y, x, out):
+    for i in range(y.size):
+        out[i] = K._atan2_simd(y[i], x[i])
+
+
+@pytest.fixture(params=["_atan2", "_atan2_simd"], autouse=True)
+def _which(request):
+    global _kernel
+    _kernel = _atan2_array if request.param == "_atan2" else _atan2_simd_array
+
+
+_kernel = _atan2_array
+
+
 def _run(y, x):
     out = np.empty_like(y)
-    _atan2_array(np.ascontiguousarray(y), np.ascontiguousarray(x), out)
+    _kernel(np.ascontiguousarray(y), np.ascontiguousarray(x), out)
     return out
 
 
