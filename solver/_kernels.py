@@ -51,6 +51,9 @@ FAR_FIELD_EXCESS = 0.002
 #: ... and only where it fits better by at least this, in sigma^2 (Akaike's penalty
 #: for the one parameter more, kappa).
 NEAR_LR_MIN = 2.0
+#: Rows of the exact solver that share one set of scratch arrays (and one task of the
+#: parallel build).
+EXACT_CHUNK_ROWS = 256
 _TAN_PI_8 = 0.41421356237309503
 _PI_4 = math.pi / 4.0
 _PI_2 = math.pi / 2.0
@@ -700,8 +703,10 @@ def _exact_refine(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, iters, out):
     cy = uy
     cz = uz
     ck = kappa
+    fresh = False  # out[4:12] holds the model step at (cx, cy, cz, ck)
     for _ in range(iters):
         _exact_model_step(rc, pos, sq, m, cx, cy, cz, ck, fix_kappa, out)
+        fresh = True
         rss0 = out[4]
         if not (rss0 == rss0) or not (out[6] == out[6]) or not (out[9] == out[9]):
             break
@@ -728,7 +733,9 @@ def _exact_refine(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, iters, out):
             lam *= 0.5
         if not moved:
             break
-    _exact_model_step(rc, pos, sq, m, cx, cy, cz, ck, fix_kappa, out)
+        fresh = False
+    if not fresh:  # (where the iteration stopped, not moving, the last step was made here)
+        _exact_model_step(rc, pos, sq, m, cx, cy, cz, ck, fix_kappa, out)
     out[0] = cx
     out[1] = cy
     out[2] = cz
@@ -760,223 +767,226 @@ def _exact_rows(
     scale = 0.0
     for k in range(m):
         scale = max(scale, math.sqrt(sq[k]))
-    for n in prange(nrows):
+    # scratch per chunk of rows, not per row
+    nchunks = (nrows + EXACT_CHUNK_ROWS - 1) // EXACT_CHUNK_ROWS
+    for chunk in prange(nchunks):
         rc = np.empty(m)
         work = np.empty(12)
         best = np.empty(12)
         alt = np.empty(12)
         far = np.empty(12)
         cand = np.empty((3, 12))
-        for i in range(3):
-            out_alt[n, i] = np.nan
-        out_alt_range[n] = np.nan
-        if not _row_is_finite(r, n, m):
-            _invalidate(n, INVALID, out_dir, out_az, out_el, out_q, out_flags)
-            out_range[n] = np.nan
-            continue
-        mean = 0.0
-        for k in range(m):
-            mean += r[n, k]
-        mean /= m
-        amax = 0.0
-        for k in range(m):
-            rc[k] = r[n, k] - mean
-            amax = max(amax, abs(r[n, k]))  # the input as given: its round-off survives centring
-        # far-field start (least squares), used when the closed form has no root
-        fx = 0.0
-        fy = 0.0
-        fz = 0.0
-        for k in range(m):
-            fx -= pinv[0, k] * rc[k]
-            fy -= pinv[1, k] * rc[k]
-            fz -= pinv[2, k] * rc[k]
-        fn = math.sqrt(fx * fx + fy * fy + fz * fz)
-        if not fn > 0.0:
-            _invalidate(n, DEGENERATE, out_dir, out_az, out_el, out_q, out_flags)
-            out_range[n] = np.nan
-            continue
-        fx /= fn
-        fy /= fn
-        fz /= fn
-        # closed form: p = mv + r0 nv, r0 = |p - s_0| a root of a quadratic
-        mx = 0.0
-        my = 0.0
-        mz = 0.0
-        nx = 0.0
-        ny = 0.0
-        nz = 0.0
-        for k in range(1, m):
-            d = rc[k] - rc[0]
-            b = sq[k] - sq[0] - d * d
-            g = 2.0 * d
-            mx += ainv[0, k - 1] * b
-            my += ainv[1, k - 1] * b
-            mz += ainv[2, k - 1] * b
-            nx -= ainv[0, k - 1] * g
-            ny -= ainv[1, k - 1] * g
-            nz -= ainv[2, k - 1] * g
-        wx = mx - pos[0, 0]
-        wy = my - pos[0, 1]
-        wz = mz - pos[0, 2]
-        qa = nx * nx + ny * ny + nz * nz - 1.0
-        qb = wx * nx + wy * ny + wz * nz
-        qc = wx * wx + wy * wy + wz * wz
-        disc = qb * qb - qa * qc
-        x1 = np.nan
-        x2 = np.nan
-        if disc >= 0.0:
-            sd = math.sqrt(disc)
-            t = -(qb + math.copysign(sd, qb))
-            if qa != 0.0:
-                x1 = t / qa
-            if t != 0.0:
-                x2 = qc / t
-        # noise floor of the range differences: the given sigma, or round-off
-        sig = max(sigma[n], EPS * (amax + scale))
-        # Refine from each start: the closed form's admissible roots and the far
-        # field. Keep the converged candidates whose fit is as good as the best one
-        # within the noise; several distinct ones mean the delays do not decide.
-        nc = 0
-        flag = 0
-        have_far = False
-        for start in range(3):
-            if start < 2:
-                x = x1 if start == 0 else x2
-                if not _admissible(x, rc, m):
-                    continue
-                px = mx + x * nx
-                py = my + x * ny
-                pz = mz + x * nz
-                pn = math.sqrt(px * px + py * py + pz * pz)
-                if not pn > 0.0:
-                    continue
-                _exact_refine(rc, pos, sq, m, px / pn, py / pn, pz / pn, 1.0 / pn, False, 12, work)
-            else:
-                # from the far field: finds the far solution when round-off in the
-                # quadratic's leading coefficient has lost it (very distant sources)
-                _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, False, 12, work)
-                if work[3] <= 0.0 or not (work[3] == work[3]):
-                    # beyond infinity is infinity: the far-field fit with kappa = 0
-                    vk = work[5]
-                    _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 6, work)
-                    work[3] = 0.0
-                    for i in range(12):
-                        far[i] = work[i]
-                    have_far = True
-                    work[5] = vk
-            if not (work[0] == work[0]) or not (work[3] == work[3]) or work[3] < 0.0:
-                continue
-            if work[3] > kmax or work[3] < kmin:
-                continue  # nearer than the caller's minimum range, or beyond its maximum
-            if work[4] > 1e4 * m * sig * sig:
-                continue  # did not converge to a solution of the equations
-            dup = False
-            for c in range(nc):
-                if (
-                    abs(work[0] - cand[c, 0]) + abs(work[1] - cand[c, 1]) + abs(work[2] - cand[c, 2])
-                    < 1e-7
-                    and abs(work[3] - cand[c, 3])
-                    <= 1e-6 * max(work[3], cand[c, 3]) + 10.0 * sig * math.sqrt(max(work[5], cand[c, 5]))
-                ):
-                    dup = True
-                    if work[4] < cand[c, 4]:
-                        for i in range(12):
-                            cand[c, i] = work[i]
-            if not dup:
-                for i in range(12):
-                    cand[nc, i] = work[i]
-                nc += 1
-        # The far-field fit (kappa = 0), the hypothesis a near solution is tested against
-        # (already made above when the far-field start ran into kappa = 0).
-        if not have_far:
-            _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 6, far)
-        # Two sources can give the same three independent differences: a property
-        # of four sensors, not of the solver. Of the near solutions (kappa > 0) that fit
-        # as well as the best one within the noise (25 sigma^2, whitened), keep the one
-        # nearer the far-field least-squares direction (the other mostly lies within a
-        # few array sizes of the centroid, or is a twin near a direction where the range
-        # is barely observable); the runner-up is the alternative.
-        rmin = np.inf
-        for c in range(nc):
-            if cand[c, 3] > 0.0:
-                rmin = min(rmin, cand[c, 4])
-        thr = rmin + 25.0 * sig * sig
-        ib = -1
-        ia = -1
-        db = -2.0
-        da = -2.0
-        for c in range(nc):
-            if not cand[c, 3] > 0.0 or cand[c, 4] > thr:
-                continue
-            dot = cand[c, 0] * fx + cand[c, 1] * fy + cand[c, 2] * fz
-            if dot > db:
-                ia = ib
-                da = db
-                ib = c
-                db = dot
-            elif dot > da:
-                ia = c
-                da = dot
-        near = False
-        if ib >= 0 and kmin > 0.0:
-            near = True  # the caller rules out the far field
-        elif ib >= 0:
-            # likelihood ratio of the near solution over the far field, in sigma^2
-            lr = (far[4] - cand[ib, 4]) / (sig * sig)
-            if sigma[n] > 0.0:
-                ddx = cand[ib, 0] - far[0]
-                ddy = cand[ib, 1] - far[1]
-                ddz = cand[ib, 2] - far[2]
-                near = _near_wins(lr, (ddx * ddx + ddy * ddy + ddz * ddz) / (sig * sig * far[11]))
-            else:
-                near = lr > KAPPA_SIGNIFICANCE * KAPPA_SIGNIFICANCE
-        if near:
-            for i in range(12):
-                best[i] = cand[ib, i]
-            if ia >= 0:
-                flag |= AMBIGUOUS
-                for i in range(12):
-                    alt[i] = cand[ia, i]
-            elif kmin == 0.0 and far[4] <= best[4] + 25.0 * sig * sig:
-                flag |= AMBIGUOUS  # the far field fits as well
-                for i in range(12):
-                    alt[i] = far[i]
-        else:
-            # no near solution fits better than the far field by more than the noise
-            # explains: estimating the range would only add its noise to the direction
-            for i in range(12):
-                best[i] = far[i]
-            flag |= FARFIELD_FALLBACK
-            if ib >= 0 and cand[ib, 4] <= far[4] + 25.0 * sig * sig:
-                flag |= AMBIGUOUS
-                for i in range(12):
-                    alt[i] = cand[ib, i]
-        if flag & AMBIGUOUS:
+        for n in range(chunk * EXACT_CHUNK_ROWS, min(nrows, (chunk + 1) * EXACT_CHUNK_ROWS)):
             for i in range(3):
-                out_alt[n, i] = alt[i]
-            out_alt_range[n] = 1.0 / alt[3] if alt[3] > 0.0 else np.inf
-        sx = best[0]
-        sy = best[1]
-        sz = best[2]
-        kappa = best[3]
-        kstd = sig * math.sqrt(best[5]) if best[5] > 0.0 else np.inf
-        if near and kappa > KAPPA_SIGNIFICANCE * kstd:
-            # the inverse range differs from 0 by more than KAPPA_SIGNIFICANCE standard
-            # deviations (of the given noise, or of round-off): report it
-            out_range[n] = 1.0 / kappa
-        else:
-            flag |= NO_RANGE
-            out_range[n] = np.nan
-        if not (sx == sx):
-            _invalidate(n, DEGENERATE, out_dir, out_az, out_el, out_q, out_flags)
-            out_range[n] = np.nan
-            continue
-        _write_direction(sx, sy, sz, n, out_dir, out_az, out_el)
-        q = _consistency(rc, m, sx, sy, sz, gram)
-        out_q[n] = q
-        if abs(q - 1.0) > tol and flag & FARFIELD_FALLBACK:
-            flag |= INCONSISTENT
-        out_flags[n] = flag
+                out_alt[n, i] = np.nan
+            out_alt_range[n] = np.nan
+            if not _row_is_finite(r, n, m):
+                _invalidate(n, INVALID, out_dir, out_az, out_el, out_q, out_flags)
+                out_range[n] = np.nan
+                continue
+            mean = 0.0
+            for k in range(m):
+                mean += r[n, k]
+            mean /= m
+            amax = 0.0
+            for k in range(m):
+                rc[k] = r[n, k] - mean
+                amax = max(amax, abs(r[n, k]))  # the input as given: its round-off survives centring
+            # far-field start (least squares), used when the closed form has no root
+            fx = 0.0
+            fy = 0.0
+            fz = 0.0
+            for k in range(m):
+                fx -= pinv[0, k] * rc[k]
+                fy -= pinv[1, k] * rc[k]
+                fz -= pinv[2, k] * rc[k]
+            fn = math.sqrt(fx * fx + fy * fy + fz * fz)
+            if not fn > 0.0:
+                _invalidate(n, DEGENERATE, out_dir, out_az, out_el, out_q, out_flags)
+                out_range[n] = np.nan
+                continue
+            fx /= fn
+            fy /= fn
+            fz /= fn
+            # closed form: p = mv + r0 nv, r0 = |p - s_0| a root of a quadratic
+            mx = 0.0
+            my = 0.0
+            mz = 0.0
+            nx = 0.0
+            ny = 0.0
+            nz = 0.0
+            for k in range(1, m):
+                d = rc[k] - rc[0]
+                b = sq[k] - sq[0] - d * d
+                g = 2.0 * d
+                mx += ainv[0, k - 1] * b
+                my += ainv[1, k - 1] * b
+                mz += ainv[2, k - 1] * b
+                nx -= ainv[0, k - 1] * g
+                ny -= ainv[1, k - 1] * g
+                nz -= ainv[2, k - 1] * g
+            wx = mx - pos[0, 0]
+            wy = my - pos[0, 1]
+            wz = mz - pos[0, 2]
+            qa = nx * nx + ny * ny + nz * nz - 1.0
+            qb = wx * nx + wy * ny + wz * nz
+            qc = wx * wx + wy * wy + wz * wz
+            disc = qb * qb - qa * qc
+            x1 = np.nan
+            x2 = np.nan
+            if disc >= 0.0:
+                sd = math.sqrt(disc)
+                t = -(qb + math.copysign(sd, qb))
+                if qa != 0.0:
+                    x1 = t / qa
+                if t != 0.0:
+                    x2 = qc / t
+            # noise floor of the range differences: the given sigma, or round-off
+            sig = max(sigma[n], EPS * (amax + scale))
+            # Refine from each start: the closed form's admissible roots and the far
+            # field. Keep the converged candidates whose fit is as good as the best one
+            # within the noise; several distinct ones mean the delays do not decide.
+            nc = 0
+            flag = 0
+            have_far = False
+            for start in range(3):
+                if start < 2:
+                    x = x1 if start == 0 else x2
+                    if not _admissible(x, rc, m):
+                        continue
+                    px = mx + x * nx
+                    py = my + x * ny
+                    pz = mz + x * nz
+                    pn = math.sqrt(px * px + py * py + pz * pz)
+                    if not pn > 0.0:
+                        continue
+                    _exact_refine(rc, pos, sq, m, px / pn, py / pn, pz / pn, 1.0 / pn, False, 12, work)
+                else:
+                    # from the far field: finds the far solution when round-off in the
+                    # quadratic's leading coefficient has lost it (very distant sources)
+                    _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, False, 12, work)
+                    if work[3] <= 0.0 or not (work[3] == work[3]):
+                        # beyond infinity is infinity: the far-field fit with kappa = 0
+                        vk = work[5]
+                        _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 6, work)
+                        work[3] = 0.0
+                        for i in range(12):
+                            far[i] = work[i]
+                        have_far = True
+                        work[5] = vk
+                if not (work[0] == work[0]) or not (work[3] == work[3]) or work[3] < 0.0:
+                    continue
+                if work[3] > kmax or work[3] < kmin:
+                    continue  # nearer than the caller's minimum range, or beyond its maximum
+                if work[4] > 1e4 * m * sig * sig:
+                    continue  # did not converge to a solution of the equations
+                dup = False
+                for c in range(nc):
+                    if (
+                        abs(work[0] - cand[c, 0]) + abs(work[1] - cand[c, 1]) + abs(work[2] - cand[c, 2])
+                        < 1e-7
+                        and abs(work[3] - cand[c, 3])
+                        <= 1e-6 * max(work[3], cand[c, 3]) + 10.0 * sig * math.sqrt(max(work[5], cand[c, 5]))
+                    ):
+                        dup = True
+                        if work[4] < cand[c, 4]:
+                            for i in range(12):
+                                cand[c, i] = work[i]
+                if not dup:
+                    for i in range(12):
+                        cand[nc, i] = work[i]
+                    nc += 1
+            # The far-field fit (kappa = 0), the hypothesis a near solution is tested against
+            # (already made above when the far-field start ran into kappa = 0).
+            if not have_far:
+                _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 6, far)
+            # Two sources can give the same three independent differences: a property
+            # of four sensors, not of the solver. Of the near solutions (kappa > 0) that fit
+            # as well as the best one within the noise (25 sigma^2, whitened), keep the one
+            # nearer the far-field least-squares direction (the other mostly lies within a
+            # few array sizes of the centroid, or is a twin near a direction where the range
+            # is barely observable); the runner-up is the alternative.
+            rmin = np.inf
+            for c in range(nc):
+                if cand[c, 3] > 0.0:
+                    rmin = min(rmin, cand[c, 4])
+            thr = rmin + 25.0 * sig * sig
+            ib = -1
+            ia = -1
+            db = -2.0
+            da = -2.0
+            for c in range(nc):
+                if not cand[c, 3] > 0.0 or cand[c, 4] > thr:
+                    continue
+                dot = cand[c, 0] * fx + cand[c, 1] * fy + cand[c, 2] * fz
+                if dot > db:
+                    ia = ib
+                    da = db
+                    ib = c
+                    db = dot
+                elif dot > da:
+                    ia = c
+                    da = dot
+            near = False
+            if ib >= 0 and kmin > 0.0:
+                near = True  # the caller rules out the far field
+            elif ib >= 0:
+                # likelihood ratio of the near solution over the far field, in sigma^2
+                lr = (far[4] - cand[ib, 4]) / (sig * sig)
+                if sigma[n] > 0.0:
+                    ddx = cand[ib, 0] - far[0]
+                    ddy = cand[ib, 1] - far[1]
+                    ddz = cand[ib, 2] - far[2]
+                    near = _near_wins(lr, (ddx * ddx + ddy * ddy + ddz * ddz) / (sig * sig * far[11]))
+                else:
+                    near = lr > KAPPA_SIGNIFICANCE * KAPPA_SIGNIFICANCE
+            if near:
+                for i in range(12):
+                    best[i] = cand[ib, i]
+                if ia >= 0:
+                    flag |= AMBIGUOUS
+                    for i in range(12):
+                        alt[i] = cand[ia, i]
+                elif kmin == 0.0 and far[4] <= best[4] + 25.0 * sig * sig:
+                    flag |= AMBIGUOUS  # the far field fits as well
+                    for i in range(12):
+                        alt[i] = far[i]
+            else:
+                # no near solution fits better than the far field by more than the noise
+                # explains: estimating the range would only add its noise to the direction
+                for i in range(12):
+                    best[i] = far[i]
+                flag |= FARFIELD_FALLBACK
+                if ib >= 0 and cand[ib, 4] <= far[4] + 25.0 * sig * sig:
+                    flag |= AMBIGUOUS
+                    for i in range(12):
+                        alt[i] = cand[ib, i]
+            if flag & AMBIGUOUS:
+                for i in range(3):
+                    out_alt[n, i] = alt[i]
+                out_alt_range[n] = 1.0 / alt[3] if alt[3] > 0.0 else np.inf
+            sx = best[0]
+            sy = best[1]
+            sz = best[2]
+            kappa = best[3]
+            kstd = sig * math.sqrt(best[5]) if best[5] > 0.0 else np.inf
+            if near and kappa > KAPPA_SIGNIFICANCE * kstd:
+                # the inverse range differs from 0 by more than KAPPA_SIGNIFICANCE standard
+                # deviations (of the given noise, or of round-off): report it
+                out_range[n] = 1.0 / kappa
+            else:
+                flag |= NO_RANGE
+                out_range[n] = np.nan
+            if not (sx == sx):
+                _invalidate(n, DEGENERATE, out_dir, out_az, out_el, out_q, out_flags)
+                out_range[n] = np.nan
+                continue
+            _write_direction(sx, sy, sz, n, out_dir, out_az, out_el)
+            q = _consistency(rc, m, sx, sy, sz, gram)
+            out_q[n] = q
+            if abs(q - 1.0) > tol and flag & FARFIELD_FALLBACK:
+                flag |= INCONSISTENT
+            out_flags[n] = flag
 
 
 def _near_wins(lr, cost):
