@@ -8,8 +8,15 @@ Baselines:
 - a per-row ``numpy.linalg.lstsq`` solve of the far-field equations with an
   unknown offset (the "solve the equations" approach the paper compares with).
 
+Each method's rate is also given as a fraction of the memory copy's, and with the
+bytes a solve reads and writes per row (the input, and the output arrays the public
+call allocates and fills; outputs a method does not compute are constant views that
+take no memory per row): the copy reads and writes the input's 32 bytes.
+
 Run:  python benchmarks/solver_throughput.py [--rows 4000000] [--repeat 3]
-Prints a table and the ratios. Not a test: nothing here asserts.
+(part 4 of ``python -m benchmarks``). Prints a table and the ratios. Not a test:
+nothing here asserts. On a shared machine pin it (``taskset``) and compare
+versions in one run: the absolute figures move with the load.
 """
 
 from __future__ import annotations
@@ -38,7 +45,10 @@ def _best_time(fn, repeat: int) -> float:
 
 
 def numpy_farfield(r: np.ndarray, pinv: np.ndarray, gram: np.ndarray):
-    """Vectorised numpy version of the far-field LS solve, same outputs as the kernel."""
+    """Vectorised numpy version of the far-field LS solve, same outputs as the kernel (no flags).
+
+    What a user would write: whole-array operations, one pass each (about 13 of them,
+    each reading and writing N-row temporaries)."""
     rc = r - r.mean(axis=1, keepdims=True)
     u = -(rc @ pinv.T)
     u /= np.linalg.norm(u, axis=1, keepdims=True)
@@ -56,6 +66,20 @@ def lstsq_rows(r: np.ndarray, positions: np.ndarray) -> np.ndarray:
         x = np.linalg.lstsq(a, r[n], rcond=None)[0]
         out[n] = x[:3] / np.linalg.norm(x[:3])
     return out
+
+
+def bytes_per_row(sol) -> tuple[int, int]:
+    """(read, written) bytes per row of a public solve: the float64 input, and the output
+    arrays that own memory (a broadcast constant, strides 0, takes none)."""
+    n = len(sol)
+    written = 0
+    for name in ("direction", "azimuth", "elevation", "range_m", "consistency", "flags", "up_vertex",
+                 "face_elevation", "azimuth_std", "elevation_std", "range_std_m", "alt_direction",
+                 "alt_range_m"):
+        a = getattr(sol, name)
+        if 0 not in a.strides:
+            written += a.nbytes
+    return 4 * 8, written // n
 
 
 def main(argv=None) -> int:
@@ -84,6 +108,10 @@ def main(argv=None) -> int:
     dst = np.empty_like(r)
     t = _best_time(lambda: np.copyto(dst, r), args.repeat)
     rates["memory copy"] = n / t
+    # the same into a new array, as a solve must return new arrays: their pages are zeroed by
+    # the system on first touch
+    t = _best_time(lambda: r.copy(), args.repeat)
+    rates["memory copy to a new array"] = n / t
     t = _best_time(lambda: numpy_farfield(r, prep.pinv, prep.gram), args.repeat)
     rates["numpy vectorised LS"] = n / t
     m = args.lstsq_rows
@@ -101,12 +129,23 @@ def main(argv=None) -> int:
     got = solver.solve(r[:1000], g, "farfield").direction
     assert np.allclose(ref, got, atol=1e-12), "numpy baseline and solver disagree"
 
+    moved = {}
+    for method in solver.METHODS:
+        moved[method] = bytes_per_row(solver.solve(r[:1000], g, method))
+
     base = rates["numpy vectorised LS"]
     copy = rates["memory copy"]
     print(f"{'case':34} {'solutions/s':>14} {'x numpy LS':>11} {'x copy':>8}")
     for k, v in rates.items():
         print(f"{k:34} {v:14,.0f} {v / base:11.2f} {v / copy:8.3f}")
     lst = rates["numpy lstsq per row"]
+    print()
+    print("bytes per row (public call): memory copy reads 32, writes 32; x copy above is against the "
+          "copy into an existing array")
+    for method, (rd, wr) in moved.items():
+        best = max(v for k, v in rates.items() if k.startswith(method + " "))
+        print(f"{method:8} reads {rd} B, writes {wr} B per row; at its best rate "
+              f"{best * (rd + wr) / 1e9:.2f} GB/s moved (the copy {copy * 64 / 1e9:.2f} GB/s)")
     print()
     for method in solver.METHODS:
         best = max(v for k, v in rates.items() if k.startswith(method + " "))

@@ -54,6 +54,9 @@ NEAR_LR_MIN = 2.0
 #: Rows of the exact solver that share one set of scratch arrays (and one task of the
 #: parallel build).
 EXACT_CHUNK_ROWS = 256
+#: Rows per task of the SIMD kernels' parallel build: input and outputs (82-91 bytes a
+#: row) well within a core's L2 cache.
+SIMD_CHUNK_ROWS = 4096
 _TAN_PI_8 = 0.41421356237309503
 _PI_4 = math.pi / 4.0
 _PI_2 = math.pi / 2.0
@@ -286,7 +289,7 @@ def _farfield4_rows(r, pinv, gram, tol, out_dir, out_az, out_el, out_q, out_flag
     g20 = gram[2, 0]
     g21 = gram[2, 1]
     g22 = gram[2, 2]
-    for n in prange(nrows):
+    for n in range(nrows):  # the parallel build runs chunks of rows (_simd_chunks)
         r0 = rf[4 * n]
         r1 = rf[4 * n + 1]
         r2 = rf[4 * n + 2]
@@ -379,7 +382,7 @@ def _simplex4_rows(
     g00, g01, g02 = gram[0, 0], gram[0, 1], gram[0, 2]
     g10, g11, g12 = gram[1, 0], gram[1, 1], gram[1, 2]
     g20, g21, g22 = gram[2, 0], gram[2, 1], gram[2, 2]
-    for n in prange(nrows):
+    for n in range(nrows):  # the parallel build runs chunks of rows (_simd_chunks)
         r0 = rf[4 * n]
         r1 = rf[4 * n + 1]
         r2 = rf[4 * n + 2]
@@ -411,11 +414,13 @@ def _simplex4_rows(
         c = math.sqrt(1.0 - s * s)
         # Eq. 9-13: bearing in the face plane.
         hx = -_pick4(
-            up, _dot4(f0[0], f0[1], f0[2], f0[3], v0, v1, v2, v3), _dot4(f1[0], f1[1], f1[2], f1[3], v0, v1, v2, v3),
+            up, _dot4(f0[0], f0[1], f0[2], f0[3], v0, v1, v2, v3),
+            _dot4(f1[0], f1[1], f1[2], f1[3], v0, v1, v2, v3),
             _dot4(f2[0], f2[1], f2[2], f2[3], v0, v1, v2, v3), _dot4(f3[0], f3[1], f3[2], f3[3], v0, v1, v2, v3),
         )
         hy = -_pick4(
-            up, _dot4(f0[4], f0[5], f0[6], f0[7], v0, v1, v2, v3), _dot4(f1[4], f1[5], f1[6], f1[7], v0, v1, v2, v3),
+            up, _dot4(f0[4], f0[5], f0[6], f0[7], v0, v1, v2, v3),
+            _dot4(f1[4], f1[5], f1[6], f1[7], v0, v1, v2, v3),
             _dot4(f2[4], f2[5], f2[6], f2[7], v0, v1, v2, v3), _dot4(f3[4], f3[5], f3[6], f3[7], v0, v1, v2, v3),
         )
         hz = -_pick4(
@@ -1093,6 +1098,36 @@ def _profile_rows(r, pos, sq, kappas, start, iters, out_dir, out_rss):
             out_rss[n, j] = work[4]
 
 
+def _farfield4_chunks(r, pinv, gram, tol, out_dir, out_az, out_el, out_q, out_flags):
+    """Parallel build of _farfield4_rows: the serial kernel on chunks of rows, one task each.
+
+    A loop over rows compiles to SIMD code in a function of its own, not as the body of a
+    parallel loop (numba's parallel loops hide the arrays' bounds from the vectoriser).
+    """
+    nrows = r.shape[0]
+    for c in prange((nrows + SIMD_CHUNK_ROWS - 1) // SIMD_CHUNK_ROWS):
+        lo = c * SIMD_CHUNK_ROWS
+        hi = min(nrows, lo + SIMD_CHUNK_ROWS)
+        _farfield4_serial(
+            r[lo:hi], pinv, gram, tol, out_dir[lo:hi], out_az[lo:hi], out_el[lo:hi], out_q[lo:hi], out_flags[lo:hi]
+        )
+
+
+def _simplex4_chunks(
+    r, axes, radii, face_pinv, gram, up_mode, tol, out_dir, out_az, out_el, out_q, out_flags, out_up,
+    out_face,
+):
+    """Parallel build of _simplex4_rows, as _farfield4_chunks."""
+    nrows = r.shape[0]
+    for c in prange((nrows + SIMD_CHUNK_ROWS - 1) // SIMD_CHUNK_ROWS):
+        lo = c * SIMD_CHUNK_ROWS
+        hi = min(nrows, lo + SIMD_CHUNK_ROWS)
+        _simplex4_serial(
+            r[lo:hi], axes, radii, face_pinv, gram, up_mode, tol, out_dir[lo:hi], out_az[lo:hi], out_el[lo:hi],
+            out_q[lo:hi], out_flags[lo:hi], out_up[lo:hi], out_face[lo:hi],
+        )
+
+
 def _compile(fn, parallel):
     if parallel:
         # numba's on-disk cache is keyed by the function's qualified name, not by the
@@ -1129,9 +1164,11 @@ _exact_refine = _inline(_exact_refine)
 
 #: (serial, parallel) builds of each row kernel
 farfield = (_compile(_farfield_rows, False), _compile(_farfield_rows, True))
-farfield4 = (_compile(_farfield4_rows, False), _compile(_farfield4_rows, True))
+_farfield4_serial = _compile(_farfield4_rows, False)
+farfield4 = (_farfield4_serial, _compile(_farfield4_chunks, True))
 simplex = (_compile(_simplex_rows, False), _compile(_simplex_rows, True))
-simplex4 = (_compile(_simplex4_rows, False), _compile(_simplex4_rows, True))
+_simplex4_serial = _compile(_simplex4_rows, False)
+simplex4 = (_simplex4_serial, _compile(_simplex4_chunks, True))
 exact = (_compile(_exact_rows, False), _compile(_exact_rows, True))
 face = (_compile(_face_rows, False), _compile(_face_rows, True))
 profile = (_compile(_profile_rows, False), _compile(_profile_rows, True))
