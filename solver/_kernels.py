@@ -258,8 +258,9 @@ def _finite4(r0, r1, r2, r3):
 def _farfield4_rows(r, pinv, gram, tol, out_dir, out_az, out_el, out_q, out_flags):
     """_farfield_rows for four sensors, written so that the loop over rows compiles to SIMD code.
 
-    Same arithmetic, row by row, as _farfield_rows; the differences are in how it is
-    spelled for the compiler: the four sensors and the constants are unrolled into
+    The same formulas, row by row, as _farfield_rows (to round-off: the compiler orders
+    the unrolled sums differently, and atan2 is _atan2_simd); the differences are in how
+    it is spelled for the compiler: the four sensors and the constants are unrolled into
     scalars, the 2-D arrays are read and written through flat views (so that the
     distance between rows is a constant and the loop has no unknown memory
     dependence), the divisions need no zero check (numpy error model) and the

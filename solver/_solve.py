@@ -36,10 +36,11 @@ METHODS: tuple[Method, ...] = get_args(Method)
 PARALLEL_MIN_ROWS = 20_000
 #: Rows from which ``farfield`` and ``simplex`` on four sensors run the kernels written for
 #: SIMD code (solver._kernels._farfield4_rows, _simplex4_rows; about 4x the rows per second).
-#: Smaller batches -- a pipeline's blocks -- keep the row-by-row kernels. Both compute the same
-#: formulas; the compiler orders the sums of the unrolled four-sensor form differently, so the
-#: two agree to round-off (a few ulps of a direction), not to the bit, as the serial and
-#: parallel builds of a kernel never did either.
+#: Smaller batches -- a pipeline's blocks -- keep the row-by-row kernels, to the bit as before.
+#: Both compute the same formulas, but the compiler orders the sums of the unrolled
+#: four-sensor form differently, so the two agree to round-off (a few ulps of a direction),
+#: not to the bit (the old serial and parallel builds already differed so in the consistency
+#: ratio); tests/test_solver_simd.py holds them together.
 SIMD_MIN_ROWS = PARALLEL_MIN_ROWS
 #: Default tolerance on the far-field consistency ratio before a row is flagged.
 CONSISTENCY_TOL = 0.25
