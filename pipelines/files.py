@@ -14,6 +14,7 @@ from tetraloc.errors import InputError
 
 from .locate import CoreStarter, Estimate, LocateError, LocateOptions
 from .radio import RadioCapture, is_sigmf_path, open_sigmf
+from .wavfile import open_wav
 
 __all__ = ["CaptureInfo", "open_capture", "open_sound_file", "locate_file", "locate_blocks", "PHASE_CAL_OFF_CENTRE"]
 
@@ -57,10 +58,24 @@ def open_sound_file(path: str | os.PathLike, what: str, give: str,
         raise error(f"{what} {p!r} is not a sound file soundfile can read: {exc}") from None
 
 
+#: Read plain WAV (PCM_16/24/32, FLOAT, DOUBLE) with :mod:`.wavfile`; False: soundfile for every file
+#: (for the benchmark's and the tests' comparisons).
+_FAST_WAV = True
+
+
 def open_capture(path: str | os.PathLike):
-    """Open a capture with soundfile; clear errors for missing, empty or unreadable files."""
+    """Open a capture for reading; clear errors for missing, empty or unreadable files.
+
+    A WAV file of :data:`.wavfile.FAST_SUBTYPES` gives a :class:`.wavfile.WavReader` (the data chunk
+    memory-mapped, converted as it is read; the same values as soundfile's), any other file a
+    ``soundfile.SoundFile``. Both have ``samplerate``, ``channels``, ``frames``, ``format``,
+    ``subtype``, ``name``, ``read(frames, dtype, always_2d, fill_value, out)``, ``seek``, ``tell``,
+    ``close`` and the context manager.
+    """
     p = os.fspath(path)
-    f = open_sound_file(p, "capture", "a sound file (WAV, FLAC, ...)", LocateError)
+    f = open_wav(p) if _FAST_WAV else None
+    if f is None:
+        f = open_sound_file(p, "capture", "a sound file (WAV, FLAC, ...)", LocateError)
     if f.frames <= 0:
         f.close()
         raise LocateError(f"capture {p!r} has a header but no samples")

@@ -1,0 +1,67 @@
+"""numba kernels of the WAV reader (:mod:`tetraloc.pipelines.wavfile`). They check nothing.
+
+Each takes the raw little-endian samples of a data chunk, flattened (frame-major, channels
+interleaved as stored), and writes the normalised samples into ``out``, flattened the same
+way, in place. The scales are powers of two, so every value is exactly libsndfile's
+(``soundfile.read(dtype="float64")``): PCM_16 / 2**15, PCM_24 / 2**23 (three bytes unpacked
+here), PCM_32 / 2**31, FLOAT and DOUBLE as stored. No fast-math: the products must round as
+libsndfile's do. One thread, ``nogil``.
+
+Written as plain functions and compiled with ``njit(...)(f)``, so the plain function runs the
+same source under ``NUMBA_DISABLE_JIT=1`` (``f.py_func``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._numba import CACHE, njit
+
+__all__: list[str] = []
+
+_SCALE_16 = 1.0 / 32768.0
+_SCALE_32 = 1.0 / 2147483648.0
+
+
+def _pcm16(src, out):
+    """int16 samples -> out (float64 or float32), / 2**15 (exact in both)."""
+    for i in range(out.size):
+        out[i] = src[i] * _SCALE_16
+
+
+def _pcm24(src, out):
+    """Three little-endian bytes per sample -> out, / 2**23.
+
+    The bytes go to the top of an int32 (the sign comes with the top byte), which is scaled by
+    2**-31: libsndfile's own way, and exact in float64 and float32 (24 significant bits).
+    """
+    for i in range(out.size):
+        j = 3 * i
+        v = np.int32((np.uint32(src[j]) << 8) | (np.uint32(src[j + 1]) << 16) | (np.uint32(src[j + 2]) << 24))
+        out[i] = v * _SCALE_32
+
+
+def _pcm32(src, out):
+    """int32 samples -> out, / 2**31.
+
+    The product is exact in float64; stored into float32 it rounds once, which gives libsndfile's
+    value (it rounds the int to float32 and scales by the power of two).
+    """
+    for i in range(out.size):
+        out[i] = src[i] * _SCALE_32
+
+
+def _copy(src, out):
+    """float32 or float64 samples -> out, as stored (float64 -> float32 rounds to nearest)."""
+    for i in range(out.size):
+        out[i] = src[i]
+
+
+def _compile(fn):
+    return njit(cache=CACHE, nogil=True)(fn)
+
+
+pcm16 = _compile(_pcm16)
+pcm24 = _compile(_pcm24)
+pcm32 = _compile(_pcm32)
+copy = _compile(_copy)
