@@ -40,7 +40,7 @@ FAST_SUBTYPES = ("PCM_16", "PCM_24", "PCM_32", "FLOAT", "DOUBLE")
 #: (format tag, bits per sample) -> subtype.
 _SUBTYPES = {(1, 16): "PCM_16", (1, 24): "PCM_24", (1, 32): "PCM_32", (3, 32): "FLOAT", (3, 64): "DOUBLE"}
 #: The raw sample of each subtype (PCM_24: bytes, three per sample).
-_RAW_DTYPES = {"PCM_16": np.dtype("<i2"), "PCM_24": np.dtype("u1"), "PCM_32": np.dtype("<i4"),
+_RAW_DTYPES: dict[str, np.dtype] = {"PCM_16": np.dtype("<i2"), "PCM_24": np.dtype("u1"), "PCM_32": np.dtype("<i4"),
                "FLOAT": np.dtype("<f4"), "DOUBLE": np.dtype("<f8")}
 _KERNELS = {"PCM_16": _k.pcm16, "PCM_24": _k.pcm24, "PCM_32": _k.pcm32, "FLOAT": _k.copy, "DOUBLE": _k.copy}
 #: The last 14 bytes of KSDATAFORMAT_SUBTYPE_PCM / _IEEE_FLOAT (the first two are the format tag).
@@ -60,14 +60,15 @@ class _Layout:
     subtype: str
     offset: int  # bytes from the start of the file to the first sample
     frames: int  # whole frames in the data chunk and in the file
+    format: str  # "WAV", or "WAVEX" for the EXTENSIBLE header (soundfile's names)
 
 
 def _printable(tag: bytes) -> bool:
     return all(32 <= c < 127 for c in tag)
 
 
-def _parse_fmt(body: bytes) -> tuple[int, int, str] | None:
-    """(channels, samplerate, subtype) of a ``fmt `` chunk this reader takes, else None."""
+def _parse_fmt(body: bytes) -> tuple[int, int, str, str] | None:
+    """(channels, samplerate, subtype, format) of a ``fmt `` chunk this reader takes, else None."""
     if len(body) < 16:
         return None
     tag, channels, rate, _, align, bits = struct.unpack_from("<HHIIHH", body)
@@ -81,7 +82,7 @@ def _parse_fmt(body: bytes) -> tuple[int, int, str] | None:
     subtype = _SUBTYPES.get((tag, bits))
     if subtype is None or not 0 < channels <= _MAX_CHANNELS or rate <= 0 or align != channels * bits // 8:
         return None
-    return channels, rate, subtype
+    return channels, rate, subtype, "WAVEX" if struct.unpack_from("<H", body)[0] == _EXTENSIBLE else "WAV"
 
 
 def _parse(fh: Any, size: int) -> _Layout | None:
@@ -106,9 +107,9 @@ def _parse(fh: Any, size: int) -> _Layout | None:
         if tag == b"data":
             if fmt is None or n == 0:
                 return None
-            channels, rate, subtype = fmt
+            channels, rate, subtype, form = fmt
             block = channels * _RAW_DTYPES[subtype].itemsize * (3 if subtype == "PCM_24" else 1)
-            return _Layout(rate, channels, subtype, body, min(n, size - body) // block)
+            return _Layout(rate, channels, subtype, body, min(n, size - body) // block, form)
         if body + n > size:
             return None
         if tag == b"fmt ":
@@ -125,8 +126,9 @@ class WavReader:
     """A WAV capture read from its memory map, in the part of ``soundfile.SoundFile`` the pipelines use.
 
     Made by :func:`open_wav`. ``samplerate`` (Hz, int), ``channels``, ``frames``, ``format``
-    ("WAV"), ``subtype`` (one of :data:`FAST_SUBTYPES`), ``name`` (the path given), ``read``,
-    ``seek``, ``tell``, ``close`` and the context manager behave like soundfile's, and ``read``
+    ("WAV" or "WAVEX"), ``subtype`` (one of :data:`FAST_SUBTYPES`), ``name`` (the path given), ``read``,
+    ``seek``, ``tell``, ``close`` and the context manager behave like soundfile's (``format`` is
+    "WAVEX" for the EXTENSIBLE header, as soundfile says), and ``read``
     gives the very same values. :meth:`raw` and :func:`convert` give the samples unconverted
     (see the module notes).
 
@@ -134,7 +136,6 @@ class WavReader:
     holds cannot be read (the process gets SIGBUS).
     """
 
-    format = "WAV"
     endian = "FILE"
     mode = "r"
     sections = 1
@@ -145,6 +146,7 @@ class WavReader:
         self.channels = layout.channels
         self.frames = layout.frames
         self.subtype = layout.subtype
+        self.format = layout.format
         self._pos = 0
         self._sf: Any = None
         self._mm: mmap.mmap | None = None
@@ -168,7 +170,7 @@ class WavReader:
     # -- soundfile's interface ----------------------------------------------------------------------
     def __repr__(self) -> str:
         return (f"WavReader({self.name!r}, samplerate={self.samplerate}, channels={self.channels}, "
-                f"format='WAV', subtype={self.subtype!r}, frames={self.frames})")
+                f"format={self.format!r}, subtype={self.subtype!r}, frames={self.frames})")
 
     def __len__(self) -> int:
         return self.frames
@@ -347,9 +349,10 @@ def convert(raw: NDArray, out: NDArray | None = None) -> NDArray:
 def open_wav(path: str | os.PathLike) -> WavReader | None:
     """A :class:`WavReader` of a WAV file of :data:`FAST_SUBTYPES`, else None (read it with soundfile).
 
-    None also for a file that cannot be opened or whose header this module does not take at face
-    value: soundfile then says what is wrong, in its words, as before. Little-endian machines only
-    (None elsewhere).
+    None also for a file that cannot be opened, whose header this module does not take at face
+    value, or that libsndfile refuses or reads otherwise (it opens the file once to check the
+    header figures and the first and last frames): soundfile then reads it, or says what is wrong
+    in its words, as before. Little-endian machines only (None elsewhere).
     """
     p = os.fspath(path)
     if sys.byteorder != "little":
@@ -360,6 +363,35 @@ def open_wav(path: str | os.PathLike) -> WavReader | None:
             layout = _parse(fh, size)
         if layout is None:
             return None
-        return WavReader(p, layout)
+        r = WavReader(p, layout)
     except (OSError, ValueError, struct.error):
         return None
+    if not _soundfile_agrees(r):
+        r.close()
+        return None
+    return r
+
+
+def _soundfile_agrees(r: WavReader, n: int = 16) -> bool:
+    """libsndfile opens the file and finds the same rate, channels, frames, format and subtype, and the
+    same first and last ``n`` frames (so the same data offset).
+
+    libsndfile also judges chunks this module skips (a bad ``PEAK`` chunk after the data makes
+    it refuse the file); what it refuses or reads otherwise stays with it. One header parse and
+    two short reads.
+    """
+    import soundfile as sf
+
+    try:
+        with sf.SoundFile(r.name) as g:
+            if (g.samplerate, g.channels, g.frames, g.format, g.subtype) != (
+                    r.samplerate, r.channels, r.frames, r.format, r.subtype):
+                return False
+            for start in sorted({0, max(0, r.frames - n)}):
+                g.seek(start)
+                want = g.read(n, dtype="float64", always_2d=True)
+                if not np.array_equal(convert(r.raw(start, start + want.shape[0])), want):
+                    return False
+    except (RuntimeError, ValueError, TypeError, OSError):
+        return False
+    return True
