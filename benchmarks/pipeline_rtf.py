@@ -15,13 +15,19 @@ duration (default 2 s and 60 s) into a temporary folder, then located:
   file once so numba caches and imports are loaded, then times one run);
 - ``cli``: ``tetraloc locate CAPTURE --json > /dev/null`` as a subprocess,
   start-up included;
-- ``read only``: soundfile reading the capture in the pipeline's blocks with
-  nothing else (the decoder's ceiling for any pipeline).
+- ``read only``: the reader the pipeline uses (``open_capture``: the memory-mapped
+  WAV reader of ``pipelines.wavfile`` for PCM WAV, soundfile for FLAC) reading the
+  capture in the pipeline's blocks (1 s) into one reused float64 buffer, as
+  ``locate_file`` decodes into the core's buffer, with nothing else (the reader's
+  ceiling for any pipeline);
+- ``soundfile read``: soundfile's own read of the same blocks into the same buffer,
+  beside it; the ratio of the two marginal RTFs is printed for each case.
 
 Each capture is timed as PCM_24 WAV and as FLAC (``--formats``). FLAC decoding of
 the 192 kHz capture alone runs at only ~70-145x real time on one core, so the
-100x floor is judged on WAV (PCM_24 reads at ~250x); FLAC rows show what the
-decoder leaves.
+100x floor is judged on WAV (PCM_24 reads at ~250x with soundfile, several
+thousand times real time with the memory-mapped reader: docs/speed.md section 1);
+FLAC rows show what the decoder leaves.
 
 Every process runs on one core: ``os.sched_setaffinity(0, {0})`` and
 NUMBA/OMP/MKL/OPENBLAS threads = 1. RTF = audio seconds / wall seconds;
@@ -106,22 +112,31 @@ def _run_timed(cmd: list[str], stdout=subprocess.DEVNULL) -> tuple[float, float,
 # -- worker (a fresh process per measurement, so ru_maxrss is its own) -----------------------
 def worker(kind: str, case: str, path: str, warm: str) -> None:
     _one_core()
-    import numpy as np  # noqa: F401  (after the thread settings)
+    import numpy as np  # after the thread settings
     import soundfile as sf
 
     c = CASES[case.split("/")[0]]
-    if kind == "read":
-        with sf.SoundFile(path) as f:
+    if kind in ("read", "sfread"):
+        from tetraloc.pipelines.files import open_capture
+
+        def opener(p):
+            return open_capture(p) if kind == "read" else sf.SoundFile(p)
+
+        with opener(warm) as f:  # imports, the numba cache of the conversion kernels
+            f.read(1000, dtype="float64", always_2d=True)
+        with opener(path) as f:
             n = int(round(f.samplerate))  # locate_file's default read_block_s = 1
+            buf = np.empty((n, f.channels))  # one buffer, as the core's: no fresh pages per block
             t0 = time.perf_counter()
             frames = 0
             while True:
-                b = f.read(n, dtype="float64", always_2d=True)
+                b = f.read(n, dtype="float64", always_2d=True, out=buf)
                 if b.shape[0] == 0:
                     break
                 frames += b.shape[0]
             wall = time.perf_counter() - t0
-        out = {"wall_s": wall, "estimates": 0, "ok": 0, "frames": frames}
+            reader = type(f).__name__
+        out = {"wall_s": wall, "estimates": 0, "ok": 0, "frames": frames, "reader": reader}
     else:
         from tetraloc import solver
         from tetraloc.pipelines.files import locate_file
@@ -227,7 +242,7 @@ def main(argv=None) -> int:
         rows = []
         for case in cases:
             warm = files[case, args.short_s]
-            for kind in ("read", "api", "cli"):
+            for kind in ("read", "sfread", "api", "cli"):
                 if kind == "cli" and args.no_cli:
                     continue
                 res = {}
@@ -246,7 +261,8 @@ def main(argv=None) -> int:
                     res[d] = best
                 rows.append((case, kind, res))
 
-        label = {"read": "read only", "api": "locate_file", "cli": "tetraloc locate --json"}
+        label = {"read": "read only", "sfread": "soundfile read", "api": "locate_file",
+                 "cli": "tetraloc locate --json"}
         print(f"{'case':12} {'interface':23} {'audio s':>8} {'wall s':>8} {'RTF':>8} {'marginal RTF':>13} "
               f"{'x floor':>8} {'peak MB':>8}  estimates")
         for case, kind, res in rows:
@@ -255,7 +271,8 @@ def main(argv=None) -> int:
             marg = (args.long_s - args.short_s) / dt if dt > 0 else float("inf")
             for d in durations:
                 r = res[d]
-                what = r.get("note") or (f"{r['ok']} of {r['estimates']} located" if kind == "api" else "")
+                what = r.get("note") or (f"{r['ok']} of {r['estimates']} located" if kind == "api" else
+                                         r.get("reader", ""))
                 m = f"{marg:13.1f}" if d == args.long_s else f"{'':13}"
                 x = f"{marg / FLOOR_RTF:8.2f}" if d == args.long_s else f"{'':8}"
                 print(f"{case:12} {label[kind]:23} {d:8g} {r['wall_s']:8.3f} {d / r['wall_s']:8.1f} {m} {x} "
@@ -263,8 +280,16 @@ def main(argv=None) -> int:
         print(f"\nfloor: marginal RTF >= {FLOOR_RTF:g}x real time on one core; 'x floor' = marginal RTF / "
               f"{FLOOR_RTF:g}. Peak MB: ru_maxrss of the process (bounded memory: {args.long_s:g} s ~ "
               f"{args.short_s:g} s).")
+        def marginal(res):
+            return (args.long_s - args.short_s) / max(res[args.long_s]["wall_s"] - res[args.short_s]["wall_s"], 1e-12)
+
         for case, kind, res in rows:
             if kind == "read":
+                sfr = next(r for c, k, r in rows if c == case and k == "sfread")
+                print(f"{case:12} {'read only':23} reader / soundfile: {marginal(res) / marginal(sfr):5.1f}x "
+                      f"(marginal RTF {marginal(res):.0f} vs {marginal(sfr):.0f}; {res[args.long_s]['reader']})")
+        for case, kind, res in rows:
+            if kind in ("read", "sfread"):
                 continue
             rd = next(r for c, k, r in rows if c == case and k == "read")
             t_read = rd[args.long_s]["wall_s"] - rd[args.short_s]["wall_s"]

@@ -49,6 +49,8 @@ _EXTENSIBLE = 0xFFFE
 #: libsndfile's SF_MAX_CHANNELS.
 _MAX_CHANNELS = 1024
 _OUT_DTYPES = ("float64", "float32")
+#: madvise advice that unmaps pages read (Unix; None where mmap has no madvise).
+_DONTNEED = getattr(mmap, "MADV_DONTNEED", None) if hasattr(mmap.mmap, "madvise") else None
 
 
 @dataclass(frozen=True)
@@ -61,6 +63,10 @@ class _Layout:
     offset: int  # bytes from the start of the file to the first sample
     frames: int  # whole frames in the data chunk and in the file
     format: str  # "WAV", or "WAVEX" for the EXTENSIBLE header (soundfile's names)
+
+
+def _frame_bytes(subtype: str, channels: int) -> int:
+    return channels * _RAW_DTYPES[subtype].itemsize * (3 if subtype == "PCM_24" else 1)
 
 
 def _printable(tag: bytes) -> bool:
@@ -108,8 +114,7 @@ def _parse(fh: Any, size: int) -> _Layout | None:
             if fmt is None or n == 0:
                 return None
             channels, rate, subtype, form = fmt
-            block = channels * _RAW_DTYPES[subtype].itemsize * (3 if subtype == "PCM_24" else 1)
-            return _Layout(rate, channels, subtype, body, min(n, size - body) // block, form)
+            return _Layout(rate, channels, subtype, body, min(n, size - body) // _frame_bytes(subtype, channels), form)
         if body + n > size:
             return None
         if tag == b"fmt ":
@@ -150,6 +155,8 @@ class WavReader:
         self._pos = 0
         self._sf: Any = None
         self._mm: mmap.mmap | None = None
+        self._offset = layout.offset
+        self._block = _frame_bytes(layout.subtype, layout.channels)
         self.closed = False
         dt = _RAW_DTYPES[layout.subtype]
         shape: tuple[int, ...] = (layout.frames, layout.channels) + ((3,) if layout.subtype == "PCM_24" else ())
@@ -245,6 +252,7 @@ class WavReader:
             n = len(out) if frames < 0 or frames > len(out) else int(frames)
         got = min(n, left)
         convert(self._data[self._pos:self._pos + got], out[:got])
+        self._release(self._pos, self._pos + got)
         self._pos += got
         if len(out) > got:
             if fill_value is None:
@@ -294,6 +302,20 @@ class WavReader:
     def _check_open(self) -> None:
         if self.closed:
             raise RuntimeError("I/O operation on closed file")
+
+    def _release(self, start: int, stop: int) -> None:
+        """Unmap the whole pages of frames start:stop, which have been read (the file's pages stay in the page cache).
+
+        Without it the process's resident size grows by the file's size as it is read (clean
+        pages the kernel may take back, but counted as the process's). A view from :meth:`raw`
+        of those frames stays valid: its pages come back from the file when it is touched.
+        """
+        if self._mm is None or _DONTNEED is None:
+            return
+        a = (self._offset + start * self._block) // mmap.PAGESIZE * mmap.PAGESIZE
+        b = (self._offset + stop * self._block) // mmap.PAGESIZE * mmap.PAGESIZE
+        if b > a:
+            self._mm.madvise(_DONTNEED, a, b - a)
 
     def _read_soundfile(self, frames, dtype, always_2d, fill_value, out) -> NDArray:
         """soundfile's read at this position (integer dtypes, or a dtype soundfile rejects in its words)."""

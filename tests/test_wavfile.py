@@ -352,6 +352,22 @@ def test_raw_frames_and_convert(tmp_path, subtype):
         convert(np.zeros((3, 4, 2), dtype=np.uint8))
 
 
+def test_pages_read_are_unmapped_and_come_back_when_touched(tmp_path):
+    """read() gives the pages it has read back to the kernel (bounded resident memory); a view of raw
+    samples taken before still reads the file's values."""
+    p = str(tmp_path / "big.wav")
+    sf.write(p, _signal(20_000, 4, seed=8), 48_000, subtype="PCM_24")
+    want = sf.read(p, always_2d=True)[0]
+    with open_wav(p) as r:
+        v = r.raw()
+        before = convert(v[:5000]).copy()
+        for _ in range(7):
+            r.read(3001, out=np.empty((3001, 4)))
+        assert np.array_equal(convert(v), want) and np.array_equal(before, want[:5000])
+        r.seek(0)
+        assert np.array_equal(r.read(always_2d=True), want)
+
+
 def test_close_releases_and_a_held_raw_view_stays_valid(tmp_path):
     p = str(tmp_path / "c.wav")
     sf.write(p, _signal(30, 4), 8000, subtype="PCM_16")
