@@ -6,12 +6,16 @@ layouts -- RIFF/WAVE, ``fmt `` tag PCM (1), IEEE float (3) or EXTENSIBLE (0xFFFE
 or float sub-format, 16, 24 or 32-bit PCM, 32 or 64-bit float -- :func:`open_wav` maps the data
 chunk and :class:`WavReader` converts it with a numba kernel straight into the caller's array
 (PCM_24 unpacked in the kernel). Every other file (RF64, W64, RIFX, 8-bit, A-law, ADPCM, FLAC,
-a header this module does not take at face value) gets None, and the caller uses soundfile as
-before (:func:`tetraloc.pipelines.open_capture` does).
+a header this module does not take at face value, a file libsndfile refuses or reads
+otherwise) gets None, and the caller uses soundfile as before
+(:func:`tetraloc.pipelines.open_capture` does). libsndfile opens each file once to confirm
+the header figures and the first and last frames (it judges chunks this module skips).
 
 The values are libsndfile's to the bit: PCM is scaled by powers of two (2**-15, 2**-23,
 2**-31), float is copied. A data chunk that claims more bytes than the file holds (a capture
-cut short) gives the whole frames that are there, as libsndfile does.
+cut short) gives the whole frames that are there, as libsndfile does. Only the frames read are
+converted, and their pages are unmapped once read, so the resident size stays bounded. How
+fast: docs/speed.md section 1.
 
 :meth:`WavReader.raw` and :func:`convert` are for a later step of a pipeline that works on raw
 samples first -- e.g. pulse energy on the integers to find the pings -- and converts only the
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import stat
 import struct
 import sys
 from dataclasses import dataclass
@@ -40,8 +45,8 @@ FAST_SUBTYPES = ("PCM_16", "PCM_24", "PCM_32", "FLOAT", "DOUBLE")
 #: (format tag, bits per sample) -> subtype.
 _SUBTYPES = {(1, 16): "PCM_16", (1, 24): "PCM_24", (1, 32): "PCM_32", (3, 32): "FLOAT", (3, 64): "DOUBLE"}
 #: The raw sample of each subtype (PCM_24: bytes, three per sample).
-_RAW_DTYPES: dict[str, np.dtype] = {"PCM_16": np.dtype("<i2"), "PCM_24": np.dtype("u1"), "PCM_32": np.dtype("<i4"),
-               "FLOAT": np.dtype("<f4"), "DOUBLE": np.dtype("<f8")}
+_RAW_DTYPES: dict[str, np.dtype] = {"PCM_16": np.dtype("<i2"), "PCM_24": np.dtype("u1"),
+                                    "PCM_32": np.dtype("<i4"), "FLOAT": np.dtype("<f4"), "DOUBLE": np.dtype("<f8")}
 _KERNELS = {"PCM_16": _k.pcm16, "PCM_24": _k.pcm24, "PCM_32": _k.pcm32, "FLOAT": _k.copy, "DOUBLE": _k.copy}
 #: The last 14 bytes of KSDATAFORMAT_SUBTYPE_PCM / _IEEE_FLOAT (the first two are the format tag).
 _GUID_TAIL = bytes.fromhex("000000001000800000aa00389b71")
@@ -380,9 +385,10 @@ def open_wav(path: str | os.PathLike) -> WavReader | None:
     if sys.byteorder != "little":
         return None
     try:
+        if not stat.S_ISREG(os.stat(p).st_mode):  # a pipe or a device: not mapped, and not opened here
+            return None
         with open(p, "rb") as fh:
-            size = os.fstat(fh.fileno()).st_size
-            layout = _parse(fh, size)
+            layout = _parse(fh, os.fstat(fh.fileno()).st_size)
         if layout is None:
             return None
         r = WavReader(p, layout)

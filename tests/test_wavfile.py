@@ -10,6 +10,7 @@ stay with soundfile; raw samples and ``convert``; a Hypothesis property over bui
 from __future__ import annotations
 
 import math
+import os
 import struct
 
 import numpy as np
@@ -459,3 +460,11 @@ def test_locate_file_gives_the_same_estimates_with_either_reader(tmp_path):
 def test_public_names():
     assert set(wavfile.__all__) == {"FAST_SUBTYPES", "WavReader", "open_wav", "convert"}
     assert wavfile.FAST_SUBTYPES == SUBTYPES
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no named pipes here")
+def test_a_pipe_is_left_to_soundfile(tmp_path):
+    """Not opened (a read would take the header from the stream soundfile then reads)."""
+    fifo = tmp_path / "fifo.wav"
+    os.mkfifo(fifo)
+    assert open_wav(fifo) is None
