@@ -21,7 +21,8 @@ duration (default 2 s and 60 s) into a temporary folder, then located:
   ``locate_file`` decodes into the core's buffer, with nothing else (the reader's
   ceiling for any pipeline);
 - ``soundfile read``: soundfile's own read of the same blocks into the same buffer,
-  beside it; the ratio of the two marginal RTFs is printed for each case.
+  beside it; the ratio of the two marginal RTFs is printed for each case, by wall
+  time and by the process's CPU time (which a loaded machine disturbs less).
 
 Each capture is timed as PCM_24 WAV and as FLAC (``--formats``). FLAC decoding of
 the 192 kHz capture alone runs at only ~70-145x real time on one core, so the
@@ -127,16 +128,16 @@ def worker(kind: str, case: str, path: str, warm: str) -> None:
         with opener(path) as f:
             n = int(round(f.samplerate))  # locate_file's default read_block_s = 1
             buf = np.empty((n, f.channels))  # one buffer, as the core's: no fresh pages per block
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             frames = 0
             while True:
                 b = f.read(n, dtype="float64", always_2d=True, out=buf)
                 if b.shape[0] == 0:
                     break
                 frames += b.shape[0]
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             reader = type(f).__name__
-        out = {"wall_s": wall, "estimates": 0, "ok": 0, "frames": frames, "reader": reader}
+        out = {"wall_s": wall, "cpu_s": cpu, "estimates": 0, "ok": 0, "frames": frames, "reader": reader}
     else:
         from tetraloc import solver
         from tetraloc.pipelines.files import locate_file
@@ -280,14 +281,16 @@ def main(argv=None) -> int:
         print(f"\nfloor: marginal RTF >= {FLOOR_RTF:g}x real time on one core; 'x floor' = marginal RTF / "
               f"{FLOOR_RTF:g}. Peak MB: ru_maxrss of the process (bounded memory: {args.long_s:g} s ~ "
               f"{args.short_s:g} s).")
-        def marginal(res):
-            return (args.long_s - args.short_s) / max(res[args.long_s]["wall_s"] - res[args.short_s]["wall_s"], 1e-12)
+        def marginal(res, key="wall_s"):
+            return (args.long_s - args.short_s) / max(res[args.long_s][key] - res[args.short_s][key], 1e-12)
 
         for case, kind, res in rows:
             if kind == "read":
                 sfr = next(r for c, k, r in rows if c == case and k == "sfread")
                 print(f"{case:12} {'read only':23} reader / soundfile: {marginal(res) / marginal(sfr):5.1f}x "
-                      f"(marginal RTF {marginal(res):.0f} vs {marginal(sfr):.0f}; {res[args.long_s]['reader']})")
+                      f"(marginal RTF {marginal(res):.0f} vs {marginal(sfr):.0f}; {res[args.long_s]['reader']}); "
+                      f"by CPU time {marginal(res, 'cpu_s') / marginal(sfr, 'cpu_s'):5.1f}x "
+                      f"({marginal(res, 'cpu_s'):.0f} vs {marginal(sfr, 'cpu_s'):.0f})")
         for case, kind, res in rows:
             if kind in ("read", "sfread"):
                 continue
