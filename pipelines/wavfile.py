@@ -418,7 +418,7 @@ def _soundfile_agrees(r: WavReader, n: int = 16) -> bool:
             for start in sorted({0, max(0, r.frames - n)}):
                 g.seek(start)
                 want = g.read(n, dtype="float64", always_2d=True)
-                if not np.array_equal(convert(r.raw(start, start + want.shape[0])), want):
+                if not np.array_equal(convert(r.raw(start, start + want.shape[0])), want, equal_nan=True):
                     return False
     except (RuntimeError, ValueError, TypeError, OSError):
         return False

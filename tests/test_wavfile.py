@@ -192,6 +192,17 @@ def test_chunks_before_and_after_data_odd_sizes_and_the_extensible_header(tmp_pa
         assert np.array_equal(_same_as_soundfile(p), want), k
 
 
+def test_non_finite_floats_at_the_ends_are_read_as_stored(tmp_path):
+    p = str(tmp_path / "nan.wav")
+    x = _signal(40, 4)
+    x[0, 1], x[-1, 2], x[20, 0] = np.nan, np.inf, -np.inf
+    sf.write(p, x, 8000, subtype="FLOAT")
+    with open_wav(p) as r:  # libsndfile's check of the first and last frames takes NaN as NaN
+        got = r.read(always_2d=True)
+    assert np.array_equal(got, sf.read(p, always_2d=True)[0], equal_nan=True)
+    assert np.isnan(got[0, 1]) and got[-1, 2] == np.inf and got[20, 0] == -np.inf
+
+
 def test_soundfile_extensible_files(tmp_path):
     for subtype in SUBTYPES:
         p = str(tmp_path / f"{subtype}.wav")
