@@ -403,7 +403,7 @@ def test_kernels_are_their_plain_python_sources():
                       (_wavkernels.pcm32, rng.integers(-2**31, 2**31, 40).astype(np.int32)),
                       (_wavkernels.copy, rng.normal(size=40).astype(np.float32))]:
         for dt in (np.float64, np.float32):
-            a, b = np.empty(20 if kern is _wavkernels.pcm24 else 40, dtype=dt), None
+            a = np.empty(20 if kern is _wavkernels.pcm24 else 40, dtype=dt)
             b = np.empty_like(a)
             kern(src, a)
             kern.py_func(src, b)
