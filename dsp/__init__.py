@@ -43,7 +43,7 @@ Broadband   :func:`pair_delays` -- GCC (PHAT, SCOT, Roth, HT, none) on all
             a block's signal is); a plan can choose four channels' pair peaks
             jointly (reverberant rooms).
 Narrowband  :func:`pinger_delays` -- carrier phase on the leading edge with
-            whole-cycle resolution; its steps :func:`baseband`,
+            whole-cycle resolution; its steps :func:`pinger_gate`, :func:`baseband`,
             :func:`estimate_carrier_hz`, :func:`phase_pair_delays`,
             :func:`leading_edge_times`, :func:`resolve_cycles` (also for radio
             carrier phases, :func:`channel_phase_delays`, with an optional
@@ -115,6 +115,7 @@ from .phase import (
     leading_edge_times,
     phase_pair_delays,
     pinger_delays,
+    pinger_gate,
     resolve_cycles,
 )
 
@@ -177,6 +178,7 @@ __all__ = [
     "resolve_cycles",
     "PingerDelays",
     "pinger_delays",
+    "pinger_gate",
     # fusion
     "FusedDelays",
     "fuse_pair_delays",

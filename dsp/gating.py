@@ -336,7 +336,9 @@ def detect_block_onsets(
     start_i = int(start)
     med = env.copy()
     if b >= 3:
-        med[1:-1] = np.median(np.stack([env[:-2], env[1:-1], env[2:]]), axis=0)
+        # the median of three, np.median's value (NaN where one is NaN) without its sort
+        lo3, hi3 = np.minimum(env[:-2], env[1:-1]), np.maximum(env[:-2], env[1:-1])
+        np.maximum(lo3, np.minimum(hi3, env[2:]), out=med[1:-1])
     if noise_power is None:
         noise0 = max(float(np.percentile(med[start_i:], float(noise_percentile))), 1e-300) if b > start_i else 1e-300
     else:

@@ -25,6 +25,8 @@ consistency moves); ``refine_carrier`` estimates it from the data.
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,7 +43,7 @@ from .._validate import (
     check_window,
 )
 from .filters import _design
-from .fusion import FusedDelays, fuse_pair_delays
+from .fusion import FusedDelays, _fuse_complete, fuse_pair_delays
 from .gating import gate_window
 from .crosscorr import channel_pairs
 
@@ -55,6 +57,7 @@ __all__ = [
     "resolve_cycles",
     "PingerDelays",
     "pinger_delays",
+    "pinger_gate",
 ]
 
 #: Percentile of |b|^2 taken as each channel's noise floor in the gate search.
@@ -97,6 +100,12 @@ def baseband(
     ndarray of complex128, shape (n_samples, n_channels)
     """
     x = check_block(block, min_samples=2)
+    fs, f0, bw = _check_mixing(fs_hz, carrier_hz, bandwidth_hz)
+    return _baseband(x, fs, f0, bw, int(order))
+
+
+def _check_mixing(fs_hz, carrier_hz, bandwidth_hz) -> tuple[float, float, float]:
+    """:func:`baseband`'s checks of the rate, the carrier and the bandwidth."""
     fs = check_fs(fs_hz)
     f0 = check_positive(carrier_hz, "carrier_hz", "Hz")
     bw = check_positive(bandwidth_hz, "bandwidth_hz", "Hz")
@@ -107,15 +116,30 @@ def baseband(
             f"bandwidth_hz = {bw:g} Hz is too wide for a carrier at {f0:g} Hz sampled at {fs:g} Hz; "
             f"keep it below {2 * min(f0, fs / 2 - f0):g} Hz"
         )
-    n = np.arange(x.shape[0])
-    mix = 2.0 * np.exp(-2j * np.pi * (f0 / fs) * n)
+    return fs, f0, bw
+
+
+@functools.lru_cache(maxsize=8)
+def _mixer(n: int, f0: float, fs: float) -> tuple[NDArray, NDArray]:
+    """Real and imaginary parts of ``2 exp(-j 2 pi f0 / fs n)``, n = 0..n-1 (read-only; a pipeline
+    mixes every ping of a capture with the same carrier and length)."""
+    mix = 2.0 * np.exp(-2j * np.pi * (f0 / fs) * np.arange(n))
+    re, im = np.ascontiguousarray(mix.real)[:, None], np.ascontiguousarray(mix.imag)[:, None]
+    re.flags.writeable = False
+    im.flags.writeable = False
+    return re, im
+
+
+def _baseband(x: NDArray, fs: float, f0: float, bw: float, order: int = 4) -> NDArray[np.complex128]:
+    """:func:`baseband` of a checked block (C-contiguous float64) and checked parameters."""
+    re, im = _mixer(x.shape[0], f0, fs)
     m = x.shape[1]
     # real and imaginary parts side by side: one pass of the numba forward-backward filter
     # (scipy.signal.sosfiltfilt's arithmetic) with the design cached per (fs, cut-off, order)
     y = np.empty((x.shape[0], 2 * m))
-    y[:, :m] = x * mix.real[:, None]
-    y[:, m:] = x * mix.imag[:, None]
-    sos, zi, _ = _design(fs, None, bw / 2, int(order))
+    np.multiply(x, re, out=y[:, :m])
+    np.multiply(x, im, out=y[:, m:])
+    sos, zi, _ = _design(fs, None, bw / 2, order)
     padlen = min(3 * (2 * len(sos) + 1), x.shape[0] - 1)
     ext = np.empty((x.shape[0] + 2 * padlen, 2 * m))
     out = np.empty_like(y)
@@ -147,6 +171,11 @@ def estimate_carrier_hz(
     fs = check_fs(fs_hz)
     f0 = check_positive(carrier_hz, "carrier_hz", "Hz")
     s, e = check_window(start, stop, b.shape[0])
+    return _carrier(b, fs, f0, s, e)
+
+
+def _carrier(b: NDArray, fs: float, f0: float, s: int, e: int) -> float:
+    """:func:`estimate_carrier_hz` of checked arguments."""
     seg = b[s:e]
     z = np.sum(seg[1:] * np.conj(seg[:-1]))
     return f0 + fs * float(np.angle(z)) / (2.0 * np.pi)
@@ -181,12 +210,27 @@ def phase_pair_delays(
     b = _check_bb(bb)
     f = check_positive(carrier_hz, "carrier_hz", "Hz")
     s, e = check_window(start, stop, b.shape[0])
+    return _phase_pairs(b, f, s, e)
+
+
+@functools.lru_cache(maxsize=16)
+def _pair_columns(m: int) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
+    """``channel_pairs(m)`` and its first and second columns (read-only, computed once per m)."""
+    pr = channel_pairs(m)
+    i, j = np.ascontiguousarray(pr[:, 0]), np.ascontiguousarray(pr[:, 1])
+    for v in (pr, i, j):
+        v.flags.writeable = False
+    return pr, i, j
+
+
+def _phase_pairs(b: NDArray, f: float, s: int, e: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`phase_pair_delays` of checked arguments."""
     seg = b[s:e]
-    pr = channel_pairs(b.shape[1])
-    z = np.sum(seg[:, pr[:, 0]] * np.conj(seg[:, pr[:, 1]]), axis=0)
+    _, pi, pj = _pair_columns(b.shape[1])
+    z = np.sum(seg[:, pi] * np.conj(seg[:, pj]), axis=0)
     pw = np.sum(np.abs(seg) ** 2, axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        coh = np.abs(z) / np.sqrt(pw[pr[:, 0]] * pw[pr[:, 1]])
+        coh = np.abs(z) / np.sqrt(pw[pi] * pw[pj])
     period = 1.0 / f
     return _wrap(-np.angle(z) / (2.0 * np.pi * f), period), np.nan_to_num(coh)
 
@@ -220,14 +264,13 @@ def channel_phase_delays(wrapped_pair_s: ArrayLike, n_channels: int, period_s: f
 
 def _consistent_channel_phases(wrapped_pair_s, m, period):
     """Per-channel delays modulo the period from wrapped pair delays (channel 0 reference)."""
-    pr = channel_pairs(m)
-    idx = {tuple(p): n for n, p in enumerate(pr.tolist())}
+    _, pi, pj = _pair_columns(m)
     f = np.zeros(m)
-    for k in range(1, m):
-        f[k] = -wrapped_pair_s[idx[(0, k)]]
-    unwrapped = f[pr[:, 0]] - f[pr[:, 1]] + _wrap(
-        wrapped_pair_s - (f[pr[:, 0]] - f[pr[:, 1]]), period
-    )
+    f[1:] = -wrapped_pair_s[: m - 1]  # pairs (0, k) come first, in k order
+    fd = f[pi] - f[pj]
+    unwrapped = fd + _wrap(wrapped_pair_s - fd, period)
+    if np.isfinite(unwrapped).all():  # fuse_pair_delays's complete, equally weighted case
+        return _fuse_complete(unwrapped, m)
     return fuse_pair_delays(unwrapped)
 
 
@@ -262,12 +305,36 @@ def leading_edge_times(
     s, e = check_window(start, stop, b.shape[0])
     if not 0.0 < float(fraction) < 1.0:
         raise InputError(f"fraction must be in (0, 1); got {fraction!r}")
+    return _edges(b, s, e, float(fraction), plateau_from)
+
+
+def _edges(b: NDArray, s: int, e: int, fraction: float, plateau_from: int | None) -> NDArray[np.float64]:
+    """:func:`leading_edge_times` of checked arguments."""
     mag = np.abs(b)
     p0 = s if plateau_from is None else min(max(int(plateau_from), s), e - 1)
-    plateau = np.percentile(mag[p0:e], 90.0, axis=0)
+    plateau = _percentile0(mag[p0:e], 90.0)
     out = np.empty(b.shape[1])
-    K.first_crossings(np.ascontiguousarray(mag), float(fraction) * plateau, s, e, out)
+    K.first_crossings(mag, fraction * plateau, s, e, out)
     return out
+
+
+def _percentile0(a: NDArray[np.float64], q: float) -> NDArray[np.float64]:
+    """``numpy.percentile(a, q, axis=0)`` (method "linear") of a 2-D float array, the same
+    values with fewer calls: the two order statistics either side of ``(n - 1) q / 100`` from
+    one partition, combined by numpy's own interpolation rule. NaN: numpy's."""
+    n = a.shape[0]
+    qq = q / 100.0
+    vi = (n - 1) * qq
+    lo = int(np.floor(vi))
+    if n < 2 or lo >= n - 1 or lo < 0:
+        return np.percentile(a, q, axis=0)
+    part = np.partition(a, (lo, lo + 1), axis=0)
+    if np.isnan(part[lo + 1:]).any():  # NaN sorts last: numpy gives NaN there
+        return np.percentile(a, q, axis=0)
+    lower, upper = part[lo], part[lo + 1]
+    t = vi - lo
+    d = upper - lower
+    return upper - d * (1 - t) if t >= 0.5 else lower + d * t
 
 
 @dataclass(frozen=True)
@@ -409,9 +476,27 @@ def resolve_cycles(
             raise InputError("prior_direction needs prior_sigma_rad (radians), how far the direction may be from it")
         prior_u = prior_u / nu
         w_prior = 1.0 / check_positive(prior_sigma_rad, "prior_sigma_rad", "rad") ** 2
+    return _resolve(fine, coarse, f, p, c, sig_c, sig_q, q_ref, mg, prior_u, w_prior, max_vectors)
+
+
+@functools.lru_cache(maxsize=16)
+def _array_terms(key: bytes, m: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(distances (M, M), pinv of the centred positions (3, M)) of positions given as bytes
+    (read-only; a pipeline resolves every ping on the same array)."""
+    p = np.frombuffer(key, dtype=np.float64).reshape(m, 3)
     dist = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
-    bound = dist / c + mg
     pinv = np.ascontiguousarray(np.linalg.pinv(p - p.mean(axis=0)))
+    dist.flags.writeable = False
+    pinv.flags.writeable = False
+    return dist, pinv
+
+
+def _resolve(fine, coarse, f, p, c, sig_c, sig_q, q_ref, mg, prior_u, w_prior, max_vectors) -> CycleResolution:
+    """:func:`resolve_cycles` of checked arguments (p C-contiguous float64 (M, 3))."""
+    period = 1.0 / f
+    m = fine.shape[0]
+    dist, pinv = _array_terms(p.tobytes(), m)
+    bound = dist / c + mg
     kmax = np.ceil(bound[0] / period).astype(np.int64) + 1
     ncen = np.zeros(m, dtype=np.int64)
     if float(np.prod(2.0 * kmax[1:] + 1.0)) > max_vectors:
@@ -496,6 +581,7 @@ def pinger_delays(
     coarse_sigma_s: float | None = None,
     consistency_sigma: float = 0.05,
     consistency_ref: float = 1.0,
+    baseband: ArrayLike | None = None,
 ) -> PingerDelays:
     """Per-channel delays of a narrowband ping from carrier phase on its leading edge.
 
@@ -541,53 +627,37 @@ def pinger_delays(
         Estimate the actual carrier from the phase advance in the gate.
     coarse_sigma_s, consistency_sigma, consistency_ref
         As for :func:`resolve_cycles`.
+    baseband : array_like of complex, shape (n_samples, n_channels), optional
+        The block's :func:`baseband` at ``carrier_hz`` and ``bandwidth_hz`` when the
+        caller has it already (:func:`pinger_gate` returns it), instead of mixing
+        the block again.
 
     Returns
     -------
     PingerDelays
     """
-    x = check_block(block, min_channels=2, min_samples=8)
-    fs = check_fs(fs_hz)
-    f0 = check_positive(carrier_hz, "carrier_hz", "Hz")
-    p = check_positions(positions_m, x.shape[1])
-    c = check_speed(speed_m_s)
-    bw = 0.4 * f0 if bandwidth_hz is None else check_positive(bandwidth_hz, "bandwidth_hz", "Hz")
-    bb = baseband(x, fs, f0, bw)
-    dist = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
-    transit = float(dist.max()) / c
+    x, fs, f0, p, c, bw = _check_pinger(block, fs_hz, carrier_hz, positions_m, speed_m_s, bandwidth_hz)
+    if baseband is None:
+        bb = _baseband(x, fs, f0, bw)
+    else:
+        bb = _check_bb(baseband)
+        if bb.shape != x.shape:
+            raise InputError(f"baseband has shape {bb.shape} but the block has shape {x.shape}; give the "
+                             "block's own baseband (dsp.baseband or dsp.pinger_gate)")
     if window is None:
-        s0, e0 = check_window(start, stop, x.shape[0], "search range")
-        pw = np.abs(bb) ** 2
-        thr = check_positive(threshold_db, "threshold_db", "dB")
-        # |b|^2 of complex Gaussian noise is exponential: mean = p25 / ln(4/3)
-        noise = np.percentile(pw, _NOISE_PERCENTILE, axis=0) / np.log(4.0 / 3.0)
-        rel = check_positive(peak_db, "peak_db", "dB")
-        # above the noise, and not so far below the ping that a filter's
-        # pre-response (zero-phase low-pass) opens the gate early at high SNR
-        peak = pw[s0:e0].max(axis=0).max()
-        level = np.maximum(noise * 10.0 ** (thr / 10.0), peak * 10.0 ** (-rel / 10.0))
-        t = np.empty(x.shape[1])
-        K.first_crossings(np.ascontiguousarray(pw), level, s0, e0, t)
-        if not np.any(np.isfinite(t)):
-            raise InputError(
-                f"no channel rose {thr:g} dB above its noise floor in samples [{s0}, {e0}); "
-                "lower threshold_db or check the carrier frequency and the gain"
-            )
-        first = float(np.nanmin(t))
-        gs, ge = gate_window(first, fs, transit, margin_s=margin_s, window_s=window_s, pre_s=pre_s,
-                             n_samples=x.shape[0])
-        plateau_from = int(first + (transit + margin_s) * fs)
+        gs, ge, plateau_from = _pinger_gate(bb, fs, p, c, margin_s, window_s, pre_s, threshold_db, peak_db,
+                                            start, stop)
     else:
         gs, ge = check_window(window[0], window[1], x.shape[0], "window")
         plateau_from = None
-    f = estimate_carrier_hz(bb, fs, f0, start=gs, stop=ge) if refine_carrier else f0
+    f = _carrier(bb, fs, f0, gs, ge) if refine_carrier else f0
     period = 1.0 / f
-    wrapped, coh = phase_pair_delays(bb, f, start=gs, stop=ge)
+    wrapped, coh = _phase_pairs(bb, f, gs, ge)
     fused = _consistent_channel_phases(wrapped, x.shape[1], period)
-    edges = leading_edge_times(bb, start=gs, stop=ge, plateau_from=plateau_from) / fs
+    edges = _edges(bb, gs, ge, 0.5, plateau_from) / fs
     res = resolve_cycles(fused.delays_s, edges, f, p, c, coarse_sigma_s=coarse_sigma_s,
                          consistency_sigma=consistency_sigma, consistency_ref=consistency_ref)
-    pr = channel_pairs(x.shape[1])
+    pr, _, _ = _pair_columns(x.shape[1])
     coarse = edges - np.nanmean(edges)
     return PingerDelays(
         res.delays_s,
@@ -602,3 +672,114 @@ def pinger_delays(
         int(ge),
     )
 
+
+
+def _check_pinger(block, fs_hz, carrier_hz, positions_m, speed_m_s, bandwidth_hz):
+    """:func:`pinger_delays`'s checks, in its order: (block, fs, carrier, positions, speed, bandwidth),
+    the block C-contiguous float64; the rate, carrier and bandwidth also as :func:`baseband` checks them."""
+    x = check_block(block, min_channels=2, min_samples=8)
+    fs = check_fs(fs_hz)
+    f0 = check_positive(carrier_hz, "carrier_hz", "Hz")
+    p = check_positions(positions_m, x.shape[1])
+    c = check_speed(speed_m_s)
+    bw = 0.4 * f0 if bandwidth_hz is None else check_positive(bandwidth_hz, "bandwidth_hz", "Hz")
+    _check_mixing(fs, f0, bw)
+    return x, fs, f0, p, c, bw
+
+
+def _pinger_gate(bb, fs, p, c, margin_s, window_s, pre_s, threshold_db, peak_db, start, stop):
+    """The gate of :func:`pinger_delays` on the baseband ``bb``: (start, stop, plateau_from)."""
+    n, m = bb.shape
+    dist, _ = _array_terms(p.tobytes(), m)
+    transit = float(dist.max()) / c
+    s0, e0 = check_window(start, stop, n, "search range")
+    pw = np.abs(bb) ** 2
+    thr = check_positive(threshold_db, "threshold_db", "dB")
+    # |b|^2 of complex Gaussian noise is exponential: mean = p25 / ln(4/3)
+    noise = _percentile0(pw, _NOISE_PERCENTILE) / np.log(4.0 / 3.0)
+    rel = check_positive(peak_db, "peak_db", "dB")
+    # above the noise, and not so far below the ping that a filter's
+    # pre-response (zero-phase low-pass) opens the gate early at high SNR
+    peak = pw[s0:e0].max(axis=0).max()
+    level = np.maximum(noise * 10.0 ** (thr / 10.0), peak * 10.0 ** (-rel / 10.0))
+    t = np.empty(m)
+    K.first_crossings(pw, level, s0, e0, t)
+    if not np.any(np.isfinite(t)):
+        raise InputError(
+            f"no channel rose {thr:g} dB above its noise floor in samples [{s0}, {e0}); "
+            "lower threshold_db or check the carrier frequency and the gain"
+        )
+    first = float(np.nanmin(t))
+    gs, ge = gate_window(first, fs, transit, margin_s=margin_s, window_s=window_s, pre_s=pre_s, n_samples=n)
+    return gs, ge, int(first + (transit + margin_s) * fs)
+
+
+def pinger_gate(
+    block: ArrayLike,
+    fs_hz: float,
+    carrier_hz: float,
+    positions_m: ArrayLike,
+    speed_m_s: float,
+    *,
+    bandwidth_hz: float | None = None,
+    window_s: float = 3e-4,
+    margin_s: float = 5e-5,
+    pre_s: float = 1e-4,
+    threshold_db: float = 12.0,
+    peak_db: float = 20.0,
+    start: int | None = None,
+    stop: int | None = None,
+    coarse_sigma_s: float | None = None,
+    consistency_sigma: float = 0.05,
+    consistency_ref: float = 1.0,
+) -> tuple[int, int, NDArray[np.complex128]]:
+    """The gate that :func:`pinger_delays` opens on a ping's first arrival, and the baseband.
+
+    The first step of :func:`pinger_delays` alone, for a caller that chooses its
+    own window from there (e.g. up to the first echo) and then calls
+    :func:`pinger_delays` with ``window=`` and ``baseband=``: the same checks and
+    the same gate, and it raises whatever :func:`pinger_delays` with the same
+    arguments would raise (a gate whose leading edges or carrier cannot be
+    measured, or whose whole-cycle search is too wide, is refused here too).
+
+    Parameters
+    ----------
+    block, fs_hz, carrier_hz, positions_m, speed_m_s, bandwidth_hz, window_s, margin_s, pre_s,
+    threshold_db, peak_db, start, stop, coarse_sigma_s, consistency_sigma, consistency_ref
+        As for :func:`pinger_delays`.
+
+    Returns
+    -------
+    start, stop : int
+        The gate, sample indices into the block (``PingerDelays.start``, ``.stop``).
+    baseband : ndarray of complex128, shape (n_samples, n_channels)
+        The block's :func:`baseband` at ``carrier_hz`` and the bandwidth.
+    """
+    x, fs, f0, p, c, bw = _check_pinger(block, fs_hz, carrier_hz, positions_m, speed_m_s, bandwidth_hz)
+    bb = _baseband(x, fs, f0, bw)
+    gs, ge, plateau_from = _pinger_gate(bb, fs, p, c, margin_s, window_s, pre_s, threshold_db, peak_db,
+                                        start, stop)
+    if _may_refuse(bb, fs, f0, p, c, gs, ge, plateau_from):
+        # rare: let the rest of pinger_delays raise what it raises on this gate
+        pinger_delays(x, fs, f0, p, c, bandwidth_hz=bw, window_s=window_s, margin_s=margin_s, pre_s=pre_s,
+                      threshold_db=threshold_db, peak_db=peak_db, start=start, stop=stop,
+                      coarse_sigma_s=coarse_sigma_s, consistency_sigma=consistency_sigma,
+                      consistency_ref=consistency_ref, baseband=bb)
+    return gs, ge, bb
+
+
+def _may_refuse(bb, fs, f0, p, c, gs, ge, plateau_from) -> bool:
+    """Whether :func:`pinger_delays` might raise after finding the gate [gs, ge): a refined carrier
+    that is not positive, a leading edge not found, or a whole-cycle search that may be too wide
+    (a bound of ``resolve_cycles``'s count of cycle vectors, never below it, against its default
+    ``max_vectors``); False means it cannot (its other checks are of the arguments, which the
+    caller's later call checks again)."""
+    f = _carrier(bb, fs, f0, gs, ge)
+    if not (math.isfinite(f) and f > 0):
+        return True
+    if not np.isfinite(_edges(bb, gs, ge, 0.5, plateau_from)).all():
+        return True
+    m = bb.shape[1]
+    dist, _ = _array_terms(p.tobytes(), m)
+    k = math.ceil(float(dist.max()) / c * f + 0.1) + 2
+    return m > 8 or (2.0 * k + 1.0) ** (m - 1) > 4_000_000

@@ -452,15 +452,21 @@ def _propagate(r, geometry, method, up, out, sig, parallel, min_range_m, max_ran
     h = 1e-6 * _prepared(geometry).scale_m
     jac = np.empty((n, 3, m))
     jr = np.empty((n, m))
+    # the 2 M displaced copies of the rows in one kernel call (rows are solved independently);
+    # the build (serial or parallel) chosen for the N rows, as one call per copy chose it
+    rr = np.empty((2 * m, n, m))
+    rr[:] = r
     for k in range(m):
-        rp = r.copy()
-        rm = r.copy()
-        rp[:, k] += h
-        rm[:, k] -= h
-        op = _run(rp, geometry, method, up, math.inf, parallel, sig, min_range_m, max_range_m)
-        om = _run(rm, geometry, method, up, math.inf, parallel, sig, min_range_m, max_range_m)
-        jac[:, :, k] = (op["direction"] - om["direction"]) / (2 * h)
-        jr[:, k] = (op["range_m"] - om["range_m"]) / (2 * h)
+        rr[2 * k, :, k] += h
+        rr[2 * k + 1, :, k] -= h
+    par = n >= PARALLEL_MIN_ROWS if parallel is None else bool(parallel)
+    sig2 = None if sig is None else np.tile(sig, 2 * m)
+    o = _run(rr.reshape(2 * m * n, m), geometry, method, up, math.inf, par, sig2, min_range_m, max_range_m)
+    d = o["direction"].reshape(2 * m, n, 3)
+    rg = np.asarray(o["range_m"]).reshape(2 * m, n)
+    for k in range(m):
+        jac[:, :, k] = (d[2 * k] - d[2 * k + 1]) / (2 * h)
+        jr[:, k] = (rg[2 * k] - rg[2 * k + 1]) / (2 * h)
     az, el = out["azimuth"], out["elevation"]
     e_az = np.stack([-np.sin(az), np.cos(az), np.zeros_like(az)], axis=1)
     e_el = np.stack([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)], axis=1)

@@ -10,6 +10,7 @@ the gate.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -289,11 +290,21 @@ def narrowband_carrier(x: NDArray, fs: float) -> float:
     seg = x[:n] * hann(n)[:, None]
     nf = 1 << int(math.ceil(math.log2(4 * n)))
     p = np.sum(np.abs(sfft.rfft(seg, nf, axis=0)) ** 2, axis=1)
-    f = np.fft.rfftfreq(nf, 1 / fs)
-    p[f < 20] = 0
+    f, low = _rfft_grid(nf, float(fs))
+    p[low] = 0
     k = int(np.argmax(p))
     f0 = float(f[k])
     if f0 <= 0:
         return 0.0
     near = np.abs(f - f0) <= 0.1 * f0
     return f0 if p[near].sum() >= 0.8 * p.sum() else 0.0
+
+
+@functools.lru_cache(maxsize=8)
+def _rfft_grid(nf: int, fs: float) -> tuple[NDArray, NDArray]:
+    """The bin frequencies of an nf-point rfft at fs (Hz) and the mask of those below 20 Hz (read-only)."""
+    f = np.fft.rfftfreq(nf, 1 / fs)
+    low = f < 20
+    f.flags.writeable = False
+    low.flags.writeable = False
+    return f, low

@@ -72,20 +72,25 @@ class PingerPhase:
         bw = _PINGER_BW_FRACTION * carrier
         q_ref, q_sigma = self.cycle_prior(use)
         try:
-            pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window_s=setup.o.edge_window_s,
-                                    margin_s=_PINGER_MARGIN_S, pre_s=_PINGER_PRE_S,
-                                    threshold_db=self.threshold_db, consistency_ref=q_ref,
-                                    consistency_sigma=q_sigma)
-            bb = dsp.baseband(x, fs, carrier, bw)
-            p_noise, s0 = _baseband_noise(bb, pdl.start, fs, bw)
-            start, stop = pdl.start, pdl.stop
+            # the gate on the first arrival and the baseband, once: the echo-free window is
+            # chosen on the same baseband and the delays measured on it
+            gate = dict(bandwidth_hz=bw, window_s=setup.o.edge_window_s, margin_s=_PINGER_MARGIN_S,
+                        pre_s=_PINGER_PRE_S, threshold_db=self.threshold_db, consistency_ref=q_ref,
+                        consistency_sigma=q_sigma)
             if setup.o.edge_adaptive:
+                start, stop, bb = dsp.pinger_gate(x, fs, carrier, pos, c, **gate)
+                p_noise, s0 = _baseband_noise(bb, start, fs, bw)
                 first = start + _PINGER_PRE_S * fs
                 open_end = int(math.ceil(first + (setup.transit_s + _PINGER_MARGIN_S) * fs)) + 1
                 stop = _echo_free_stop(bb, start, min(open_end, bb.shape[0]), s0,
                                        max(4, int(round(fs / bw))))
                 pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window=(start, stop),
-                                        consistency_ref=q_ref, consistency_sigma=q_sigma)
+                                        consistency_ref=q_ref, consistency_sigma=q_sigma, baseband=bb)
+            else:
+                bb = dsp.baseband(x, fs, carrier, bw)
+                pdl = dsp.pinger_delays(x, fs, carrier, pos, c, baseband=bb, **gate)
+                start, stop = pdl.start, pdl.stop
+                p_noise, s0 = _baseband_noise(bb, start, fs, bw)
         except ValueError as exc:
             est.status, est.reason = "no_source", f"ping not usable: {exc}"
             return est
@@ -165,11 +170,24 @@ def _baseband_noise(bb: NDArray, start: int, fs: float, bw: float) -> tuple[NDAr
     pre = bb[: max(0, start - guard)]
     pw = np.abs(pre if pre.shape[0] >= 32 else bb) ** 2
     if pre.shape[0] >= 32:
-        p = np.median(pw, axis=0) / math.log(2.0)
+        p = _median0(pw) / math.log(2.0)
     else:
         p = np.percentile(pw, 25.0, axis=0) / math.log(4.0 / 3.0)
     p = np.maximum(p, 1e-300)
     return p, p / _lowpass_power_gain(float(fs), float(bw))
+
+
+def _median0(a: NDArray) -> NDArray:
+    """``numpy.median(a, axis=0)`` of a 2-D float array, the same values from one partition
+    (the middle order statistic, or the mean of the two middle ones); NaN: numpy's."""
+    n = a.shape[0]
+    h = n // 2
+    if n < 2:
+        return np.median(a, axis=0)
+    part = np.partition(a, (h - 1, h) if n % 2 == 0 else h, axis=0)
+    if np.isnan(part[h:]).any():  # NaN sorts last: numpy gives NaN there
+        return np.median(a, axis=0)
+    return (part[h - 1] + part[h]) / 2.0 if n % 2 == 0 else part[h]
 
 
 def _echo_free_stop(bb: NDArray, start: int, open_end: int, s0: NDArray, chunk: int) -> int:
