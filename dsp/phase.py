@@ -144,7 +144,10 @@ def _baseband(x: NDArray, fs: float, f0: float, bw: float, order: int = 4) -> ND
     ext = np.empty((x.shape[0] + 2 * padlen, 2 * m))
     out = np.empty_like(y)
     K.sosfiltfilt(sos, zi, y, padlen, ext, out)
-    return out[:, :m] + 1j * out[:, m:]
+    b = np.empty((x.shape[0], m), dtype=np.complex128)
+    b.real = out[:, :m]
+    b.imag = out[:, m:]
+    return b
 
 
 def _check_bb(bb) -> NDArray[np.complex128]:

@@ -1,0 +1,154 @@
+"""The ping pipeline's faster paths give what the plain ones give: the gate and baseband of
+``dsp.pinger_gate`` are ``pinger_delays``'s, a baseband handed in changes nothing, the
+partition-based percentile and median are numpy's to the bit, the median of three of the
+block detector is ``np.median``'s, and the solver's one-call finite differences are the
+per-sensor calls' (reference implementations below)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from dsp_signals import C_WATER, pinger_capture, random_directions, tetra_positions
+
+from tetraloc import dsp, solver
+from tetraloc.dsp import phase as dsp_phase
+from tetraloc.pipelines.core import pinger as core_pinger
+
+FS = 192_000.0
+F0 = 37_500.0
+POS = tetra_positions(0.05)
+
+
+def _captures(n=6):
+    us = random_directions(n, seed=7)
+    return [pinger_capture(POS, u, C_WATER, FS, snr_db=snr, seed=k)[0]
+            for k, (u, snr) in enumerate(zip(us, [40.0, 20.0, 10.0, 5.0, 20.0, 30.0], strict=False))]
+
+
+def _same(a, b):
+    """Equal to the bit, NaN where the other is NaN."""
+    a, b = np.asarray(a), np.asarray(b)
+    return a.shape == b.shape and bool(np.all((a == b) | (np.isnan(a) & np.isnan(b))))
+
+
+def test_pinger_gate_is_pinger_delays_gate_and_baseband():
+    for x in _captures():
+        p = dsp.pinger_delays(x, FS, F0, POS, C_WATER)
+        start, stop, bb = dsp.pinger_gate(x, FS, F0, POS, C_WATER)
+        assert (start, stop) == (p.start, p.stop)
+        assert _same(bb, dsp.baseband(x, FS, F0, 0.4 * F0))
+
+
+def test_baseband_handed_in_changes_nothing():
+    for x in _captures():
+        bb = dsp.baseband(x, FS, F0, 0.4 * F0)
+        for kw in ({}, {"window": (300, 700)}):
+            p = dsp.pinger_delays(x, FS, F0, POS, C_WATER, **kw)
+            q = dsp.pinger_delays(x, FS, F0, POS, C_WATER, baseband=bb, **kw)
+            assert _same(p.delays_s, q.delays_s) and _same(p.coherence, q.coherence)
+            assert (p.start, p.stop, p.carrier_hz, p.residual_rms_s) == (q.start, q.stop, q.carrier_hz,
+                                                                          q.residual_rms_s)
+
+
+def test_baseband_of_another_shape_is_refused():
+    x = _captures(1)[0]
+    bb = dsp.baseband(x[:-5], FS, F0, 0.4 * F0)
+    with pytest.raises(ValueError, match="baseband has shape"):
+        dsp.pinger_delays(x, FS, F0, POS, C_WATER, baseband=bb)
+
+
+def test_pinger_gate_raises_what_pinger_delays_raises():
+    x = _captures(1)[0]
+    for kw in ({"start": 0, "stop": 300}, {"threshold_db": -1.0}):
+        with pytest.raises(ValueError) as a:
+            dsp.pinger_delays(x, FS, F0, POS, C_WATER, **kw)
+        with pytest.raises(ValueError) as b:
+            dsp.pinger_gate(x, FS, F0, POS, C_WATER, **kw)
+        assert str(a.value) == str(b.value)
+    with pytest.raises(ValueError, match="below fs_hz / 2"):
+        dsp.pinger_gate(x, FS, 100_000.0, POS, C_WATER)
+
+
+def test_pinger_gate_refuses_a_gate_without_leading_edges():
+    """A channel already above half its plateau at the gate's start has no leading edge:
+    ``pinger_delays`` cannot resolve the cycles there, and ``pinger_gate`` says the same."""
+    x = _captures(1)[0].copy()
+    t = np.arange(x.shape[0]) / FS
+    x[:, 3] += 3.0 * np.cos(2 * np.pi * F0 * t)  # a steady tone at the carrier on channel d
+    try:
+        dsp.pinger_delays(x, FS, F0, POS, C_WATER)
+    except ValueError as exc:
+        with pytest.raises(ValueError) as b:
+            dsp.pinger_gate(x, FS, F0, POS, C_WATER)
+        assert str(b.value) == str(exc)
+    else:  # pragma: no cover - the capture above must make it fail
+        pytest.fail("pinger_delays found leading edges on a steady tone")
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 31, 32, 33, 100, 1543])
+@pytest.mark.parametrize("q", [25.0, 90.0, 50.0, 0.0, 99.9])
+def test_percentile_is_numpys(n, q):
+    rng = np.random.default_rng(n)
+    a = rng.exponential(size=(n, 4)) ** 2
+    a[: n // 3, 1] = a[0, 1]  # ties
+    assert _same(dsp_phase._percentile0(a, q), np.percentile(a, q, axis=0))
+    a[n // 2, 2] = np.nan
+    assert _same(dsp_phase._percentile0(a, q), np.percentile(a, q, axis=0))
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 31, 32, 33, 240])
+def test_median_is_numpys(n):
+    rng = np.random.default_rng(n)
+    a = rng.exponential(size=(n, 4))
+    a[: n // 2, 0] = a[0, 0]
+    assert _same(core_pinger._median0(a), np.median(a, axis=0))
+    a[n // 2, 3] = np.nan
+    assert _same(core_pinger._median0(a), np.median(a, axis=0))
+
+
+def test_block_detector_median_of_three_is_numpys():
+    """The detector fired on the running median: the same onsets and state as with np.median's."""
+    rng = np.random.default_rng(3)
+    env = rng.exponential(size=400)
+    env[100:104] *= 1e3
+    env[250:253] *= 1e3
+    env[180] = np.nan
+    ref = env.copy()
+    ref[1:-1] = np.median(np.stack([env[:-2], env[1:-1], env[2:]]), axis=0)
+    lo, hi = np.minimum(env[:-2], env[1:-1]), np.maximum(env[:-2], env[1:-1])
+    assert _same(np.maximum(lo, np.minimum(hi, env[2:])), ref[1:-1])
+    env[180] = 1.0
+    d = dsp.detect_block_onsets(env, FS, 48, threshold_db=12.0, noise_power=1.0, hold_blocks=50)
+    assert d.onsets.tolist() == [100, 249]  # block 249 is 3 dB over the floor: traced back to it
+
+
+def _propagate_per_sensor(r, g, sig):
+    """Reference: the exact solver's direction Jacobian by one pair of kernel calls per sensor."""
+    h = 1e-6 * g.aperture_m
+    jac = np.empty((r.shape[0], 3, r.shape[1]))
+    for k in range(r.shape[1]):
+        rp, rm = r.copy(), r.copy()
+        rp[:, k] += h
+        rm[:, k] -= h
+        sp = solver.solve(rp, g, "exact", sigma_m=sig, consistency_tol=math.inf)
+        sm = solver.solve(rm, g, "exact", sigma_m=sig, consistency_tol=math.inf)
+        jac[:, :, k] = (sp.direction - sm.direction) / (2 * h)
+    return jac
+
+
+def test_exact_covariance_from_one_call_matches_per_sensor_calls():
+    g = solver.regular_tetrahedron(0.05)
+    u = random_directions(5, seed=2)
+    rng = np.random.default_rng(4)
+    r = np.stack([solver.far_field_range_differences(v, g) for v in u]) + rng.normal(0, 1e-5, (5, 4))
+    sig = np.full(5, 1e-5)
+    s = solver.solve(r, g, "exact", sigma_m=sig)
+    jac = _propagate_per_sensor(r, g, sig)
+    az, el = s.azimuth, s.elevation
+    e_az = np.stack([-np.sin(az), np.cos(az), np.zeros_like(az)], axis=1)
+    e_el = np.stack([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)], axis=1)
+    az_std = sig * np.linalg.norm(np.einsum("ni,nik->nk", e_az, jac), axis=1) / np.cos(el)
+    el_std = sig * np.linalg.norm(np.einsum("ni,nik->nk", e_el, jac), axis=1)
+    assert _same(s.azimuth_std, az_std) and _same(s.elevation_std, el_std)
