@@ -44,6 +44,7 @@ Broadband   :func:`pair_delays` -- GCC (PHAT, SCOT, Roth, HT, none) on all
             jointly (reverberant rooms).
 Narrowband  :func:`pinger_delays` -- carrier phase on the leading edge with
             whole-cycle resolution; its steps :func:`pinger_gate`, :func:`baseband`,
+            :func:`echo_free_stop` (the window up to the first echo),
             :func:`estimate_carrier_hz`, :func:`phase_pair_delays`,
             :func:`leading_edge_times`, :func:`resolve_cycles` (also for radio
             carrier phases, :func:`channel_phase_delays`, with an optional
@@ -111,6 +112,7 @@ from .phase import (
     PingerDelays,
     baseband,
     channel_phase_delays,
+    echo_free_stop,
     estimate_carrier_hz,
     leading_edge_times,
     phase_pair_delays,
@@ -179,6 +181,7 @@ __all__ = [
     "PingerDelays",
     "pinger_delays",
     "pinger_gate",
+    "echo_free_stop",
     # fusion
     "FusedDelays",
     "fuse_pair_delays",

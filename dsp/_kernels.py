@@ -1093,3 +1093,73 @@ detect_blocks = _compile(_detect_blocks)
 sosfiltfilt = njit(cache=CACHE, nogil=True)(_sosfiltfilt)
 
 __all__: list[str] = []
+
+
+def _echo_split(u0, m, n0, chunk, s0, chi2, backoff):
+    """Chunks of a ping's baseband before the first change of the channels' relative carrier phases.
+
+    u0 : (M,) complex, the sum of the gate [start, open_end) (n0 samples).  m : (C, M) complex,
+    the sums of the C chunks of ``chunk`` samples after it.  s0 : (M,) the noise level near the
+    carrier.  Binary segmentation: for each split t of chunks [0, end), the phase of the sum
+    after it against the sum before it (the gate included), each channel weighted by the
+    inverse variance of that difference, the weighted common phase removed, gives a chi-square
+    statistic; while the best exceeds ``chi2``, ``end`` becomes ``t - backoff`` and the part
+    before is searched again. Returns ``end`` (the chunks kept). The arithmetic of the numpy
+    loop it replaces (``pipelines.core.pinger``), in IEEE order (no fast-math).
+    """
+    c_n, nm = m.shape
+    end = c_n
+    cum = np.empty((c_n, nm), dtype=np.complex128)
+    stat = np.empty(c_n)
+    w = np.empty(nm)
+    d = np.empty(nm)
+    while end > 0:
+        for k in range(nm):
+            acc = m[0, k]
+            cum[0, k] = acc
+            for t in range(1, end):
+                acc = acc + m[t, k]
+                cum[t, k] = acc
+        for t in range(end):
+            nu = float(n0 + chunk * t)
+            nv = float(chunk * (end - t))
+            for k in range(nm):
+                before = cum[t - 1, k] if t > 0 else 0.0j
+                u = u0[k] + before
+                v = cum[end - 1, k] - (u - u0[k])
+                av = abs(v)
+                au = abs(u)
+                var = s0[k] * nv / (2.0 * (av * av)) + s0[k] * nu / (2.0 * (au * au))
+                w[k] = 1.0 / var if (math.isfinite(var) and var > 0) else 0.0
+                z = v * u.conjugate()
+                d[k] = math.atan2(z.imag, z.real)
+            sr = 0.0
+            si = 0.0
+            for k in range(nm):
+                sr += w[k] * math.cos(d[k])
+                si += w[k] * math.sin(d[k])
+            common = math.atan2(si, sr)
+            st = 0.0
+            for k in range(nm):
+                e = d[k] - common
+                r = math.atan2(math.sin(e), math.cos(e))
+                st += w[k] * r * r
+            stat[t] = st
+        best = 0
+        for t in range(end):
+            if math.isnan(stat[t]):  # np.argmax: the first NaN
+                best = t
+                break
+            if stat[t] > stat[best]:
+                best = t
+        if not stat[best] > chi2:
+            break
+        end = best - backoff
+        if end < 0:
+            end = 0
+    return end
+
+
+# no fast-math: the numpy loop's rounding (the split found does not move); numpy's error model: a
+# zero sum gives an infinite variance (weight 0), as under np.errstate there
+echo_split = njit(cache=CACHE, nogil=True, error_model="numpy")(_echo_split)

@@ -58,6 +58,7 @@ __all__ = [
     "PingerDelays",
     "pinger_delays",
     "pinger_gate",
+    "echo_free_stop",
 ]
 
 #: Percentile of |b|^2 taken as each channel's noise floor in the gate search.
@@ -658,8 +659,7 @@ def pinger_delays(
     wrapped, coh = _phase_pairs(bb, f, gs, ge)
     fused = _consistent_channel_phases(wrapped, x.shape[1], period)
     edges = _edges(bb, gs, ge, 0.5, plateau_from) / fs
-    res = resolve_cycles(fused.delays_s, edges, f, p, c, coarse_sigma_s=coarse_sigma_s,
-                         consistency_sigma=consistency_sigma, consistency_ref=consistency_ref)
+    res = _resolve_checked(fused.delays_s, edges, f, p, c, coarse_sigma_s, consistency_sigma, consistency_ref)
     pr, _, _ = _pair_columns(x.shape[1])
     coarse = edges - np.nanmean(edges)
     return PingerDelays(
@@ -677,13 +677,51 @@ def pinger_delays(
 
 
 
+def _resolve_checked(fine, coarse, f, p, c, coarse_sigma_s, consistency_sigma, consistency_ref) -> CycleResolution:
+    """:func:`resolve_cycles` with its defaults, for delays (M,) and checked positions (M, 3) and speed:
+    its remaining checks in its order (the same errors), then :func:`_resolve`."""
+    f = check_positive(f, "carrier_hz", "Hz")
+    if not (np.all(np.isfinite(fine)) and np.all(np.isfinite(coarse))):
+        raise InputError(
+            f"delays must be finite; got phase {fine.tolist()} and coarse {coarse.tolist()} "
+            "(NaN coarse delays mean no leading edge was found in the gate)"
+        )
+    period = 1.0 / f
+    sig_c = period / 4.0 if coarse_sigma_s is None else check_positive(
+        coarse_sigma_s, "coarse_sigma_s", "s"
+    )
+    sig_q = check_positive(consistency_sigma, "consistency_sigma", "(dimensionless)")
+    q_ref = check_positive(consistency_ref, "consistency_ref", "(dimensionless)")
+    if fine.shape[0] > 8:
+        raise InputError(f"resolve_cycles searches all cycle vectors; {fine.shape[0]} channels is too many (<= 8)")
+    return _resolve(fine, coarse, f, p, c, sig_c, sig_q, q_ref, period / 10.0, np.zeros(3), 0.0, 4_000_000)
+
+
+@functools.lru_cache(maxsize=16)
+def _positions_ok(key: bytes, m: int) -> bool:
+    """:func:`check_positions` of positions given as bytes passed (it raises otherwise); cached."""
+    check_positions(np.frombuffer(key, dtype=np.float64).reshape(m, 3), m)
+    return True
+
+
+def _positions(positions_m, n_channels: int) -> NDArray[np.float64]:
+    """:func:`check_positions` (the same errors), its verdict on a float64 (M, 3) array cached by value:
+    a pipeline passes the same array positions with every ping."""
+    if (isinstance(positions_m, np.ndarray) and positions_m.dtype == np.float64
+            and positions_m.shape == (n_channels, 3)):
+        p = np.ascontiguousarray(positions_m)
+        if _positions_ok(p.tobytes(), n_channels):
+            return p
+    return check_positions(positions_m, n_channels)
+
+
 def _check_pinger(block, fs_hz, carrier_hz, positions_m, speed_m_s, bandwidth_hz):
     """:func:`pinger_delays`'s checks, in its order: (block, fs, carrier, positions, speed, bandwidth),
     the block C-contiguous float64; the rate, carrier and bandwidth also as :func:`baseband` checks them."""
     x = check_block(block, min_channels=2, min_samples=8)
     fs = check_fs(fs_hz)
     f0 = check_positive(carrier_hz, "carrier_hz", "Hz")
-    p = check_positions(positions_m, x.shape[1])
+    p = _positions(positions_m, x.shape[1])
     c = check_speed(speed_m_s)
     bw = 0.4 * f0 if bandwidth_hz is None else check_positive(bandwidth_hz, "bandwidth_hz", "Hz")
     _check_mixing(fs, f0, bw)
@@ -786,3 +824,74 @@ def _may_refuse(bb, fs, f0, p, c, gs, ge, plateau_from) -> bool:
     dist, _ = _array_terms(p.tobytes(), m)
     k = math.ceil(float(dist.max()) / c * f + 0.1) + 2
     return m > 8 or (2.0 * k + 1.0) ** (m - 1) > 4_000_000
+
+
+def echo_free_stop(
+    bb: ArrayLike,
+    start: int,
+    open_end: int,
+    noise_level: ArrayLike,
+    chunk: int,
+    *,
+    chi2: float = 30.0,
+    backoff_chunks: int = 2,
+) -> int:
+    """End of the part of a ping where every channel's carrier phase stays constant.
+
+    The gate [start, open_end) holds the direct arrival on every channel. After
+    it, the baseband is cut into chunks of ``chunk`` samples; the window is
+    extended over every chunk before the first change of the channels' relative
+    phases (an echo, or the end of the direct pulse with an echo still on).
+    Changes are found by binary segmentation: for each split of the chunks, the
+    phase of the sum after it against the sum before it, each channel weighted
+    by the inverse variance of that difference, common phase removed, gives a
+    chi-square statistic (M - 1 degrees of freedom); the best split above
+    ``chi2`` cuts the window ``backoff_chunks`` chunks before it, and the part
+    before is searched again.
+
+    Parameters
+    ----------
+    bb : array_like of complex, shape (n_samples, n_channels)
+        Complex baseband of the ping (:func:`baseband`).
+    start, open_end : int
+        The gate on the first arrival, sample indices, ``0 <= start <= open_end <= n_samples``.
+    noise_level : array_like, shape (n_channels,)
+        Each channel's noise level ``S0`` near the carrier (power per sample of
+        the sum over many samples), squared sample units.
+    chunk : int >= 1
+        Samples per chunk (about the low-pass's response time).
+    chi2 : float > 0
+        Threshold on the statistic.
+    backoff_chunks : int >= 0
+        Chunks dropped before a change found (its leading edge rises gradually).
+
+    Returns
+    -------
+    int
+        The window's end, a sample index in [open_end, n_samples].
+    """
+    b = _check_bb(bb)
+    n, m = b.shape
+    s, e = int(start), int(open_end)
+    if not 0 <= s <= e <= n:
+        raise InputError(f"start = {start!r} and open_end = {open_end!r} must satisfy 0 <= start <= open_end "
+                         f"<= {n} (the baseband's samples)")
+    s0 = np.ascontiguousarray(noise_level, dtype=np.float64)
+    if s0.shape != (m,) or not np.all(np.isfinite(s0) & (s0 >= 0)):
+        raise InputError(f"noise_level must be {m} finite levels >= 0, one per channel; got {noise_level!r}")
+    if int(chunk) != chunk or chunk < 1 or int(backoff_chunks) != backoff_chunks or backoff_chunks < 0:
+        raise InputError(f"chunk must be an integer >= 1 and backoff_chunks one >= 0; got {chunk!r} and "
+                         f"{backoff_chunks!r}")
+    thr = check_positive(chi2, "chi2", "(dimensionless)")
+    return _echo_free_stop(b, s, e, s0, int(chunk), thr, int(backoff_chunks))
+
+
+def _echo_free_stop(b, start, open_end, s0, chunk, chi2, backoff) -> int:
+    """:func:`echo_free_stop` of checked arguments."""
+    n_chunks = (b.shape[0] - open_end) // chunk
+    if n_chunks <= 0:
+        return open_end
+    u0 = b[start:open_end].sum(axis=0)
+    m = b[open_end:open_end + n_chunks * chunk].reshape(n_chunks, chunk, -1).sum(axis=1)
+    end = K.echo_split(u0, m, open_end - start, chunk, s0, chi2, backoff)
+    return open_end + end * chunk

@@ -152,3 +152,76 @@ def test_exact_covariance_from_one_call_matches_per_sensor_calls():
     az_std = sig * np.linalg.norm(np.einsum("ni,nik->nk", e_az, jac), axis=1) / np.cos(el)
     el_std = sig * np.linalg.norm(np.einsum("ni,nik->nk", e_el, jac), axis=1)
     assert _same(s.azimuth_std, az_std) and _same(s.elevation_std, el_std)
+
+
+def _echo_free_stop_reference(bb, start, open_end, s0, chunk, chi2=30.0, backoff=2):
+    """End of the part of a ping where every channel's carrier phase stays constant.
+
+    The gate [start, open_end) holds the direct arrival on every channel. After
+    it, the baseband is cut into chunks; the window is extended over every chunk
+    before the first change of the channels' relative phases (an echo, or the
+    end of the direct pulse with an echo still on). Changes are found by binary
+    segmentation: for each split of the chunks, the phase of the sum after it
+    against the sum before it, each channel weighted by the inverse variance of
+    that difference, common phase removed, gives a chi-square statistic; the
+    best split above :data:`chi2` cuts the window, and the part before it
+    is searched again.
+    """
+    n = bb.shape[0]
+    n_chunks = (n - open_end) // chunk
+    if n_chunks <= 0:
+        return open_end
+    u0 = bb[start:open_end].sum(axis=0)
+    m = bb[open_end:open_end + n_chunks * chunk].reshape(n_chunks, chunk, -1).sum(axis=1)
+    n0 = open_end - start
+    end = n_chunks
+    while end > 0:
+        cum = np.cumsum(m[:end], axis=0)
+        u = u0 + np.vstack([np.zeros((1, m.shape[1])), cum[:-1]])  # before split t = 0..end-1
+        v = cum[-1] - (u - u0)  # chunks t..end-1
+        nu = (n0 + chunk * np.arange(end))[:, None]
+        nv = (chunk * (end - np.arange(end)))[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            var = s0 * nv / (2.0 * np.abs(v) ** 2) + s0 * nu / (2.0 * np.abs(u) ** 2)
+            w = np.where(np.isfinite(var) & (var > 0), 1.0 / var, 0.0)
+        z = v * np.conj(u)
+        d = np.angle(z)
+        common = np.angle(np.sum(w * np.exp(1j * d), axis=1))
+        r = np.angle(np.exp(1j * (d - common[:, None])))
+        stat = np.sum(w * r * r, axis=1)
+        t = int(np.argmax(stat))
+        if not stat[t] > chi2:
+            break
+        end = max(0, t - backoff)
+    return open_end + end * chunk
+
+
+def test_echo_free_stop_is_the_numpy_loops():
+    """The kernel's window end is the numpy binary segmentation's, on pings with and without a
+    surface echo, at several SNRs (some windows are cut by the echo, some run to the end)."""
+    us = random_directions(12, seed=11)
+    cut = full = 0
+    for k, u in enumerate(us):
+        echo = None if k % 3 == 0 else (2e-4 + 1e-4 * k, -0.8, us[(k + 1) % 12])
+        x, _ = pinger_capture(POS, u, C_WATER, FS, snr_db=[10.0, 20.0, 40.0][k % 3], echo=echo, seed=k)
+        start, _, bb = dsp.pinger_gate(x, FS, F0, POS, C_WATER)
+        p_noise, s0 = core_pinger._baseband_noise(bb, start, FS, 0.4 * F0)
+        for open_end in (start + 40, start + 80):
+            chunk = 13
+            ref = _echo_free_stop_reference(bb, start, open_end, s0, chunk)
+            assert dsp.echo_free_stop(bb, start, open_end, s0, chunk) == ref
+            n_chunks = (bb.shape[0] - open_end) // chunk
+            cut += ref < open_end + n_chunks * chunk
+            full += ref == open_end + n_chunks * chunk
+    assert cut >= 4 and full >= 4, (cut, full)
+
+
+def test_echo_free_stop_errors():
+    x = _captures(1)[0]
+    bb = dsp.baseband(x, FS, F0, 0.4 * F0)
+    with pytest.raises(ValueError, match="must satisfy 0 <= start <= open_end"):
+        dsp.echo_free_stop(bb, 50, 10, np.ones(4), 13)
+    with pytest.raises(ValueError, match="noise_level must be 4 finite levels"):
+        dsp.echo_free_stop(bb, 10, 50, np.ones(3), 13)
+    with pytest.raises(ValueError, match="baseband must be complex"):
+        dsp.echo_free_stop(x, 10, 50, np.ones(4), 13)

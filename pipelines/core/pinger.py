@@ -191,42 +191,6 @@ def _median0(a: NDArray) -> NDArray:
 
 
 def _echo_free_stop(bb: NDArray, start: int, open_end: int, s0: NDArray, chunk: int) -> int:
-    """End of the part of a ping where every channel's carrier phase stays constant.
-
-    The gate [start, open_end) holds the direct arrival on every channel. After
-    it, the baseband is cut into chunks; the window is extended over every chunk
-    before the first change of the channels' relative phases (an echo, or the
-    end of the direct pulse with an echo still on). Changes are found by binary
-    segmentation: for each split of the chunks, the phase of the sum after it
-    against the sum before it, each channel weighted by the inverse variance of
-    that difference, common phase removed, gives a chi-square statistic; the
-    best split above :data:`ECHO_CHI2` cuts the window, and the part before it
-    is searched again.
-    """
-    n = bb.shape[0]
-    n_chunks = (n - open_end) // chunk
-    if n_chunks <= 0:
-        return open_end
-    u0 = bb[start:open_end].sum(axis=0)
-    m = bb[open_end:open_end + n_chunks * chunk].reshape(n_chunks, chunk, -1).sum(axis=1)
-    n0 = open_end - start
-    end = n_chunks
-    while end > 0:
-        cum = np.cumsum(m[:end], axis=0)
-        u = u0 + np.vstack([np.zeros((1, m.shape[1])), cum[:-1]])  # before split t = 0..end-1
-        v = cum[-1] - (u - u0)  # chunks t..end-1
-        nu = (n0 + chunk * np.arange(end))[:, None]
-        nv = (chunk * (end - np.arange(end)))[:, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            var = s0 * nv / (2.0 * np.abs(v) ** 2) + s0 * nu / (2.0 * np.abs(u) ** 2)
-            w = np.where(np.isfinite(var) & (var > 0), 1.0 / var, 0.0)
-        z = v * np.conj(u)
-        d = np.angle(z)
-        common = np.angle(np.sum(w * np.exp(1j * d), axis=1))
-        r = np.angle(np.exp(1j * (d - common[:, None])))
-        stat = np.sum(w * r * r, axis=1)
-        t = int(np.argmax(stat))
-        if not stat[t] > ECHO_CHI2:
-            break
-        end = max(0, t - _ECHO_BACKOFF_CHUNKS)
-    return open_end + end * chunk
+    """End of the part of a ping where every channel's carrier phase stays constant
+    (:func:`tetraloc.dsp.echo_free_stop` with :data:`ECHO_CHI2` and :data:`_ECHO_BACKOFF_CHUNKS`)."""
+    return dsp.echo_free_stop(bb, start, open_end, s0, chunk, chi2=ECHO_CHI2, backoff_chunks=_ECHO_BACKOFF_CHUNKS)
