@@ -74,11 +74,12 @@ class PingerPhase:
         try:
             # the gate on the first arrival and the baseband, once: the echo-free window is
             # chosen on the same baseband and the delays measured on it
-            gate = dict(bandwidth_hz=bw, window_s=setup.o.edge_window_s, margin_s=_PINGER_MARGIN_S,
-                        pre_s=_PINGER_PRE_S, threshold_db=self.threshold_db, consistency_ref=q_ref,
-                        consistency_sigma=q_sigma)
+            win_s, thr_db = setup.o.edge_window_s, self.threshold_db
             if setup.o.edge_adaptive:
-                start, stop, bb = dsp.pinger_gate(x, fs, carrier, pos, c, **gate)
+                start, stop, bb = dsp.pinger_gate(x, fs, carrier, pos, c, bandwidth_hz=bw, window_s=win_s,
+                                                  margin_s=_PINGER_MARGIN_S, pre_s=_PINGER_PRE_S,
+                                                  threshold_db=thr_db, consistency_ref=q_ref,
+                                                  consistency_sigma=q_sigma)
                 p_noise, s0 = _baseband_noise(bb, start, fs, bw)
                 first = start + _PINGER_PRE_S * fs
                 open_end = int(math.ceil(first + (setup.transit_s + _PINGER_MARGIN_S) * fs)) + 1
@@ -86,9 +87,11 @@ class PingerPhase:
                                        max(4, int(round(fs / bw))))
                 pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window=(start, stop),
                                         consistency_ref=q_ref, consistency_sigma=q_sigma, baseband=bb)
-            else:
+            else:  # the fixed leading-edge window pinger_delays finds (its checks and errors first)
+                pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window_s=win_s,
+                                        margin_s=_PINGER_MARGIN_S, pre_s=_PINGER_PRE_S, threshold_db=thr_db,
+                                        consistency_ref=q_ref, consistency_sigma=q_sigma)
                 bb = dsp.baseband(x, fs, carrier, bw)
-                pdl = dsp.pinger_delays(x, fs, carrier, pos, c, baseband=bb, **gate)
                 start, stop = pdl.start, pdl.stop
                 p_noise, s0 = _baseband_noise(bb, start, fs, bw)
         except ValueError as exc:
