@@ -14,7 +14,7 @@ from tetraloc.errors import InputError
 
 from .locate import CoreStarter, Estimate, LocateError, LocateOptions
 from .radio import RadioCapture, is_sigmf_path, open_sigmf
-from .wavfile import WavReader, convert, open_wav
+from .wavfile import open_wav
 
 __all__ = ["CaptureInfo", "open_capture", "open_sound_file", "locate_file", "locate_blocks", "PHASE_CAL_OFF_CENTRE"]
 
@@ -287,16 +287,8 @@ def locate_file(
         tally = _Tally()
         flags, warn = _phase_cal_check(options, False)
 
-        # ping mode on a memory-mapped WAV: the core takes the frames from the map, converting
-        # only what it processes (the same values); the reads are then only counts
-        mapped = isinstance(f, WavReader) and core.read_from(f, convert)
-
         def pieces() -> Iterator[np.ndarray | int]:
-            while mapped and tally.frames < total:
-                yield min(n_read, total - tally.frames)
-                if progress:
-                    progress(tally.frames, total)
-            while not mapped:
+            while True:
                 room = core.reserve(n_read)  # decode straight into the core's buffer
                 try:
                     if room is None:

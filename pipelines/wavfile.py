@@ -303,10 +303,6 @@ class WavReader:
             raise ValueError(f"raw({start}, {stop}): frames must satisfy 0 <= start <= stop <= {self.frames}")
         return self._data[start:stop]
 
-    def release(self, start: int, stop: int) -> None:
-        """Unmap the whole pages of frames ``start:stop``, no longer needed (views stay valid: see ``_release``)."""
-        self._release(start, stop)
-
     # -- private ------------------------------------------------------------------------------------
     def _check_open(self) -> None:
         if self.closed:

@@ -117,10 +117,6 @@ class CoreStarter:
         """:meth:`BlockCore.reserve` once the core exists, else None (use :meth:`feed`)."""
         return None if self.core is None else self.core.reserve(n)
 
-    def read_from(self, reader, convert) -> bool:
-        """:meth:`BlockCore.read_from` once the core exists (a mode given), else False."""
-        return self.core is not None and self.core.read_from(reader, convert)
-
     def feed_reserved(self, n: int) -> list[Estimate]:
         """:meth:`BlockCore.feed_reserved` (only after :meth:`reserve` gave room)."""
         if self.core is None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from .buffer import FileWindow, SampleBuffer
+from .buffer import SampleBuffer
 from .continuous import ContinuousEstimator
 from .options import Estimate, LocateError, LocateOptions
 from .ping import PingEstimator
@@ -86,21 +86,6 @@ class BlockCore:
         None when the capture's channels are not the sensors in order (use :meth:`feed`).
         """
         return self.buffer.reserve(n)
-
-    def read_from(self, reader, convert) -> bool:
-        """Take the samples straight from a memory-mapped capture (ping mode), if this core can.
-
-        ``reader`` is an open :class:`..wavfile.WavReader` at its first frame, ``convert`` its
-        conversion (:func:`..wavfile.convert`). True: the buffer becomes a
-        :class:`~.buffer.FileWindow` on it, and the input is then only counted,
-        ``feed_reserved(n)`` for the next ``n`` frames of the file (nothing to read or
-        reserve); the estimates are the same. False (continuous mode, samples already fed,
-        or channels that are not the sensors in order): feed as before.
-        """
-        if self.mode != "ping" or self.buffer.n_fed or not self.buffer.is_identity:
-            return False
-        self.buffer = FileWindow(reader, convert)  # type: ignore[assignment]
-        return True
 
     def feed_reserved(self, n: int) -> list[Estimate]:
         """:meth:`feed` for ``n`` samples written into the array from :meth:`reserve`."""

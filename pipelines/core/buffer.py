@@ -10,14 +10,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from tetraloc import dsp
 from tetraloc.errors import InputError
 
-__all__ = ["FileWindow", "SampleBuffer"]
-
-#: The store's size on growth, times the samples kept plus those asked room for: the bound of
-#: its memory (rows) is this times the largest kept + asked for.
-_GROWTH = 4
+__all__ = ["SampleBuffer"]
 
 
 class SampleBuffer:
@@ -52,11 +47,6 @@ class SampleBuffer:
         self.start = 0
         self.n_fed = 0
         self._identity = self.sensor_channel == list(range(n_channels))
-
-    @property
-    def is_identity(self) -> bool:
-        """Whether the capture's channels are the sensors in order."""
-        return self._identity
 
     def reserve(self, n: int) -> NDArray | None:
         """Room for ``n`` samples at the end, to be filled in place (then :meth:`feed_reserved`).
@@ -106,10 +96,6 @@ class SampleBuffer:
         b = min(stop, self.n_fed) - self.start
         return self.data[a:b]
 
-    def block_energy(self, start: int, stop: int, block_len: int) -> NDArray:
-        """:func:`dsp.block_energy` of ``take(start, stop)``."""
-        return dsp.block_energy(self.take(start, stop), block_len)
-
     def trim(self, keep_from: int) -> None:
         """Forget the samples before absolute index ``keep_from``."""
         cut = min(keep_from - self.start, self.data.shape[0])
@@ -128,79 +114,9 @@ class SampleBuffer:
         live = self.data.shape[0]
         first = self._used - live
         if self._used + n > self._store.shape[0]:
-            # room for _GROWTH times what is kept plus asked for: the kept samples are moved
-            # to the front once per (_GROWTH - 1) * (live + n) samples appended (at 2, a ping
-            # capture read in 1 s blocks moved its ~0.5 s kept every other read)
-            cap = max(_GROWTH * (live + n), 1024)
+            cap = max(2 * (live + n), 1024)
             new = np.zeros((cap, m), dtype=self._store.dtype) if cap > self._store.shape[0] else self._store
             new[:live] = self._store[first:self._used]  # overlapping move is safe (copy first)
             self._store = new
             self._used = live
             self.data = self._store[:live]
-
-
-#: Rows converted at a time by :meth:`FileWindow.block_energy` (a scratch that stays in cache).
-_SCAN_ROWS = 16384
-
-
-class FileWindow:
-    """A capture file's frames by absolute index, converted to float64 only where they are taken.
-
-    The ping core's buffer for a memory-mapped WAV capture (:class:`..wavfile.WavReader`, whose
-    channels are the sensors in order): the samples stay in the file's map; :meth:`take`
-    converts the frames asked for (the reader's own conversion, so the values it would have
-    read), and :meth:`block_energy` computes the envelope through a small scratch instead of
-    a float64 copy of the whole stream. The same interface as :class:`SampleBuffer` for the
-    ping estimator (``start``, ``n_fed``, ``take``, ``trim``, ``block_energy``).
-
-    Parameters
-    ----------
-    reader : WavReader
-        Open; ``raw(start, stop)`` gives the frames as stored, ``release(start, stop)``
-        unmaps the pages of frames no longer needed.
-    convert : callable(raw, out=None) -> ndarray
-        The reader's conversion (:func:`..wavfile.convert`).
-    """
-
-    def __init__(self, reader, convert):
-        self._reader = reader
-        self._convert = convert
-        self.start = 0
-        self.n_fed = 0
-        self._scratch: NDArray | None = None
-
-    def feed_reserved(self, n: int) -> None:
-        """Take the next ``n`` frames of the file (clipped to its end)."""
-        self.n_fed = min(self.n_fed + int(n), self._reader.frames)
-
-    def take(self, start: int, stop: int) -> NDArray:
-        """The samples of absolute indices [start, stop) still kept, converted (a new (n, channels) array)."""
-        a = max(start, self.start)
-        b = max(a, min(stop, self.n_fed))
-        return self._convert(self._reader.raw(a, b))
-
-    def block_energy(self, start: int, stop: int, block_len: int) -> NDArray:
-        """:func:`dsp.block_energy` of ``take(start, stop)`` (the same numbers: each block's
-        energy depends on its own rows only), converted in cached pieces of whole blocks."""
-        L = int(block_len)
-        a = max(start, self.start)
-        b = max(a, min(stop, self.n_fed))
-        nb = (b - a) // L
-        out = np.empty(nb)
-        step = max(1, _SCAN_ROWS // L) * L
-        if self._scratch is None or self._scratch.shape[0] < step:
-            self._scratch = np.empty((step, self._reader.channels))
-        i = 0
-        while i < nb * L:
-            n = min(step, nb * L - i)
-            x = self._convert(self._reader.raw(a + i, a + i + n), self._scratch[:n])
-            out[i // L:(i + n) // L] = dsp.block_energy(x, L)
-            i += n
-        return out
-
-    def trim(self, keep_from: int) -> None:
-        """Forget the frames before absolute index ``keep_from`` (their pages are unmapped)."""
-        cut = min(keep_from, self.n_fed) - self.start
-        if cut > 0:
-            self._reader.release(self.start, self.start + cut)
-            self.start += cut

@@ -131,7 +131,7 @@ class PingEstimator:
         e1 = min(fb0 + n_blocks + 1, buf.n_fed // L)  # one block of look-ahead for the median
         if e1 <= fb0:
             return []
-        env = buf.block_energy(e0 * L, e1 * L, L)
+        env = dsp.block_energy(buf.take(e0 * L, e1 * L), L)
         period_b = int(round(self.period_s * fs / L)) if self.period_s else 0
         holdoff = 0.8 * self.period_s if self.period_s else 0.05
         det = dsp.detect_block_onsets(
