@@ -72,20 +72,28 @@ class PingerPhase:
         bw = _PINGER_BW_FRACTION * carrier
         q_ref, q_sigma = self.cycle_prior(use)
         try:
-            pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window_s=setup.o.edge_window_s,
-                                    margin_s=_PINGER_MARGIN_S, pre_s=_PINGER_PRE_S,
-                                    threshold_db=self.threshold_db, consistency_ref=q_ref,
-                                    consistency_sigma=q_sigma)
-            bb = dsp.baseband(x, fs, carrier, bw)
-            p_noise, s0 = _baseband_noise(bb, pdl.start, fs, bw)
-            start, stop = pdl.start, pdl.stop
+            # the gate on the first arrival and the baseband, once: the echo-free window is
+            # chosen on the same baseband and the delays measured on it
+            win_s, thr_db = setup.o.edge_window_s, self.threshold_db
             if setup.o.edge_adaptive:
+                start, stop, bb = dsp.pinger_gate(x, fs, carrier, pos, c, bandwidth_hz=bw, window_s=win_s,
+                                                  margin_s=_PINGER_MARGIN_S, pre_s=_PINGER_PRE_S,
+                                                  threshold_db=thr_db, consistency_ref=q_ref,
+                                                  consistency_sigma=q_sigma)
+                p_noise, s0 = _baseband_noise(bb, start, fs, bw)
                 first = start + _PINGER_PRE_S * fs
                 open_end = int(math.ceil(first + (setup.transit_s + _PINGER_MARGIN_S) * fs)) + 1
                 stop = _echo_free_stop(bb, start, min(open_end, bb.shape[0]), s0,
                                        max(4, int(round(fs / bw))))
                 pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window=(start, stop),
+                                        consistency_ref=q_ref, consistency_sigma=q_sigma, baseband=bb)
+            else:  # the fixed leading-edge window pinger_delays finds (its checks and errors first)
+                pdl = dsp.pinger_delays(x, fs, carrier, pos, c, bandwidth_hz=bw, window_s=win_s,
+                                        margin_s=_PINGER_MARGIN_S, pre_s=_PINGER_PRE_S, threshold_db=thr_db,
                                         consistency_ref=q_ref, consistency_sigma=q_sigma)
+                bb = dsp.baseband(x, fs, carrier, bw)
+                start, stop = pdl.start, pdl.stop
+                p_noise, s0 = _baseband_noise(bb, start, fs, bw)
         except ValueError as exc:
             est.status, est.reason = "no_source", f"ping not usable: {exc}"
             return est
@@ -165,50 +173,27 @@ def _baseband_noise(bb: NDArray, start: int, fs: float, bw: float) -> tuple[NDAr
     pre = bb[: max(0, start - guard)]
     pw = np.abs(pre if pre.shape[0] >= 32 else bb) ** 2
     if pre.shape[0] >= 32:
-        p = np.median(pw, axis=0) / math.log(2.0)
+        p = _median0(pw) / math.log(2.0)
     else:
         p = np.percentile(pw, 25.0, axis=0) / math.log(4.0 / 3.0)
     p = np.maximum(p, 1e-300)
     return p, p / _lowpass_power_gain(float(fs), float(bw))
 
 
-def _echo_free_stop(bb: NDArray, start: int, open_end: int, s0: NDArray, chunk: int) -> int:
-    """End of the part of a ping where every channel's carrier phase stays constant.
+def _median0(a: NDArray) -> NDArray:
+    """``numpy.median(a, axis=0)`` of a 2-D float array, the same values from one partition
+    (the middle order statistic, or the mean of the two middle ones); NaN: numpy's."""
+    n = a.shape[0]
+    h = n // 2
+    if n < 2:
+        return np.median(a, axis=0)
+    part = np.partition(a, (h - 1, h) if n % 2 == 0 else h, axis=0)
+    if np.isnan(part[h:]).any():  # NaN sorts last: numpy gives NaN there
+        return np.median(a, axis=0)
+    return (part[h - 1] + part[h]) / 2.0 if n % 2 == 0 else part[h]
 
-    The gate [start, open_end) holds the direct arrival on every channel. After
-    it, the baseband is cut into chunks; the window is extended over every chunk
-    before the first change of the channels' relative phases (an echo, or the
-    end of the direct pulse with an echo still on). Changes are found by binary
-    segmentation: for each split of the chunks, the phase of the sum after it
-    against the sum before it, each channel weighted by the inverse variance of
-    that difference, common phase removed, gives a chi-square statistic; the
-    best split above :data:`ECHO_CHI2` cuts the window, and the part before it
-    is searched again.
-    """
-    n = bb.shape[0]
-    n_chunks = (n - open_end) // chunk
-    if n_chunks <= 0:
-        return open_end
-    u0 = bb[start:open_end].sum(axis=0)
-    m = bb[open_end:open_end + n_chunks * chunk].reshape(n_chunks, chunk, -1).sum(axis=1)
-    n0 = open_end - start
-    end = n_chunks
-    while end > 0:
-        cum = np.cumsum(m[:end], axis=0)
-        u = u0 + np.vstack([np.zeros((1, m.shape[1])), cum[:-1]])  # before split t = 0..end-1
-        v = cum[-1] - (u - u0)  # chunks t..end-1
-        nu = (n0 + chunk * np.arange(end))[:, None]
-        nv = (chunk * (end - np.arange(end)))[:, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            var = s0 * nv / (2.0 * np.abs(v) ** 2) + s0 * nu / (2.0 * np.abs(u) ** 2)
-            w = np.where(np.isfinite(var) & (var > 0), 1.0 / var, 0.0)
-        z = v * np.conj(u)
-        d = np.angle(z)
-        common = np.angle(np.sum(w * np.exp(1j * d), axis=1))
-        r = np.angle(np.exp(1j * (d - common[:, None])))
-        stat = np.sum(w * r * r, axis=1)
-        t = int(np.argmax(stat))
-        if not stat[t] > ECHO_CHI2:
-            break
-        end = max(0, t - _ECHO_BACKOFF_CHUNKS)
-    return open_end + end * chunk
+
+def _echo_free_stop(bb: NDArray, start: int, open_end: int, s0: NDArray, chunk: int) -> int:
+    """End of the part of a ping where every channel's carrier phase stays constant
+    (:func:`tetraloc.dsp.echo_free_stop` with :data:`ECHO_CHI2` and :data:`_ECHO_BACKOFF_CHUNKS`)."""
+    return dsp.echo_free_stop(bb, start, open_end, s0, chunk, chi2=ECHO_CHI2, backoff_chunks=_ECHO_BACKOFF_CHUNKS)
