@@ -1101,7 +1101,9 @@ _even_step = njit(fastmath=FASTMATH, cache=CACHE)(_even_step)
 _interp_corr4 = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_corr4)
 _pair_window_max = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_pair_window_max)
 _vertex = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_vertex)
-_scot_channels = _compile_vec(_scot_channels)
+# inlined into its one caller: compiled apart (numpy's error model in both), the pair gave
+# results one ulp apart between a process that compiled them and one that loaded numba's cache
+_scot_channels = njit(fastmath=FASTMATH, cache=CACHE, inline="always", error_model="numpy")(_scot_channels)
 _sos_init = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_sos_init)
 _sos_step = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_sos_step)
 
