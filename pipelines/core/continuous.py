@@ -26,6 +26,7 @@ from .shared import (
     CoreSetup,
     SphereRefiner,
     assess_channels,
+    batch_rows,
     condition,
     consistency_factor,
     fill_full,
@@ -245,6 +246,7 @@ class ContinuousEstimator:
             method, sol = solve_full(setup, d, use, sig)
             # the curvature profile's floor (ten apertures) is a room's prior; radio emitters are far
             near = near_field(setup, d, use, sig, method, None if radio else sol)
+            sol, near = batch_rows(sol, near)
             for i, (est, _, _, _, peak, at_bound, spec) in enumerate(group):
                 est = fill_full(est, method, sol, i, near)
                 if self.sphere is not None:

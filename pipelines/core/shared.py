@@ -28,6 +28,7 @@ __all__ = [
     "solve",
     "solve_full",
     "sensor_geometry",
+    "batch_rows",
     "fill_full",
     "near_field",
     "gcc_channel_sigma_s",
@@ -323,6 +324,35 @@ class NearCheck:
 
 #: Flags set before the solve that :func:`fill_full` keeps.
 _FRONT_END_FLAGS = ("carrier_phase", "cycle_resolved", "cycle_tracked", "cycle_ambiguous", "gated", "lobe_resolved")
+
+
+class _RowLists:
+    """The fields of a batch's solution that :func:`fill_full` reads, as Python lists: one
+    ``tolist`` per field per batch instead of a numpy scalar per field and row (the same values)."""
+
+    __slots__ = ("flags", "ok", "azimuth", "elevation", "range_m", "azimuth_std", "elevation_std",
+                 "consistency")
+
+    def __init__(self, s, fields: tuple[str, ...]):
+        for f in fields:
+            setattr(self, f, _listed(getattr(s, f)))
+
+
+def _listed(v):
+    return v.tolist() if isinstance(v, np.ndarray) else v
+
+
+def batch_rows(s, near=None):
+    """``(s, near)`` of a batch (arrays per row) with the fields :func:`fill_full` reads as Python
+    lists, for many :func:`fill_full` calls on its rows (``near``: None, a solution or a
+    :class:`NearCheck`)."""
+    rows = _RowLists(s, _RowLists.__slots__)
+    if near is None:
+        return rows, None
+    if isinstance(near, NearCheck):
+        test = _RowLists(near.test, ("ok", "flags", "azimuth", "elevation"))
+        return rows, NearCheck(test, _listed(near.d_az), _listed(near.d_el), _listed(near.birge))  # type: ignore[arg-type]
+    return rows, _RowLists(near, ("ok", "flags", "azimuth", "elevation"))
 
 
 def fill_full(est: Estimate, method: str, s, i: int | None, near=None) -> Estimate:
