@@ -78,6 +78,29 @@ _ATAN_P = (
 )
 
 
+def _atan_unreduce(t, big, swap, x, y):
+    """atan2(y, x) from the reduced argument t (|t| <= tan(pi/8)) of :func:`_atan2` and
+    :func:`_atan2_simd`: the minimax polynomial, then the reductions undone."""
+    z = t * t
+    p = _ATAN_P[11]
+    p = p * z + _ATAN_P[10]
+    p = p * z + _ATAN_P[9]
+    p = p * z + _ATAN_P[8]
+    p = p * z + _ATAN_P[7]
+    p = p * z + _ATAN_P[6]
+    p = p * z + _ATAN_P[5]
+    p = p * z + _ATAN_P[4]
+    p = p * z + _ATAN_P[3]
+    p = p * z + _ATAN_P[2]
+    p = p * z + _ATAN_P[1]
+    p = p * z + _ATAN_P[0]
+    r = t + t * z * p
+    r = r + _PI_4 if big else r
+    r = _PI_2 - r if swap else r
+    r = math.pi - r if x < 0.0 else r
+    return math.copysign(r, y)
+
+
 def _atan2(y, x):
     """atan2 to within about one ulp, with no call into libm and no branch.
 
@@ -99,24 +122,7 @@ def _atan2(y, x):
     # both reductions are computed and one is kept: a division costs less than a branch
     # that the data decide
     t = (a - 1.0) / (a + 1.0) if big else a
-    z = t * t
-    p = _ATAN_P[11]
-    p = p * z + _ATAN_P[10]
-    p = p * z + _ATAN_P[9]
-    p = p * z + _ATAN_P[8]
-    p = p * z + _ATAN_P[7]
-    p = p * z + _ATAN_P[6]
-    p = p * z + _ATAN_P[5]
-    p = p * z + _ATAN_P[4]
-    p = p * z + _ATAN_P[3]
-    p = p * z + _ATAN_P[2]
-    p = p * z + _ATAN_P[1]
-    p = p * z + _ATAN_P[0]
-    r = t + t * z * p
-    r = r + _PI_4 if big else r
-    r = _PI_2 - r if swap else r
-    r = math.pi - r if x < 0.0 else r
-    return math.copysign(r, y)
+    return _atan_unreduce(t, big, swap, x, y)
 
 
 def _atan2_simd(y, x):
@@ -135,24 +141,7 @@ def _atan2_simd(y, x):
     tn = num - den if big else num
     td = num + den if big else (den if den != 0.0 else 1.0)  # atan2(0, 0) = 0 / 1
     t = tn / td
-    z = t * t
-    p = _ATAN_P[11]
-    p = p * z + _ATAN_P[10]
-    p = p * z + _ATAN_P[9]
-    p = p * z + _ATAN_P[8]
-    p = p * z + _ATAN_P[7]
-    p = p * z + _ATAN_P[6]
-    p = p * z + _ATAN_P[5]
-    p = p * z + _ATAN_P[4]
-    p = p * z + _ATAN_P[3]
-    p = p * z + _ATAN_P[2]
-    p = p * z + _ATAN_P[1]
-    p = p * z + _ATAN_P[0]
-    r = t + t * z * p
-    r = r + _PI_4 if big else r
-    r = _PI_2 - r if swap else r
-    r = math.pi - r if x < 0.0 else r
-    return math.copysign(r, y)
+    return _atan_unreduce(t, big, swap, x, y)
 
 
 def _azimuth_simd(x, y):
@@ -1144,6 +1133,7 @@ def _compile(fn, parallel):
 
 
 _inline = njit(fastmath=FASTMATH, cache=CACHE, inline="always", error_model="numpy")
+_atan_unreduce = _inline(_atan_unreduce)
 _atan2 = _inline(_atan2)
 _atan2_simd = _inline(_atan2_simd)
 _azimuth_simd = _inline(_azimuth_simd)
