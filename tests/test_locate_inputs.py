@@ -59,7 +59,8 @@ def _angle_err(rec):
 
 def _clean_error(msg_part, code, err):
     assert code == 2, err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
+    # the first run to need a kernel that numba's cache lacks says so first (pipelines/cli.py)
+    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("tetraloc: compiling kernels")]
     assert len(lines) == 1 and lines[0].startswith("tetraloc: error: "), err
     assert msg_part in lines[0], err
     assert "Traceback" not in err
