@@ -144,6 +144,27 @@ def _atan2_simd(y, x):
     return _atan_unreduce(t, big, swap, x, y)
 
 
+def _store_far4(n, ux, uy, uz, good, ss, g00, g01, g02, g10, g11, g12, g20, g21, g22, df, out_az, out_el, out_q):
+    """The SIMD kernels' row output: unit vector u (flat ``df``), its azimuth and elevation, and the
+    consistency ratio ``ss / u^T G u`` (G's entries as scalars, hoisted by the caller), NaN where
+    not ``good``; returns the ratio (selects, no branches)."""
+    az = _azimuth_simd(ux, uy)
+    el = _atan2_simd(uz, math.sqrt(ux * ux + uy * uy))
+    quad = (
+        ux * (g00 * ux + g01 * uy + g02 * uz)
+        + uy * (g10 * ux + g11 * uy + g12 * uz)
+        + uz * (g20 * ux + g21 * uy + g22 * uz)
+    )
+    q = ss / quad
+    df[3 * n] = ux if good else np.nan
+    df[3 * n + 1] = uy if good else np.nan
+    df[3 * n + 2] = uz if good else np.nan
+    out_az[n] = az if good else np.nan
+    out_el[n] = el if good else np.nan
+    out_q[n] = q if good else np.nan
+    return q
+
+
 def _azimuth_simd(x, y):
     """_azimuth with _atan2_simd."""
     az = _atan2_simd(y, x)
@@ -299,20 +320,8 @@ def _farfield4_rows(r, pinv, gram, tol, out_dir, out_az, out_el, out_q, out_flag
         ux /= norm
         uy /= norm
         uz /= norm
-        az = _azimuth_simd(ux, uy)
-        el = _atan2_simd(uz, math.sqrt(ux * ux + uy * uy))
-        quad = (
-            ux * (g00 * ux + g01 * uy + g02 * uz)
-            + uy * (g10 * ux + g11 * uy + g12 * uz)
-            + uz * (g20 * ux + g21 * uy + g22 * uz)
-        )
-        q = ss / quad
-        df[3 * n] = ux if good else np.nan
-        df[3 * n + 1] = uy if good else np.nan
-        df[3 * n + 2] = uz if good else np.nan
-        out_az[n] = az if good else np.nan
-        out_el[n] = el if good else np.nan
-        out_q[n] = q if good else np.nan
+        q = _store_far4(n, ux, uy, uz, good, ss, g00, g01, g02, g10, g11, g12, g20, g21, g22, df, out_az, out_el,
+                        out_q)
         flag = INCONSISTENT if abs(q - 1.0) > tol else 0
         out_flags[n] = flag if good else (DEGENERATE if finite else INVALID)
 
@@ -434,20 +443,8 @@ def _simplex4_rows(
         uy = s * ay + c * hy / hn if has_h else s * ay
         uz = s * az + c * hz / hn if has_h else s * az
         good = finite & (has_h | (c < 1e-12))
-        azi = _azimuth_simd(ux, uy)
-        el = _atan2_simd(uz, math.sqrt(ux * ux + uy * uy))
-        quad = (
-            ux * (g00 * ux + g01 * uy + g02 * uz)
-            + uy * (g10 * ux + g11 * uy + g12 * uz)
-            + uz * (g20 * ux + g21 * uy + g22 * uz)
-        )
-        q = ss / quad
-        df[3 * n] = ux if good else np.nan
-        df[3 * n + 1] = uy if good else np.nan
-        df[3 * n + 2] = uz if good else np.nan
-        out_az[n] = azi if good else np.nan
-        out_el[n] = el if good else np.nan
-        out_q[n] = q if good else np.nan
+        q = _store_far4(n, ux, uy, uz, good, ss, g00, g01, g02, g10, g11, g12, g20, g21, g22, df, out_az, out_el,
+                        out_q)
         out_face[n] = face if finite else np.nan
         out_up[n] = up if finite else -1
         flag = (CLIPPED if clipped else 0) | (INCONSISTENT if abs(q - 1.0) > tol else 0)
@@ -1137,6 +1134,7 @@ _atan_unreduce = _inline(_atan_unreduce)
 _atan2 = _inline(_atan2)
 _atan2_simd = _inline(_atan2_simd)
 _azimuth_simd = _inline(_azimuth_simd)
+_store_far4 = _inline(_store_far4)
 _azimuth = _inline(_azimuth)
 _finite4 = _inline(_finite4)
 _dot4 = _inline(_dot4)
