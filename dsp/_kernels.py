@@ -572,6 +572,19 @@ def _pair_window_max(r, p, a, b, n):
     return m, arg
 
 
+def _pairs_sum(v, w, d1, d2, d3):
+    """The six pairs' values ``v`` (6, 2 w + 1; lag 0 at column w) at the lags of channel delays
+    (0, d1, d2, d3), added in pair order."""
+    t = 0.0
+    t += v[0, w - d1]
+    t += v[1, w - d2]
+    t += v[2, w - d3]
+    t += v[3, w + d1 - d2]
+    t += v[4, w + d1 - d3]
+    t += v[5, w + d2 - d3]
+    return t
+
+
 def _joint_peaks(r, bounds, tau0, start):
     """Choose the six pairs' integer peaks of four channels jointly.
 
@@ -623,13 +636,7 @@ def _joint_peaks(r, bounds, tau0, start):
                 d3 = q3 * step
                 if abs(d1 - d3) > lim[4] + step or abs(d2 - d3) > lim[5] + step:
                     continue
-                t = 0.0  # the pairs' window maxima, added in pair order
-                t += pooled[0, w - d1]
-                t += pooled[1, w - d2]
-                t += pooled[2, w - d3]
-                t += pooled[3, w + d1 - d2]
-                t += pooled[4, w + d1 - d3]
-                t += pooled[5, w + d2 - d3]
+                t = _pairs_sum(pooled, w, d1, d2, d3)  # the pairs' window maxima
                 if t > best:
                     best = t
                     b1, b2, b3 = d1, d2, d3
@@ -643,13 +650,7 @@ def _joint_peaks(r, bounds, tau0, start):
                 for d3 in range(max(-lim[2], c3 - step), min(lim[2], c3 + step) + 1):
                     if abs(d1 - d3) > lim[4] or abs(d2 - d3) > lim[5]:
                         continue
-                    t = 0.0
-                    t += direct[0, w - d1]
-                    t += direct[1, w - d2]
-                    t += direct[2, w - d3]
-                    t += direct[3, w + d1 - d2]
-                    t += direct[4, w + d1 - d3]
-                    t += direct[5, w + d2 - d3]
+                    t = _pairs_sum(direct, w, d1, d2, d3)
                     if t > best:
                         best = t
                         b1, b2, b3 = d1, d2, d3
@@ -1100,6 +1101,7 @@ _interp_corr = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_cor
 _even_step = njit(fastmath=FASTMATH, cache=CACHE)(_even_step)
 _interp_corr4 = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_interp_corr4)
 _pair_window_max = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_pair_window_max)
+_pairs_sum = njit(fastmath=FASTMATH, cache=CACHE, inline="always", error_model="numpy")(_pairs_sum)
 _vertex = njit(fastmath=FASTMATH, cache=CACHE, inline="always")(_vertex)
 # inlined into its one caller: compiled apart (numpy's error model in both), the pair gave
 # results one ulp apart between a process that compiled them and one that loaded numba's cache
