@@ -447,14 +447,16 @@ def _propagate(r, geometry, method, up, out, sig, parallel, min_range_m, max_ran
     if method == "farfield":
         p = _prepared(geometry).pinv
         # rows flagged INVALID (NaN/inf input) give NaN here, quietly, as everywhere else
+        # Products summed per row, not matrix products: BLAS picks its kernel (and the order of
+        # its sums) by the number of rows, and a row's std must not depend on its batch's size.
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            v = -(r @ p.T)
+            v = -np.sum(r[:, None, :] * p[None, :, :], axis=2)
             inv = 1.0 / np.linalg.norm(v, axis=1)
             az, el = out["azimuth"], out["elevation"]
             e_az = np.stack([-np.sin(az), np.cos(az), np.zeros_like(az)], axis=1)
             e_el = np.stack([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)], axis=1)
-            g_az = (e_az @ p) * inv[:, None]
-            g_el = (e_el @ p) * inv[:, None]
+            g_az = np.sum(e_az[:, :, None] * p[None, :, :], axis=1) * inv[:, None]
+            g_el = np.sum(e_el[:, :, None] * p[None, :, :], axis=1) * inv[:, None]
             az_std = sig * np.linalg.norm(g_az, axis=1) / np.cos(el)
             el_std = sig * np.linalg.norm(g_el, axis=1)
         return az_std, el_std, _constant(np.nan, (n,))
