@@ -410,7 +410,7 @@ def rigid_sphere_delays(
     x_cap = radius * dirs
     f_max = float(f.max())
     step = _UNWRAP_DKA * speed / (2.0 * np.pi * radius)
-    grid = np.union1d(np.arange(1, int(math.ceil(f_max / step)) + 1) * step, f)
+    grid = np.union1d(np.arange(1, int(math.ceil(f_max / step)) + 1) * step, f).astype(np.float64)
     grid = grid[grid <= f_max]
     h, _ = _response(grid, speed, radius, cos_t, r_src, rtol_v, max_t, None)
     ff = free_field_response(x_cap, grid, speed, direction=u if r_src is None else None,
