@@ -143,6 +143,9 @@ def add_common(p: argparse.ArgumentParser, output_format: bool = True) -> None:
                    help="continuous mode: a block that shows no source is tried again on the last SECONDS up to "
                         "its end, at a tenth of --pfa (weak or reverberant sources answer every block; flagged "
                         "'integrated'); 0 turns it off (default 0.4)")
+    p.add_argument("--fuse-s", type=float, default=0.5, metavar="SECONDS",
+                   help="continuous mode: average a block's delays with those of the last SECONDS' blocks that "
+                        "agree with them (a still source; flagged 'fused'); 0 turns it off (default 0.5)")
     p.add_argument("--weighting", default="scot", choices=("scot", "phat", "roth", "ht", "none"),
                    help="GCC weighting (default scot: near the delay bound in free field; phat whitens "
                         "every bin alike)")
@@ -214,6 +217,7 @@ def options_from_args(args, geometry: solver.ArrayGeometry | None = None, *,
         block_s=args.block_s,
         integrate_s=args.integrate_s,
         fallback_s=args.fallback_s if args.fallback_s else None,
+        fuse_s=args.fuse_s if args.fuse_s else None,
         weighting=args.weighting,
         limiter=args.limiter,
         period_s=args.period_s,

@@ -39,7 +39,8 @@ class CaptureScale:
     n : int
         Estimates used (located, all sensors, a plane-wave solver, not at the delay bound).
     consistency, consistency_std : float
-        Median consistency q and its standard error (1.2533 x 1.4826 x MAD / sqrt(n)); NaN when
+        Median consistency q and its standard error (1.2533 x 1.4826 x MAD x sqrt(F / n), F the
+        mean number of blocks a fused estimate averaged, 1 without fusion); NaN when
         not reported.
     implied_speed_m_s, implied_speed_std_m_s : float
         ``c / sqrt(q)`` and its standard error, m/s: the speed the capture implies at the stated
@@ -133,13 +134,17 @@ def capture_scale(estimates: Iterable[Estimate], speed_m_s: float, method: str =
     if method not in SCALE_METHODS:
         return CaptureScale(c, 0, reason=f"the {method} solver fits a near source's curvature, which its "
                                          "consistency then does not measure")
-    qs = [float(e.consistency) for e in estimates if _usable(e) and e.consistency is not None]
+    used = [e for e in estimates if _usable(e) and e.consistency is not None]
+    qs = [float(e.consistency) for e in used]
     n = len(qs)
     if n < MIN_ESTIMATES:
         return CaptureScale(c, n, reason=f"{n} usable estimate{'' if n == 1 else 's'}, {MIN_ESTIMATES} needed")
     q = statistics.median(qs)
     mad = statistics.median(abs(v - q) for v in qs)
-    dq = 1.2533 * 1.4826 * mad / math.sqrt(n)
+    # fused estimates (Estimate.blocks_fused) share blocks: their scatter is that of averages of
+    # that many blocks, and n of them hold about n blocks' worth of information, not n * blocks_fused
+    fused = statistics.fmean(max(1, int(e.blocks_fused)) for e in used)
+    dq = 1.2533 * 1.4826 * mad * math.sqrt(fused / n)
     root = math.sqrt(q)
     return CaptureScale(c, n, consistency=q, consistency_std=dq, implied_speed_m_s=c / root,
                         implied_speed_std_m_s=0.5 * c * dq / (q * root), array_scale=root,

@@ -234,7 +234,7 @@ def test_integrate_s_one_estimate_per_block_with_less_noise():
             out += core.feed(x[a:a + step])
         return out + core.flush()
 
-    one, four = run(x), run(x, integrate_s=0.4)
+    one, four = run(x, fuse_s=None), run(x, integrate_s=0.4)
     assert len(one) == len(four) == 15
     assert [e.samples[1] for e in one] == [e.samples[1] for e in four]
     assert [e.samples[0] for e in four[4:]] == [e.samples[1] - 19200 for e in four[4:]]
@@ -280,3 +280,63 @@ def test_fallback_window_answers_every_block_of_a_weak_reverberant_source():
 def test_fallback_option_is_checked():
     with pytest.raises(ValueError, match="fallback integration time"):
         LocateOptions(solver.regular_tetrahedron(0.1), 343.0, fallback_s=0.01)
+
+
+def _steady(seed=5, snr_db=-5, azimuth_deg=123.0, duration_s=1.5):
+    from tetraloc.pipelines.simulate import BandNoise, simulate_capture
+
+    g = solver.regular_tetrahedron(0.1)
+    cap = simulate_capture(g, 343.0, BandNoise(), azimuth=math.radians(azimuth_deg), elevation=math.radians(25),
+                           duration_s=duration_s, snr_db=snr_db, seed=seed)
+    return g, 0.5 * cap.samples / np.max(np.abs(cap.samples))
+
+
+def _blocks(g, x, **kw):
+    core = BlockCore(LocateOptions(g, 343.0, mode="continuous", **kw), 48000, 4, "continuous")
+    return core.feed(x) + core.flush()
+
+
+def test_fusion_of_a_still_source_lowers_the_scatter_and_says_so():
+    """The default fuses a block's delays with the last 0.5 s of blocks that agree: a steady source
+    at low SNR scatters about sqrt(5) less once 5 blocks are in, the reported std follows, the
+    estimates are flagged ``fused``, and each keeps its own block's samples."""
+    g, x = _steady()
+    alone, fused = _blocks(g, x, fuse_s=None), _blocks(g, x)
+    assert len(alone) == len(fused) == 15
+    assert [e.samples for e in alone] == [e.samples for e in fused]
+    assert all(e.status == "ok" for e in alone + fused)
+    assert not any("fused" in e.flags for e in alone)
+    assert "fused" not in fused[0].flags and all("fused" in e.flags for e in fused[1:])
+    assert [e.blocks_fused for e in fused] == [1, 2, 3, 4] + [5] * 11
+    el1 = np.array([e.elevation_deg - 25 for e in alone[5:]])
+    el5 = np.array([e.elevation_deg - 25 for e in fused[5:]])
+    assert np.sqrt(np.mean(el5**2)) < 0.7 * np.sqrt(np.mean(el1**2))
+    s1 = np.median([e.elevation_std_deg for e in alone[5:]])
+    s5 = np.median([e.elevation_std_deg for e in fused[5:]])
+    assert 0.35 * s1 < s5 < 0.6 * s1, (s1, s5)
+    # honest: the fused estimates' errors over their std (elevation) stay near 1
+    z = el5 / np.array([e.elevation_std_deg for e in fused[5:]])
+    assert 0.4 <= float(np.sqrt(np.mean(z**2))) <= 2.0
+
+
+def test_fusion_lets_go_of_a_source_that_jumps():
+    """A source that jumps 40 deg in azimuth: the gate keeps the old blocks out, so the block after
+    the jump already points at the new direction, and none lands between the two."""
+    g, a = _steady(seed=5, snr_db=10, azimuth_deg=100.0, duration_s=1.0)
+    _, b = _steady(seed=6, snr_db=10, azimuth_deg=140.0, duration_s=1.0)
+    est = _blocks(g, np.concatenate([a, b]))
+    assert len(est) == 20 and all(e.status == "ok" for e in est)
+    az = np.array([e.azimuth_deg for e in est])
+    assert np.all(np.abs(az[:10] - 100.0) < 1.0), az[:10]
+    assert np.all(np.abs(az[10:] - 140.0) < 1.0), az[10:]
+    assert "fused" not in est[10].flags and all("fused" in e.flags for e in est[11:])
+    assert [e.blocks_fused for e in est[10:15]] == [1, 2, 3, 4, 5]
+
+
+def test_fusion_is_off_with_integration_and_checked():
+    g, x = _steady(duration_s=0.5)
+    assert not any("fused" in e.flags for e in _blocks(g, x, integrate_s=0.4))
+    with pytest.raises(ValueError, match="fusion time must be at least the block length"):
+        LocateOptions(g, 343.0, fuse_s=0.05)
+    with pytest.raises(ValueError, match="fusion time"):
+        LocateOptions(g, 343.0, fuse_s=math.inf)

@@ -183,6 +183,20 @@ def test_capture_scale_reads_the_consistency_as_c_or_array_size():
     assert s.to_dict()["implied_speed_m_s"] == pytest.approx(343.0)
 
 
+def test_capture_scale_counts_fused_estimates_as_the_blocks_they_share():
+    """Fused estimates (docs/method.md section 8.13) average up to ``blocks_fused`` blocks, and
+    successive ones share them: their median's standard error is sqrt(blocks_fused) wider than
+    that of as many independent estimates with the same scatter."""
+    from tetraloc.pipelines.scale import capture_scale
+
+    qs = [0.999, 1.0, 1.001, 1.0, 1.0005, 0.9995]
+    alone = capture_scale(_rows(qs), 343.0)
+    fused = capture_scale(_rows(qs, blocks_fused=4), 343.0)
+    assert fused.consistency == alone.consistency
+    assert fused.consistency_std == pytest.approx(2.0 * alone.consistency_std, rel=1e-12)
+    assert fused.implied_speed_std_m_s == pytest.approx(2.0 * alone.implied_speed_std_m_s, rel=1e-12)
+
+
 def test_capture_scale_is_not_reported_where_it_means_nothing():
     from tetraloc.pipelines.scale import capture_scale
 

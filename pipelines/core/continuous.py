@@ -12,6 +12,7 @@ fit one direction (a diffuse field's do not).
 
 from __future__ import annotations
 
+import math
 
 import numpy as np
 from numpy.typing import NDArray
@@ -72,6 +73,13 @@ CYCLE_TRACK_MAX_S = 5.0
 #: block's two chances together pass noise alone in at most 1.1 ``pfa`` of blocks.
 FALLBACK_PFA = 0.1
 
+#: Block fusion (``fuse_s``, docs/method.md section 8.13): an earlier block's channel delays join a
+#: block's when their difference's chi-square (the two blocks' delay noise) has at most this upper
+#: tail probability's quantile, for (channels - 1) degrees of freedom.
+FUSE_GATE_P = 0.01
+#: Flag of an estimate whose delays were averaged with earlier blocks'.
+FUSED = "fused"
+
 #: Fewest samples of a key-up's gate (``gate_s``) that replace the block's.
 GATE_MIN_SAMPLES = 8
 
@@ -110,6 +118,15 @@ class ContinuousEstimator:
         self.fallback_n = 0 if fb is None else int(round(fb * setup.fs))
         if self.fallback_n <= self.window_n:
             self.fallback_n = 0
+        #: samples over which a block's delays are fused with earlier blocks' (``fuse_s``; 0: off)
+        fu = setup.o.fuse_s
+        self.fuse_n = 0 if (fu is None or setup.o.integrate_s is not None
+                            or setup.o.geometry.is_rigid_sphere) else int(round(fu * setup.fs))
+        if self.fuse_n <= self.block_n:
+            self.fuse_n = 0
+        #: earlier blocks' (end sample, sensors, channel delays, delay noise) for the fusion
+        self._fuse_history: list[tuple[int, bytes, NDArray, float]] = []
+        self._fuse_gates: dict[int, float] = {}
         self.next_block = 0
         self.skipped_nonfinite = 0
         self._plans: dict = {}
@@ -221,6 +238,7 @@ class ContinuousEstimator:
             longer = blk[2] if len(blk) > 2 else None
             onset = blk[3] if len(blk) > 3 else None
             failed = r[1] is None and r[0].reason is not None and r[0].reason.startswith(NO_COHERENT_SOURCE)
+            own = r[1] is not None  # answered from the block's own window
             if longer is not None and failed:
                 r2 = self.delays(longer[0], longer[1], pfa=self.setup.o.pfa * FALLBACK_PFA)
                 if r2[1] is not None:
@@ -232,6 +250,8 @@ class ContinuousEstimator:
                 if r2[1] is not None:
                     r = r2
                     onsets.append(r2[0])
+            if own and self.fuse_n and not np.iscomplexobj(blk[0]) and int(r[1].sum()) >= 4:
+                r = self._fused(r, blk[1] + blk[0].shape[0])
             out.append(r[0])
             if r[1] is not None:
                 est, use, delays, sigma, peak, at_bound, spec = r
@@ -259,6 +279,48 @@ class ContinuousEstimator:
             if est.status == "ok":
                 est.flags = [*est.flags, "onset"]
         return out
+
+    def _fused(self, r: tuple, end: int) -> tuple:
+        """``r`` of :meth:`delays` with its channel delays averaged with the earlier blocks' of the
+        last ``fuse_s`` that agree with them (docs/method.md section 8.13); records the block's own.
+
+        An earlier block ``j`` joins when ``|d_j - d| ** 2 / (s_j ** 2 + s ** 2)`` is within the
+        chi-square gate (:data:`FUSE_GATE_P`, channels - 1 degrees of freedom: the delays sum to
+        zero). The fused delays are the inverse-variance mean, their noise ``1 / sqrt(sum 1 / s_j ** 2)``
+        times the fused set's Birge ratio where the blocks scatter more than their noise."""
+        est, use, delays, sigma = r[0], r[1], r[2], float(r[3])
+        key = use.tobytes()
+        # the earlier blocks only: a block estimated again (its end seen before) replaces its entry
+        hist = [h for h in self._fuse_history if end - self.fuse_n < h[0] < end]
+        self._fuse_history = [*hist, (end, key, delays, sigma)]
+        m = delays.shape[0]
+        gate = self._fuse_gates.get(m)
+        if gate is None:
+            from scipy import special
+
+            gate = self._fuse_gates[m] = float(special.chdtri(m - 1, FUSE_GATE_P))
+        # Sums in a fixed order, element by element (a BLAS dot's result can depend on the arrays'
+        # alignment, and the same samples must give the same bits however they arrive).
+        ds, ws = [delays], [1.0 / (sigma * sigma)]
+        for _, k, dj, sj in hist:
+            if k == key:
+                diff = dj - delays
+                if float(np.sum(diff * diff)) <= gate * (sj * sj + sigma * sigma):
+                    ds.append(dj)
+                    ws.append(1.0 / (sj * sj))
+        if len(ds) == 1:
+            return r
+        w_sum = math.fsum(ws)
+        acc = ws[0] * ds[0]
+        for wj, dj in zip(ws[1:], ds[1:], strict=True):
+            acc = acc + wj * dj
+        mean = acc / w_sum
+        chi2 = math.fsum(wj * float(np.sum((dj - mean) ** 2)) for wj, dj in zip(ws, ds, strict=True))
+        dof = (len(ds) - 1) * (m - 1)
+        fused_sigma = math.sqrt(max(1.0, chi2 / dof) / w_sum)
+        est.flags = [*est.flags, FUSED]
+        est.blocks_fused = len(ds)
+        return (est, use, mean, fused_sigma, *r[4:])
 
     def max_lags_s(self, use: NDArray) -> NDArray:
         """Geometric GCC lag bounds of the sensors ``use``, widened by their channel delay offsets

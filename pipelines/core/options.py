@@ -54,6 +54,19 @@ class LocateOptions:
         ``integrated``, its ``time_s`` the window's centre). The second test runs at
         a tenth of ``pfa``, so noise alone passes in at most ``1.1 pfa`` of blocks.
         ``None`` turns it off; ignored where ``integrate_s`` is as long or longer.
+    fuse_s : float >= block_s, or None
+        Continuous mode, sound captures on a free-field array: a block's channel
+        delays are averaged (inverse-variance weights) with those of the earlier
+        blocks of the last ``fuse_s`` seconds that agree with them, each earlier
+        block within the 99 % chi-square gate of the two blocks' delay noise; the
+        std carries the fused blocks' scatter where it exceeds their noise (a
+        source that moves). For a still source, such as a talker, the scatter of
+        short blocks falls about as the square root of the number fused
+        (docs/method.md section 8.13); a moving source leaves the gate within a
+        few blocks. Flag ``fused``; ``time_s`` and ``samples`` stay the block's.
+        Blocks answered from a fallback or onset window are neither fused nor
+        fused with. ``None`` turns it off, and so does ``integrate_s`` (its windows
+        overlap).
     weighting : str
         GCC weighting ("scot", default; "phat", "roth", "ht", "none"). SCOT
         whitens by the smoothed auto-spectra, so the bins where this block's
@@ -132,6 +145,7 @@ class LocateOptions:
     block_s: float = 0.1
     integrate_s: float | None = None
     fallback_s: float | None = 0.4
+    fuse_s: float | None = 0.5
     weighting: dsp.Weighting = "scot"
     limiter: dsp.LimiterMode | None = None
     period_s: float | None = None
@@ -170,6 +184,9 @@ class LocateOptions:
         if self.fallback_s is not None and not (self.fallback_s >= self.block_s and math.isfinite(self.fallback_s)):
             raise LocateError(f"fallback integration time must be at least the block length ({self.block_s:g} s) "
                               f"and finite, or None; got {self.fallback_s!r} s")
+        if self.fuse_s is not None and not (self.fuse_s >= self.block_s and math.isfinite(self.fuse_s)):
+            raise LocateError(f"fusion time must be at least the block length ({self.block_s:g} s) and finite, "
+                              f"or None; got {self.fuse_s!r} s")
         if self.limiter not in (None, "hard", "soft"):
             raise LocateError(f"limiter must be hard or soft; got {self.limiter!r}")
         if self.weighting not in dsp.WEIGHTINGS:
@@ -226,6 +243,11 @@ class Estimate:
     mirror_elevation_deg: float | None = None
     channels: list[dict] = field(default_factory=list)
     samples: tuple[int, int] = (0, 0)
+    #: Blocks whose delays an estimate flagged ``fused`` averaged (``LocateOptions.fuse_s``; 1
+    #: otherwise). Successive fused estimates share blocks, so their errors are correlated: a
+    #: statistic over a run's estimates counts ``n / blocks_fused`` independent ones. Not in
+    #: :meth:`to_dict`.
+    blocks_fused: int = field(default=1, compare=False)
 
     def to_dict(self) -> dict:
         d = {

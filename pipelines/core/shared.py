@@ -323,7 +323,8 @@ class NearCheck:
 
 
 #: Flags set before the solve that :func:`fill_full` keeps.
-_FRONT_END_FLAGS = ("carrier_phase", "cycle_resolved", "cycle_tracked", "cycle_ambiguous", "gated", "lobe_resolved")
+_FRONT_END_FLAGS = ("carrier_phase", "cycle_resolved", "cycle_tracked", "cycle_ambiguous", "gated", "lobe_resolved",
+                     "fused")
 
 
 class _RowLists:
