@@ -309,6 +309,7 @@ def solve(
     max_range_m: float = math.inf,
     consistency_tol: float = CONSISTENCY_TOL,
     parallel: bool | None = None,
+    stds: bool = True,
 ) -> Solution:
     """Direction (and, with ``method="exact"``, range) of a source from range differences.
 
@@ -360,6 +361,11 @@ def solve(
         ``INCONSISTENT`` flag (for ``exact``, only when it fell back to far field).
     parallel : bool, optional
         Use the multi-threaded kernel (default: for batches of 20,000 rows or more).
+    stds : bool
+        Propagate ``sigma_m`` to ``azimuth_std``, ``elevation_std`` and ``range_std_m``
+        (default). ``False`` leaves them NaN and skips the work (for ``exact`` 2 M more
+        kernel runs); ``sigma_m`` still drives the ``exact`` method's choice between the
+        near and the far solution.
 
     Returns
     -------
@@ -403,7 +409,7 @@ def solve(
             raise InputError(f"sigma_m must be finite and >= 0 metres; got {sigma_m!r}")
     out = _run(r, geometry, method, up, tol, parallel, sig, mr, xr)
     az_std = el_std = rng_std = _constant(np.nan, (n,))
-    if sig is not None and n:
+    if sig is not None and n and stds:
         az_std, el_std, rng_std = _propagate(r, geometry, method, up, out, sig, parallel, mr, xr)
     sol = Solution(
         method=method,
@@ -539,7 +545,7 @@ def solve_delays(
     sigma_s : float or array_like, optional
         Delay noise standard deviation in seconds, for the uncertainty outputs.
     **kwargs
-        Passed to :func:`solve` (``up_vertex``, ``consistency_tol``, ``parallel``).
+        Passed to :func:`solve` (``up_vertex``, ``consistency_tol``, ``parallel``, ``stds``).
     """
     c = check_speed(speed_m_s)
     r, single = _check_rows(delays_s, geometry.n_sensors, "delays_s", "seconds")

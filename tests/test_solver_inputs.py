@@ -153,3 +153,18 @@ def test_empty_batch():
 def test_integer_input_is_accepted():
     sol = solve(np.array([1, 0, 0, 0]), regular_tetrahedron(4.0), "farfield")
     assert sol.ok and math.isclose(np.linalg.norm(sol.direction), 1.0)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_stds_false_skips_only_the_stds(method):
+    """``stds=False``: the same answers to the bit (sigma still drives exact's near/far choice), NaN stds."""
+    rng = np.random.default_rng(41)
+    p = ref.unit(rng.normal(size=(12, 3))) * rng.uniform(1.0, 30.0, size=(12, 1))
+    r = range_differences(p, G) + 1e-4 * rng.standard_normal((12, 4))
+    full = solve(r, G, method, sigma_m=1e-4)
+    bare = solve(r, G, method, sigma_m=1e-4, stds=False)
+    for k in ("direction", "azimuth", "elevation", "range_m", "consistency", "flags"):
+        np.testing.assert_array_equal(getattr(bare, k), getattr(full, k), err_msg=k)
+    assert np.all(np.isfinite(full.azimuth_std))
+    assert np.all(np.isnan(bare.azimuth_std)) and np.all(np.isnan(bare.elevation_std))
+    assert np.all(np.isnan(bare.range_std_m))

@@ -257,8 +257,9 @@ def near_field(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s, metho
     idx = np.nonzero(use)[0]
     g = sensor_geometry(setup, idx)
     d = _acoustic(setup, delays_s, idx)
+    # fill_full reads the test's direction and flags, never its stds (2 M exact-kernel runs)
     test = solver.solve_delays(d, g, o.speed_m_s, "exact", sigma_s=sigma_s,
-                               min_range_m=o.min_range_m, max_range_m=o.max_range_m)
+                               min_range_m=o.min_range_m, max_range_m=o.max_range_m, stds=False)
     if far is None:
         return test
     d_az, d_el, birge = _curvature_profile(o, np.atleast_2d(d), g, sigma_s, far)
