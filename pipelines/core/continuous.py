@@ -290,37 +290,48 @@ class ContinuousEstimator:
         times the fused set's Birge ratio where the blocks scatter more than their noise."""
         est, use, delays, sigma = r[0], r[1], r[2], float(r[3])
         key = use.tobytes()
+        d = delays.tolist()
         # the earlier blocks only: a block estimated again (its end seen before) replaces its entry
         hist = [h for h in self._fuse_history if end - self.fuse_n < h[0] < end]
-        self._fuse_history = [*hist, (end, key, delays, sigma)]
-        m = delays.shape[0]
+        self._fuse_history = [*hist, (end, key, d, sigma)]
+        m = len(d)
         gate = self._fuse_gates.get(m)
         if gate is None:
             from scipy import special
 
             gate = self._fuse_gates[m] = float(special.chdtri(m - 1, FUSE_GATE_P))
-        # Sums in a fixed order, element by element (a BLAS dot's result can depend on the arrays'
-        # alignment, and the same samples must give the same bits however they arrive).
-        ds, ws = [delays], [1.0 / (sigma * sigma)]
+        # Python floats on a few values, summed in a fixed order: a few microseconds per block
+        # (numpy's per-call cost is larger than the arithmetic), the same bits however the
+        # samples arrive.
+        ds, ws = [d], [1.0 / (sigma * sigma)]
         for _, k, dj, sj in hist:
             if k == key:
-                diff = dj - delays
-                if float(np.sum(diff * diff)) <= gate * (sj * sj + sigma * sigma):
+                q = 0.0
+                for a, b in zip(dj, d, strict=True):
+                    q += (a - b) * (a - b)
+                if q <= gate * (sj * sj + sigma * sigma):
                     ds.append(dj)
                     ws.append(1.0 / (sj * sj))
         if len(ds) == 1:
             return r
         w_sum = math.fsum(ws)
-        acc = ws[0] * ds[0]
-        for wj, dj in zip(ws[1:], ds[1:], strict=True):
-            acc = acc + wj * dj
-        mean = acc / w_sum
-        chi2 = math.fsum(wj * float(np.sum((dj - mean) ** 2)) for wj, dj in zip(ws, ds, strict=True))
+        mean = []
+        for c in range(m):
+            acc = 0.0
+            for wj, dj in zip(ws, ds, strict=True):
+                acc += wj * dj[c]
+            mean.append(acc / w_sum)
+        chi2 = 0.0
+        for wj, dj in zip(ws, ds, strict=True):
+            q = 0.0
+            for a, b in zip(dj, mean, strict=True):
+                q += (a - b) * (a - b)
+            chi2 += wj * q
         dof = (len(ds) - 1) * (m - 1)
         fused_sigma = math.sqrt(max(1.0, chi2 / dof) / w_sum)
         est.flags = [*est.flags, FUSED]
         est.blocks_fused = len(ds)
-        return (est, use, mean, fused_sigma, *r[4:])
+        return (est, use, np.array(mean), fused_sigma, *r[4:])
 
     def max_lags_s(self, use: NDArray) -> NDArray:
         """Geometric GCC lag bounds of the sensors ``use``, widened by their channel delay offsets
