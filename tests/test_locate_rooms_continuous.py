@@ -340,3 +340,16 @@ def test_fusion_is_off_with_integration_and_checked():
         LocateOptions(g, 343.0, fuse_s=0.05)
     with pytest.raises(ValueError, match="fusion time"):
         LocateOptions(g, 343.0, fuse_s=math.inf)
+
+
+def test_fusion_does_not_count_blocks_that_err_alike_as_independent():
+    """Blocks whose delays agree far more closely than their noise says (here the same 0.1 s of
+    samples again and again: errors correlated from block to block, as a steady source's
+    reverberation makes them) keep their own std; independent blocks' std falls as sqrt(N)."""
+    g, x = _steady(snr_db=0, duration_s=0.1)
+    same = np.tile(x[:4800], (10, 1))
+    alone, fused = _blocks(g, same, fuse_s=None), _blocks(g, same)
+    assert all("fused" in e.flags and e.blocks_fused == 5 for e in fused[4:])
+    for a, f in zip(alone[4:], fused[4:], strict=True):
+        assert f.azimuth_deg == pytest.approx(a.azimuth_deg, abs=1e-9)
+        assert f.elevation_std_deg == pytest.approx(a.elevation_std_deg, rel=1e-6)

@@ -77,6 +77,9 @@ FALLBACK_PFA = 0.1
 #: block's when their difference's chi-square (the two blocks' delay noise) has at most this upper
 #: tail probability's quantile, for (channels - 1) degrees of freedom.
 FUSE_GATE_P = 0.01
+#: The fused blocks' scatter below this lower-tail quantile of its chi-square (for independent
+#: errors) is read as errors correlated from block to block (docs/method.md section 8.13).
+FUSE_SCATTER_P = 0.05
 #: Flag of an estimate whose delays were averaged with earlier blocks'.
 FUSED = "fused"
 
@@ -127,6 +130,7 @@ class ContinuousEstimator:
         #: earlier blocks' (end sample, sensors, channel delays, delay noise) for the fusion
         self._fuse_history: list[tuple[int, bytes, NDArray, float]] = []
         self._fuse_gates: dict[int, float] = {}
+        self._fuse_low: dict[int, float] = {}
         self.next_block = 0
         self.skipped_nonfinite = 0
         self._plans: dict = {}
@@ -327,8 +331,27 @@ class ContinuousEstimator:
             for a, b in zip(dj, mean, strict=True):
                 q += (a - b) * (a - b)
             chi2 += wj * q
-        dof = (len(ds) - 1) * (m - 1)
-        fused_sigma = math.sqrt(max(1.0, chi2 / dof) / w_sum)
+        # The blocks' scatter about their mean measures the part of their errors that differs from
+        # block to block: chi2 / dof ~ 1 - rho for errors correlated by rho from block to block (a
+        # steady source's reverberation errs alike in every block), and the mean keeps the
+        # correlated part: variance (rho N + 1 - rho) / w_sum. rho is read against the scatter's
+        # lower quantile (FUSE_SCATTER_P) so that independent blocks' chance low scatter does not
+        # count as correlation. Where the blocks scatter more than their noise (a source that
+        # moves), the Birge ratio widens the variance instead.
+        n_f = len(ds)
+        dof = (n_f - 1) * (m - 1)
+        ratio = chi2 / dof
+        if ratio >= 1.0:
+            factor = ratio
+        else:
+            low = self._fuse_low.get(dof)
+            if low is None:
+                from scipy import special
+
+                low = self._fuse_low[dof] = float(special.chdtri(dof, 1.0 - FUSE_SCATTER_P)) / dof
+            rho = max(0.0, 1.0 - ratio / low)
+            factor = rho * n_f + 1.0 - rho
+        fused_sigma = math.sqrt(factor / w_sum)
         est.flags = [*est.flags, FUSED]
         est.blocks_fused = len(ds)
         return (est, use, np.array(mean), fused_sigma, *r[4:])
