@@ -241,11 +241,8 @@ def test_integrate_s_one_estimate_per_block_with_less_noise():
     assert [e.samples[0] for e in four[:4]] == [0, 0, 0, 0]
     for est in (one, four):
         assert all(e.status == "ok" for e in est)
-    el1 = np.array([e.elevation_deg - 25 for e in one[4:]])
-    el4 = np.array([e.elevation_deg - 25 for e in four[4:]])
-    assert np.sqrt(np.mean(el4**2)) < 0.6 * np.sqrt(np.mean(el1**2))
-    s1 = np.median([e.elevation_std_deg for e in one[4:]])
-    s4 = np.median([e.elevation_std_deg for e in four[4:]])
+    (rms1, s1), (rms4, s4) = _elevation_rms_and_std(one[4:]), _elevation_rms_and_std(four[4:])
+    assert rms4 < 0.6 * rms1
     assert 0.4 * s1 < s4 < 0.6 * s1, (s1, s4)
     # the same estimates from pieces (the solver batches other rows together: round-off)
     pieces = run(x, 3001, integrate_s=0.4)
@@ -291,6 +288,12 @@ def _steady(seed=5, snr_db=-5, azimuth_deg=123.0, duration_s=1.5):
     return g, 0.5 * cap.samples / np.max(np.abs(cap.samples))
 
 
+def _elevation_rms_and_std(est, elevation_deg=25.0):
+    """RMS elevation error and median reported elevation std (deg) of estimates of a still source."""
+    err = np.array([e.elevation_deg - elevation_deg for e in est])
+    return float(np.sqrt(np.mean(err**2))), float(np.median([e.elevation_std_deg for e in est]))
+
+
 def _blocks(g, x, **kw):
     core = BlockCore(LocateOptions(g, 343.0, mode="continuous", **kw), 48000, 4, "continuous")
     return core.feed(x) + core.flush()
@@ -308,14 +311,11 @@ def test_fusion_of_a_still_source_lowers_the_scatter_and_says_so():
     assert not any("fused" in e.flags for e in alone)
     assert "fused" not in fused[0].flags and all("fused" in e.flags for e in fused[1:])
     assert [e.blocks_fused for e in fused] == [1, 2, 3, 4] + [5] * 11
-    el1 = np.array([e.elevation_deg - 25 for e in alone[5:]])
-    el5 = np.array([e.elevation_deg - 25 for e in fused[5:]])
-    assert np.sqrt(np.mean(el5**2)) < 0.7 * np.sqrt(np.mean(el1**2))
-    s1 = np.median([e.elevation_std_deg for e in alone[5:]])
-    s5 = np.median([e.elevation_std_deg for e in fused[5:]])
+    (rms1, s1), (rms5, s5) = _elevation_rms_and_std(alone[5:]), _elevation_rms_and_std(fused[5:])
+    assert rms5 < 0.7 * rms1
     assert 0.35 * s1 < s5 < 0.6 * s1, (s1, s5)
     # honest: the fused estimates' errors over their std (elevation) stay near 1
-    z = el5 / np.array([e.elevation_std_deg for e in fused[5:]])
+    z = np.array([(e.elevation_deg - 25) / e.elevation_std_deg for e in fused[5:]])
     assert 0.4 <= float(np.sqrt(np.mean(z**2))) <= 2.0
 
 
