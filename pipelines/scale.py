@@ -134,8 +134,8 @@ def capture_scale(estimates: Iterable[Estimate], speed_m_s: float, method: str =
     if method not in SCALE_METHODS:
         return CaptureScale(c, 0, reason=f"the {method} solver fits a near source's curvature, which its "
                                          "consistency then does not measure")
-    used = [e for e in estimates if _usable(e) and e.consistency is not None]
-    qs = [float(e.consistency) for e in used]
+    used = [(e, float(e.consistency)) for e in estimates if _usable(e) and e.consistency is not None]
+    qs = [q for _, q in used]
     n = len(qs)
     if n < MIN_ESTIMATES:
         return CaptureScale(c, n, reason=f"{n} usable estimate{'' if n == 1 else 's'}, {MIN_ESTIMATES} needed")
@@ -143,7 +143,7 @@ def capture_scale(estimates: Iterable[Estimate], speed_m_s: float, method: str =
     mad = statistics.median(abs(v - q) for v in qs)
     # fused estimates (Estimate.blocks_fused) share blocks: their scatter is that of averages of
     # that many blocks, and n of them hold about n blocks' worth of information, not n * blocks_fused
-    fused = statistics.fmean(max(1, int(e.blocks_fused)) for e in used)
+    fused = statistics.fmean(max(1, int(e.blocks_fused)) for e, _ in used)
     dq = 1.2533 * 1.4826 * mad * math.sqrt(fused / n)
     root = math.sqrt(q)
     return CaptureScale(c, n, consistency=q, consistency_std=dq, implied_speed_m_s=c / root,
