@@ -128,7 +128,7 @@ class ContinuousEstimator:
         if self.fuse_n <= self.block_n:
             self.fuse_n = 0
         #: earlier blocks' (end sample, sensors, channel delays, delay noise) for the fusion
-        self._fuse_history: list[tuple[int, bytes, NDArray, float]] = []
+        self._fuse_history: list[tuple[int, bytes, list[float], float]] = []
         self._fuse_gates: dict[int, float] = {}
         self._fuse_low: dict[int, float] = {}
         self.next_block = 0
@@ -290,8 +290,9 @@ class ContinuousEstimator:
 
         An earlier block ``j`` joins when ``|d_j - d| ** 2 / (s_j ** 2 + s ** 2)`` is within the
         chi-square gate (:data:`FUSE_GATE_P`, channels - 1 degrees of freedom: the delays sum to
-        zero). The fused delays are the inverse-variance mean, their noise ``1 / sqrt(sum 1 / s_j ** 2)``
-        times the fused set's Birge ratio where the blocks scatter more than their noise."""
+        zero). The fused delays are the inverse-variance mean; their noise is ``1 / sqrt(sum 1 / s_j ** 2)``
+        times the fused set's Birge ratio where the blocks scatter more than their noise, and keeps
+        the part of the blocks' errors that is common to them where they scatter less."""
         est, use, delays, sigma = r[0], r[1], r[2], float(r[3])
         key = use.tobytes()
         d = delays.tolist()
