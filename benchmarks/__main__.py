@@ -506,9 +506,10 @@ def findings(res: dict) -> list[str]:
             f.append(f"Continuous sources ({qc['n_scenes']} scenes, white/pink noise and speech-like, RT60 "
                      f"{', '.join(f'{v:g}' for v in qc['rt60_s'])} s): tetraloc (default options; auto mode picked "
                      + ", ".join(f"{m} in {n}" for m, n in a["resolved"].items())
-                     + f") located {_f(a['located_fraction'])} of the evaluated blocks, median "
-                     f"{_f(a['median_deg'])} deg, p95 {_f(a['p95_deg'])} deg; continuous mode "
-                     f"{_f(c['located_fraction'])}, median {_f(c['median_deg'])}, p95 {_f(c['p95_deg'])}; best peer "
+                     + f") located {_f(a['located_fraction'], '{:.0%}')} of the evaluated blocks, median "
+                     f"{_f(a['median_deg'])} deg, p95 {_f(a['p95_deg'])} deg; continuous mode located "
+                     f"{_f(c['located_fraction'], '{:.0%}')}, median {_f(c['median_deg'])}, p95 {_f(c['p95_deg'])}; "
+                     f"best peer "
                      f"{best} median {_f(b['median_deg'])} deg, p95 {_f(b['p95_deg'])} deg at "
                      f"{_f(b['seconds_per_audio_second'])} s per audio s against tetraloc's "
                      f"{_f(a['seconds_per_audio_second'])}. On a peer's blocks that it located, tetraloc's median "
