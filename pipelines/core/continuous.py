@@ -12,6 +12,7 @@ fit one direction (a diffuse field's do not).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -83,6 +84,15 @@ FUSE_SCATTER_P = 0.05
 #: Flag of an estimate whose delays were averaged with earlier blocks'.
 FUSED = "fused"
 
+
+@functools.lru_cache(maxsize=64)
+def _chi2_quantile(dof: int, upper_p: float) -> float:
+    """The chi-square value with upper tail probability ``upper_p`` for ``dof`` degrees of freedom."""
+    from scipy import special
+
+    return float(special.chdtri(dof, upper_p))
+
+
 #: Fewest samples of a key-up's gate (``gate_s``) that replace the block's.
 GATE_MIN_SAMPLES = 8
 
@@ -129,8 +139,6 @@ class ContinuousEstimator:
             self.fuse_n = 0
         #: earlier blocks' (end sample, sensors, channel delays, delay noise) for the fusion
         self._fuse_history: list[tuple[int, bytes, list[float], float]] = []
-        self._fuse_gates: dict[int, float] = {}
-        self._fuse_low: dict[int, float] = {}
         self.next_block = 0
         self.skipped_nonfinite = 0
         self._plans: dict = {}
@@ -300,11 +308,7 @@ class ContinuousEstimator:
         hist = [h for h in self._fuse_history if end - self.fuse_n < h[0] < end]
         self._fuse_history = [*hist, (end, key, d, sigma)]
         m = len(d)
-        gate = self._fuse_gates.get(m)
-        if gate is None:
-            from scipy import special
-
-            gate = self._fuse_gates[m] = float(special.chdtri(m - 1, FUSE_GATE_P))
+        gate = _chi2_quantile(m - 1, FUSE_GATE_P)
         # Python floats on a few values, summed in a fixed order: a few microseconds per block
         # (numpy's per-call cost is larger than the arithmetic), the same bits however the
         # samples arrive.
@@ -345,12 +349,7 @@ class ContinuousEstimator:
         if ratio >= 1.0:
             factor = ratio
         else:
-            low = self._fuse_low.get(dof)
-            if low is None:
-                from scipy import special
-
-                low = self._fuse_low[dof] = float(special.chdtri(dof, 1.0 - FUSE_SCATTER_P)) / dof
-            rho = max(0.0, 1.0 - ratio / low)
+            rho = max(0.0, 1.0 - ratio / (_chi2_quantile(dof, 1.0 - FUSE_SCATTER_P) / dof))
             factor = rho * n_f + 1.0 - rho
         fused_sigma = math.sqrt(factor / w_sum)
         est.flags = [*est.flags, FUSED]
