@@ -58,12 +58,15 @@ class LocateOptions:
         Continuous mode, sound captures on a free-field array: a block's channel
         delays are averaged (inverse-variance weights) with those of the earlier
         blocks of the last ``fuse_s`` seconds that agree with them, each earlier
-        block within the 99 % chi-square gate of the two blocks' delay noise; the
+        block within the 99 % chi-square gate of the two blocks' delay noise. The
         std carries the fused blocks' scatter where it exceeds their noise (a
-        source that moves). For a still source, such as a talker, the scatter of
-        short blocks falls about as the square root of the number fused
-        (docs/method.md section 8.13); a moving source leaves the gate within a
-        few blocks. Flag ``fused``; ``time_s`` and ``samples`` stay the block's.
+        source that moves), and keeps the part of their errors they share where
+        they scatter less (a steady source's reverberation errs alike in every
+        block). In free field a still source's scatter falls about as the square
+        root of the number fused; in a room a talker's blocks err differently and
+        average out (docs/method.md section 8.13). A moving source leaves the gate
+        within a few blocks. Flag ``fused`` (and ``Estimate.blocks_fused``);
+        ``time_s`` and ``samples`` stay the block's.
         Blocks answered from a fallback or onset window are neither fused nor
         fused with. ``None`` turns it off, and so does ``integrate_s`` (its windows
         overlap).
