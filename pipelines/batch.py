@@ -62,6 +62,11 @@ _MANIFEST_VERSION = 1
 
 #: glibc's trim threshold in the local cluster's workers, bytes (Dask's default, 64 KiB, slows the core).
 WORKER_MALLOC_TRIM = 1 << 28
+#: glibc's mmap threshold in the local cluster's workers, bytes: the largest that glibc's own dynamic
+#: threshold reaches on 64-bit (32 MiB). Setting any ``MALLOC_*_`` threshold, as the trim above does,
+#: switches the dynamic threshold off and leaves it at 128 KiB, so that every block's larger arrays
+#: were mapped and page-faulted afresh (64,000 faults and 40 % more time per 30 s capture).
+WORKER_MALLOC_MMAP = 1 << 25
 
 
 class BatchError(InputError):
@@ -189,13 +194,44 @@ def _write_rows(path: str, rows: list[dict], fmt: str) -> None:
     _write_whole(path, buf.getvalue())
 
 
+def _parse_jsonl(data: bytes) -> list[dict]:
+    """The rows of a JSON-lines file's bytes (blank lines skipped), parsed as one JSON array: a third
+    faster than one ``json.loads`` per line, the same values."""
+    lines = [line for line in data.decode("utf-8").splitlines() if line.strip()]
+    return json.loads("[" + ",".join(lines) + "]") if lines else []
+
+
 def _read_rows(path: str, fmt: str) -> list[dict]:
     if fmt == "jsonl":
-        with open(path, encoding="utf-8") as fh:
-            return [json.loads(line) for line in fh if line.strip()]
+        with open(path, "rb") as fh:
+            return _parse_jsonl(fh.read())
     import pyarrow.parquet as pq
 
     return pq.read_table(path).to_pylist()
+
+
+def _combine(paths: list[str], cpath: str, fmt: str) -> list[dict]:
+    """The rows of the results files ``paths`` in order, written whole to ``cpath`` as one table.
+
+    JSON lines are joined as the bytes the workers wrote (each row a line of ``json.dumps``, which
+    a parse and dump would give back unchanged): on 20 files of 300 rows this took the batch's
+    serial tail from 0.28 to 0.1 s, a twentieth of a two-worker run's wall time."""
+    rows: list[dict] = []
+    if fmt != "jsonl":
+        for path in paths:
+            rows += _read_rows(path, fmt)
+        _write_rows(cpath, rows, fmt)
+        return rows
+    chunks = []
+    for path in paths:
+        with open(path, "rb") as fh:
+            data = fh.read()
+        if data and not data.endswith(b"\n"):
+            data += b"\n"
+        chunks.append(data)
+        rows += _parse_jsonl(data)
+    _write_whole(cpath, b"".join(chunks))
+    return rows
 
 
 def _one_line(exc: BaseException) -> str:
@@ -217,8 +253,34 @@ def _row(e, capture: str, offset_n: int = 0, fs: float = 1.0) -> dict:
     return d
 
 
+_MALLOC_SET = False
+
+
+def _worker_malloc() -> None:
+    """Set glibc's trim and mmap thresholds in this worker process, once (``mallopt``; nothing where the C
+    library has none). The local cluster starts its workers with them in the environment; this does
+    the same on an existing cluster's workers, which Dask starts with a 64 KiB trim threshold."""
+    global _MALLOC_SET
+    if _MALLOC_SET:
+        return
+    _MALLOC_SET = True
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    mallopt(m_mmap_threshold, WORKER_MALLOC_MMAP)
+    mallopt(m_trim_threshold, WORKER_MALLOC_TRIM)
+
+
 def _run_file(capture: str, options: LocateOptions, out_dir: str, fmt: str) -> dict:
     """One whole capture through :func:`locate_file`; its results file written whole."""
+    _worker_malloc()
     t0 = time.perf_counter()
     summary: dict = {}
     try:
@@ -260,6 +322,7 @@ def _run_span(capture: str, options: LocateOptions, out_dir: str, fmt: str, span
     pinger's learnt period, to be handed to the other spans. A later span starts reading ``lead_s``
     before its start (rounded to the quantum) and keeps the estimates timed inside it.
     """
+    _worker_malloc()
     t0 = time.perf_counter()
     try:
         with open_capture(capture) as f:
@@ -376,16 +439,20 @@ def _client(workers: int | None, scheduler: str | None):
 
 def local_cluster(n_workers: int, *, dashboard: bool = True, silence_logs: int = 40):
     """The ``dask.distributed.LocalCluster`` that ``batch`` starts: ``n_workers`` processes of one
-    thread each, one numba thread each, and glibc's trim threshold at :data:`WORKER_MALLOC_TRIM`."""
+    thread each, one numba (and BLAS) thread each, and glibc's trim and mmap thresholds at
+    :data:`WORKER_MALLOC_TRIM` and :data:`WORKER_MALLOC_MMAP`."""
     import dask
     from distributed import LocalCluster
 
     # Dask spawns its workers with MALLOC_TRIM_THRESHOLD_=65536, so that glibc hands every freed
     # block of more than 64 KiB back to the system: each analysis block's new arrays then
-    # page-fault afresh, and the core ran 2.5 times slower in a worker than in one process
-    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM}):
+    # page-fault afresh, and the core ran 2.5 times slower in a worker than in one process; and any
+    # threshold set switches off glibc's dynamic mmap threshold (1.7 times slower with the trim alone)
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM,
+                          "distributed.nanny.pre-spawn-environ.MALLOC_MMAP_THRESHOLD_": WORKER_MALLOC_MMAP}):
         return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                            env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"},
+                            env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                                 "MKL_NUM_THREADS": "1"},
                             dashboard_address=":0" if dashboard else None, silence_logs=silence_logs)
 
 
@@ -518,13 +585,9 @@ def batch(
         if cluster is not None:
             cluster.close()
         save()
-    rows: list[dict] = []
-    for p in files:
-        c = caps[p]
-        if c["state"] == "done":
-            rows += _read_rows(os.path.join(out, c["results"]), fmt)
     cpath = os.path.join(out, f"combined.{fmt}")
-    _write_rows(cpath, rows, fmt)
+    rows = _combine([os.path.join(out, caps[p]["results"]) for p in files if caps[p]["state"] == "done"], cpath,
+                    fmt)
     if summary is not None:
         failed = [(p, caps[p].get("reason", "")) for p in files if caps[p]["state"] == "failed"]
         summary.update(files=len(files), done=sum(caps[p]["state"] == "done" for p in files), failed=failed,

@@ -87,12 +87,49 @@ def test_results_equal_locate_per_file_and_a_corrupt_file_goes_on(archive, clust
     assert m["captures"][archive["corrupt"]]["reason"] == reason
     combined = [json.loads(line) for line in (out / "combined.jsonl").read_text().splitlines()]
     assert combined == rows
+    # the combined file is the rows as json.dumps writes them, one a line (its bytes are the workers')
+    assert (out / "combined.jsonl").read_text() == "".join(json.dumps(r, allow_nan=False) + "\n" for r in rows)
     want = []
     for p in archive["good"]:
         ref = _locate_rows(p, opts)
         assert ref and _rows_of(out, p) == ref, p
         want += [{**r, "capture": p} for r in ref]
     assert rows == want  # the combined table: every capture's rows, in capture order
+
+
+def test_combine_joins_json_lines_files_whole(tmp_path):
+    from tetraloc.pipelines.batch import _combine
+
+    a, b, c = tmp_path / "a.jsonl", tmp_path / "b.jsonl", tmp_path / "c.jsonl"
+    a.write_text('{"x": 1.5, "s": "\\u00e9"}\n\n{"x": 2}\n')
+    b.write_text("")  # a capture with no estimates
+    c.write_text('{"x": 0.1}')  # no newline after the last row
+    rows = _combine([str(a), str(b), str(c)], str(tmp_path / "combined.jsonl"), "jsonl")
+    assert rows == [{"x": 1.5, "s": "\u00e9"}, {"x": 2}, {"x": 0.1}]
+    lines = (tmp_path / "combined.jsonl").read_text().splitlines()
+    assert [json.loads(line) for line in lines if line.strip()] == rows
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_a_unit_sets_the_workers_malloc_thresholds(tmp_path):
+    """Dask starts a worker with MALLOC_TRIM_THRESHOLD_=65536, which also freezes glibc's mmap threshold at
+    128 KiB: every array above it is mapped and page-faulted afresh. A unit's first call sets both
+    thresholds; counted here as page faults of 50 arrays of 800 kB, before and after, in such a process."""
+    import subprocess
+
+    code = (
+        "import resource, numpy as np\n"
+        "from tetraloc.pipelines.batch import _worker_malloc\n"
+        "def faults():\n"
+        "    r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+        "    for _ in range(50):\n"
+        "        a = np.ones(100_000); del a\n"
+        "    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0\n"
+        "before = faults(); _worker_malloc(); faults(); print(before, faults())\n")
+    env = {**os.environ, "MALLOC_TRIM_THRESHOLD_": "65536"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    before, after = map(int, out.stdout.split())
+    assert before > 5000 and after < 100, (before, after)
 
 
 def test_parquet_rows_equal_locate(archive, cluster, tmp_path):
