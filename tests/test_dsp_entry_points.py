@@ -193,6 +193,27 @@ def _pulses(fs=8000.0, n=16000, onsets=(3000, 9000), seed=5):
     return x, fs
 
 
+@pytest.mark.parametrize("m", [1, 3, 4, 5])
+def test_block_energy_equals_numpy_for_any_channel_count_and_leaves_non_finite_out(m):
+    """Four channels take a path of their own (the sums side by side): the same values as numpy's,
+    within round-off, and the same treatment of NaN and inf as the other channel counts."""
+    rng = np.random.default_rng(m)
+    L = 48
+    x = 0.05 * rng.standard_normal((L * 40 + 7, m)) + 0.3  # an offset: the energy is about the mean
+    x[5, 0] = np.nan
+    x[3 * L + 1, m - 1] = np.inf
+    x[7 * L: 8 * L, 0] = np.nan  # a block whose first channel has no finite sample
+    got = dsp.block_energy(x, L)
+    xb = x[: 40 * L].reshape(40, L, m)
+    fin = np.isfinite(xb)
+    v = np.where(fin, xb, 0.0)
+    cnt = fin.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        e = (v ** 2).sum(axis=1) - v.sum(axis=1) ** 2 / cnt
+    want = np.where((cnt > 0) & (e > 0), e, 0.0).sum(axis=1)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=0)
+
+
 def test_block_detector_finds_pulses_and_carries_its_state():
     x, fs = _pulses()
     L = 20
