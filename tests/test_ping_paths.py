@@ -225,3 +225,37 @@ def test_echo_free_stop_errors():
         dsp.echo_free_stop(bb, 10, 50, np.ones(3), 13)
     with pytest.raises(ValueError, match="baseband must be complex"):
         dsp.echo_free_stop(x, 10, 50, np.ones(4), 13)
+
+
+def _narrowband_carrier_plain(x, fs):
+    """The carrier test as first written: numpy's |X|**2 summed over the channels."""
+    from scipy import fft as sfft
+
+    n = min(x.shape[0], int(round(5e-3 * fs)))
+    if n < 32:
+        return 0.0
+    nf = 1 << int(math.ceil(math.log2(4 * n)))
+    p = np.sum(np.abs(sfft.rfft(x[:n] * np.hanning(n)[:, None], nf, axis=0)) ** 2, axis=1)
+    f = np.fft.rfftfreq(nf, 1 / fs)
+    p[f < 20] = 0
+    f0 = float(f[int(np.argmax(p))])
+    if f0 <= 0:
+        return 0.0
+    return f0 if p[np.abs(f - f0) <= 0.1 * f0].sum() >= 0.8 * p.sum() else 0.0
+
+
+@pytest.mark.parametrize("m", [2, 3, 4, 6])
+def test_narrowband_carrier_is_the_plain_test(m):
+    from tetraloc.pipelines.core.ping import narrowband_carrier
+
+    rng = np.random.default_rng(m)
+    t = np.arange(2400) / FS
+    burst = np.sin(2 * np.pi * F0 * t)[:, None] * np.ones(m)
+    chirp = np.sin(2 * np.pi * (5e3 * t + 0.5 * 6e6 * t ** 2))[:, None] * np.ones(m)
+    for x, want in ((burst + 0.05 * rng.standard_normal((2400, m)), "tone"),
+                    (chirp + 0.05 * rng.standard_normal((2400, m)), "broadband"),
+                    (rng.standard_normal((2400, m)), "broadband"),
+                    (burst[:20], "short")):
+        got, ref = narrowband_carrier(x, FS), _narrowband_carrier_plain(x, FS)
+        assert got == ref, (want, got, ref)
+        assert (got > 0) == (want == "tone"), (want, got)

@@ -287,9 +287,14 @@ def narrowband_carrier(x: NDArray, fs: float) -> float:
     n = min(x.shape[0], int(round(5e-3 * fs)))
     if n < 32:
         return 0.0
-    seg = x[:n] * hann(n)[:, None]
+    seg = (x[:n] * hann(n)[:, None]).T  # the channels as rows: each transform and its power contiguous
     nf = 1 << int(math.ceil(math.log2(4 * n)))
-    p = np.sum(np.abs(sfft.rfft(seg, nf, axis=0)) ** 2, axis=1)
+    # the power summed over the channels as re^2 + im^2 of the rows (numpy's |X|**2 summed along
+    # the short axis took 60 us a ping, this 13; the same to round-off)
+    q = sfft.rfft(seg, nf, axis=1).view(np.float64)
+    q = q * q
+    q = q.sum(axis=0) if q.shape[0] != 4 else q[0] + q[1] + q[2] + q[3]
+    p = q[0::2] + q[1::2]
     f, low = _rfft_grid(nf, float(fs))
     p[low] = 0
     k = int(np.argmax(p))
