@@ -1085,6 +1085,40 @@ def _profile_rows(r, pos, sq, kappas, start, iters, out_dir, out_rss):
             out_rss[n, j] = work[4]
 
 
+def _farfield_std_rows(r, pinv, az, el, sig, out_az, out_el):
+    """First-order azimuth and elevation standard deviations of far-field rows (radians).
+
+    u = v / |v| with v = -pinv r, so du/dr = -(I - u u^T) pinv / |v|; projected on the
+    azimuth and elevation unit vectors (orthogonal to u) the projector drops out:
+    az_std = sig |e_az^T pinv| / (|v| cos el), el_std = sig |e_el^T pinv| / |v|. Per row,
+    each sum in a fixed order (a row's values do not depend on the batch). NaN rows
+    give NaN.
+    """
+    n, m = r.shape
+    for i in prange(n):
+        v0 = 0.0
+        v1 = 0.0
+        v2 = 0.0
+        for k in range(m):
+            v0 -= r[i, k] * pinv[0, k]
+            v1 -= r[i, k] * pinv[1, k]
+            v2 -= r[i, k] * pinv[2, k]
+        inv = 1.0 / math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        sa = math.sin(az[i])
+        ca = math.cos(az[i])
+        se = math.sin(el[i])
+        ce = math.cos(el[i])
+        qa = 0.0
+        qe = 0.0
+        for k in range(m):
+            ga = -sa * pinv[0, k] + ca * pinv[1, k]
+            ge = -se * ca * pinv[0, k] - se * sa * pinv[1, k] + ce * pinv[2, k]
+            qa += ga * ga
+            qe += ge * ge
+        out_az[i] = sig[i] * math.sqrt(qa) * inv / ce
+        out_el[i] = sig[i] * math.sqrt(qe) * inv
+
+
 def _farfield4_chunks(r, pinv, gram, tol, out_dir, out_az, out_el, out_q, out_flags):
     """Parallel build of _farfield4_rows: the serial kernel on chunks of rows, one task each.
 
@@ -1115,7 +1149,7 @@ def _simplex4_chunks(
         )
 
 
-def _compile(fn, parallel):
+def _compile(fn, parallel, fastmath=FASTMATH):
     if parallel:
         # numba's on-disk cache is keyed by the function's qualified name, not by the
         # parallel flag: without a name of its own the parallel build would load the
@@ -1126,7 +1160,7 @@ def _compile(fn, parallel):
     # numpy's error model: a division by zero gives inf or NaN, which the kernels check
     # for, instead of a test and branch before every division (which also kept loops
     # from compiling to SIMD code)
-    return njit(fastmath=FASTMATH, cache=CACHE, parallel=parallel, nogil=True, error_model="numpy")(fn)
+    return njit(fastmath=fastmath, cache=CACHE, parallel=parallel, nogil=True, error_model="numpy")(fn)
 
 
 _inline = njit(fastmath=FASTMATH, cache=CACHE, inline="always", error_model="numpy")
@@ -1161,3 +1195,7 @@ simplex4 = (_simplex4_serial, _compile(_simplex4_chunks, True))
 exact = (_compile(_exact_rows, False), _compile(_exact_rows, True))
 face = (_compile(_face_rows, False), _compile(_face_rows, True))
 profile = (_compile(_profile_rows, False), _compile(_profile_rows, True))
+#: no fast-math here: with it the serial build's row loop vectorises, and a row's std would depend
+#: on whether it fell in a vector lane or the scalar remainder (its batch's size)
+farfield_std = (_compile(_farfield_std_rows, False, fastmath=False),
+                _compile(_farfield_std_rows, True, fastmath=False))

@@ -280,7 +280,14 @@ def _run(
 
 
 def _constant(value, shape, dtype=np.float64) -> NDArray:
-    """A read-only array of one value that takes no memory per element."""
+    """A read-only array of one value that takes no memory per element (cached: a pipeline asks for
+    the same few, one or ten rows at a time, and ``np.broadcast_to`` costs microseconds a call)."""
+    return _constant_cached(value, tuple(shape), np.dtype(dtype).str)
+
+
+@functools.lru_cache(maxsize=256)
+def _constant_cached(value, shape: tuple[int, ...], dtype: str) -> NDArray:
+    # a NaN key matches by identity (the callers pass np.nan); another NaN object is a new entry
     return np.broadcast_to(np.asarray(value, dtype=dtype), shape)
 
 
@@ -451,20 +458,12 @@ def _propagate(r, geometry, method, up, out, sig, parallel, min_range_m, max_ran
     """
     n, m = r.shape
     if method == "farfield":
-        p = _prepared(geometry).pinv
-        # rows flagged INVALID (NaN/inf input) give NaN here, quietly, as everywhere else
-        # Products summed per row, not matrix products: BLAS picks its kernel (and the order of
-        # its sums) by the number of rows, and a row's std must not depend on its batch's size.
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            v = -np.sum(r[:, None, :] * p[None, :, :], axis=2)
-            inv = 1.0 / np.linalg.norm(v, axis=1)
-            az, el = out["azimuth"], out["elevation"]
-            e_az = np.stack([-np.sin(az), np.cos(az), np.zeros_like(az)], axis=1)
-            e_el = np.stack([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)], axis=1)
-            g_az = np.sum(e_az[:, :, None] * p[None, :, :], axis=1) * inv[:, None]
-            g_el = np.sum(e_el[:, :, None] * p[None, :, :], axis=1) * inv[:, None]
-            az_std = sig * np.linalg.norm(g_az, axis=1) / np.cos(el)
-            el_std = sig * np.linalg.norm(g_el, axis=1)
+        # rows flagged INVALID (NaN/inf input) give NaN here, quietly, as everywhere else; each row's
+        # sums run in a fixed order in the kernel, so a row's std does not depend on its batch's size
+        az_std, el_std = np.empty(n), np.empty(n)
+        par = n >= PARALLEL_MIN_ROWS if parallel is None else bool(parallel)
+        K.farfield_std[1 if par else 0](r, _prepared(geometry).pinv, out["azimuth"], out["elevation"], sig,
+                                        az_std, el_std)
         return az_std, el_std, _constant(np.nan, (n,))
     h = 1e-6 * _prepared(geometry).scale_m
     jac = np.empty((n, 3, m))

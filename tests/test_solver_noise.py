@@ -9,6 +9,7 @@ import pytest
 import solver_reference as ref
 
 from tetraloc.solver import angular_rms_bound, regular_tetrahedron, solve
+from tetraloc.solver._solve import SIMD_MIN_ROWS
 
 G = regular_tetrahedron(0.5)
 P = G.positions_m
@@ -133,3 +134,44 @@ def test_exact_noisy_far_source_rarely_reports_a_range():
         f"{rate:.2%} of far sources got a range (3-sigma test should give ~0.14 %); "
         f"smallest {np.nanmin(sol.range_m):.3g} m"
     )
+
+
+def _farfield_std_numpy(r, positions, az, el, sig):
+    """The far-field stds with numpy, as first written: v = -pinv(S_c) r, and the azimuth and
+    elevation unit vectors times pinv(S_c) / |v|."""
+    sc = positions - positions.mean(axis=0)
+    p = np.linalg.pinv(sc)
+    v = -(r @ p.T)
+    inv = 1.0 / np.linalg.norm(v, axis=1)
+    e_az = np.stack([-np.sin(az), np.cos(az), np.zeros_like(az)], axis=1)
+    e_el = np.stack([-np.sin(el) * np.cos(az), -np.sin(el) * np.sin(az), np.cos(el)], axis=1)
+    return (sig * np.linalg.norm(e_az @ p, axis=1) * inv / np.cos(el),
+            sig * np.linalg.norm(e_el @ p, axis=1) * inv)
+
+
+@pytest.mark.parametrize("n_rows", [1, 7, 300, 60000])
+def test_farfield_std_kernel_is_the_numpy_formula_whatever_the_batch(n_rows):
+    """The kernel's stds equal numpy's formula within round-off; a row's values are the same alone and in
+    a batch (serial or parallel build); NaN rows give NaN."""
+    rng = np.random.default_rng(n_rows)
+    u = rng.standard_normal((n_rows, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    r = u @ P.T * -1.0 + rng.normal(scale=SIGMA_M, size=(n_rows, 4)) + rng.normal(size=(n_rows, 1))
+    if n_rows > 1:
+        r[1, 2] = np.nan
+    sig = np.full(n_rows, SIGMA_M)
+    sol = solve(r, G, "farfield", sigma_m=sig)
+    want_az, want_el = _farfield_std_numpy(r, P, sol.azimuth, sol.elevation, sig)
+    np.testing.assert_allclose(sol.azimuth_std, want_az, rtol=1e-12)
+    np.testing.assert_allclose(sol.elevation_std, want_el, rtol=1e-12)
+    if n_rows > 1:
+        assert np.isnan(sol.azimuth_std[1]) and np.isnan(sol.elevation_std[1])
+    if n_rows >= SIMD_MIN_ROWS:  # the SIMD direction kernel: its own round-off; serial and parallel builds agree
+        ser = solve(r, G, "farfield", sigma_m=sig, parallel=False)
+        par = solve(r, G, "farfield", sigma_m=sig, parallel=True)
+        assert np.array_equal(ser.azimuth_std, par.azimuth_std, equal_nan=True)
+        assert np.array_equal(ser.elevation_std, par.elevation_std, equal_nan=True)
+        return
+    for i in (0, n_rows - 1):
+        one = solve(r[i], G, "farfield", sigma_m=SIGMA_M)
+        assert one.azimuth_std == sol.azimuth_std[i] and one.elevation_std == sol.elevation_std[i]
