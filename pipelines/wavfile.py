@@ -143,7 +143,9 @@ class WavReader:
     (see the module notes).
 
     The file must not shrink while it is open: the pages of a memory map that the file no longer
-    holds cannot be read (the process gets SIGBUS).
+    holds cannot be read (the process gets SIGBUS). :meth:`read` checks the file's size first and
+    raises ``OSError`` when it has shrunk below the frames asked for; a view from :meth:`raw` is
+    not checked, nor a file cut while a read runs.
     """
 
     endian = "FILE"
@@ -256,6 +258,8 @@ class WavReader:
                 raise ValueError("Data must be C-contiguous")
             n = len(out) if frames < 0 or frames > len(out) else int(frames)
         got = min(n, left)
+        if got and self._mm is not None:
+            self._check_size(self._pos + got)
         convert(self._data[self._pos:self._pos + got], out[:got])
         self._release(self._pos, self._pos + got)
         self._pos += got
@@ -307,6 +311,19 @@ class WavReader:
     def _check_open(self) -> None:
         if self.closed:
             raise RuntimeError("I/O operation on closed file")
+
+    def _check_size(self, stop: int) -> None:
+        """Refuse to touch frames that the file no longer holds: a mapped page past the end of a file
+        that has shrunk since it was opened kills the process (SIGBUS) instead of raising. One
+        ``fstat`` of the map's own descriptor per read; a file cut while a read runs is not covered."""
+        assert self._mm is not None
+        need = self._offset + stop * self._block
+        size = self._mm.size()
+        if size < need:
+            raise OSError(f"{self.name}: the file shrank while it was being read (it held "
+                          f"{self._offset + self.frames * self._block} bytes when opened, {size} now; frame "
+                          f"{stop} needs {need}); is another program rewriting it? Copy the capture and read "
+                          "the copy")
 
     def _release(self, start: int, stop: int) -> None:
         """Unmap the whole pages of frames start:stop, which have been read (the file's pages stay in the page cache).

@@ -479,3 +479,28 @@ def test_a_pipe_is_left_to_soundfile(tmp_path):
     fifo = tmp_path / "fifo.wav"
     os.mkfifo(fifo)
     assert open_wav(fifo) is None
+
+
+def test_a_file_that_shrinks_between_reads_raises_instead_of_killing_the_process(tmp_path):
+    """A mapped page past the end of a file cut short since it was opened would raise SIGBUS; the
+    reader checks the size first. In a child process, so that a regression shows as a signal."""
+    import subprocess
+    import sys
+
+    p = tmp_path / "cut.wav"
+    sf.write(p, np.zeros((48000, 4)), 48000, subtype="PCM_16")
+    code = (
+        "import os, numpy as np\n"
+        "from tetraloc.pipelines.wavfile import open_wav\n"
+        f"p = {str(p)!r}\n"
+        "r = open_wav(p)\n"
+        "out = np.empty((4096, 4))\n"
+        "r.read(4096, out=out)\n"
+        "os.truncate(p, 44 + 8 * 8192)\n"
+        "try:\n"
+        "    r.read(40000)\n"
+        "except OSError as exc:\n"
+        "    print('OSError', exc)\n")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, (run.returncode, run.stderr)
+    assert run.stdout.startswith("OSError") and "shrank while it was being read" in run.stdout, run.stdout
