@@ -6,6 +6,9 @@ Main entry points
 -----------------
 locate_file, LocateOptions, Estimate, BlockCore
     A capture file to directions (``tetraloc locate``); the block core shared with live input.
+open_capture, open_wav, WavReader
+    The readers ``locate_file`` uses: a PCM or float WAV memory-mapped (``open_wav``; None for a file
+    it does not take), anything else through soundfile.
 locate_blocks
     Any iterable of (real or complex) sample blocks to directions: an SDR library's reader.
 open_sigmf, open_iq, RadioCapture, RadioError
@@ -30,6 +33,7 @@ from .locate import BlockCore, Estimate, LocateError, LocateOptions
 from .radio import RadioCapture, RadioError, open_iq, open_sigmf
 from .simulate import simulate_capture, write_capture
 from .sweep import PAPER_DISTANCES_M, SweepResult, SweepRow, plot_sweep, run_sweep
+from .wavfile import WavReader, open_wav
 
 __version__ = "0.1.0"
 
@@ -48,6 +52,8 @@ __all__ = [
     "locate_file",
     "locate_blocks",
     "open_capture",
+    "open_wav",
+    "WavReader",
     "open_sigmf",
     "open_iq",
     "RadioCapture",
