@@ -1023,26 +1023,25 @@ def _block_energy(x, length, out):
                 q1 += v1 * v1
                 q2 += v2 * v2
                 q3 += v3 * v3
-            if q0 - q0 == 0.0 and q1 - q1 == 0.0 and q2 - q2 == 0.0 and q3 - q3 == 0.0:
+            bad = not (q0 - q0 == 0.0 and q1 - q1 == 0.0 and q2 - q2 == 0.0 and q3 - q3 == 0.0)
+            if not bad:
                 for e in (q0 - a0 * a0 / length, q1 - a1 * a1 / length, q2 - a2 * a2 / length,
                           q3 - a3 * a3 / length):
                     if e > 0.0:
                         tot += e
-                out[b] = tot
-                continue
-            bad = True
-        for k in range(m if not bad else 0):
-            a1 = 0.0
-            a2 = 0.0
-            for i in range(b * length, (b + 1) * length):
-                v = x[i, k]
-                a1 += v
-                a2 += v * v
-            if not (a2 - a2 == 0.0):
-                bad = True
-            e = a2 - a1 * a1 / length
-            if e > 0.0:
-                tot += e
+        else:
+            for k in range(m):
+                a1 = 0.0
+                a2 = 0.0
+                for i in range(b * length, (b + 1) * length):
+                    v = x[i, k]
+                    a1 += v
+                    a2 += v * v
+                if not (a2 - a2 == 0.0):
+                    bad = True
+                e = a2 - a1 * a1 / length
+                if e > 0.0:
+                    tot += e
         if not bad:
             out[b] = tot
             continue

@@ -461,9 +461,8 @@ def _propagate(r, geometry, method, up, out, sig, parallel, min_range_m, max_ran
         # rows flagged INVALID (NaN/inf input) give NaN here, quietly, as everywhere else; each row's
         # sums run in a fixed order in the kernel, so a row's std does not depend on its batch's size
         az_std, el_std = np.empty(n), np.empty(n)
-        par = n >= PARALLEL_MIN_ROWS if parallel is None else bool(parallel)
-        K.farfield_std[1 if par else 0](r, _prepared(geometry).pinv, out["azimuth"], out["elevation"], sig,
-                                        az_std, el_std)
+        _pick(K.farfield_std, n, parallel)(r, _prepared(geometry).pinv, out["azimuth"], out["elevation"], sig,
+                                           az_std, el_std)
         return az_std, el_std, _constant(np.nan, (n,))
     h = 1e-6 * _prepared(geometry).scale_m
     jac = np.empty((n, 3, m))

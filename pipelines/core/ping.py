@@ -293,7 +293,7 @@ def narrowband_carrier(x: NDArray, fs: float) -> float:
     # the short axis took 60 us a ping, this 13; the same to round-off)
     q = sfft.rfft(seg, nf, axis=1).view(np.float64)
     q = q * q
-    q = q.sum(axis=0) if q.shape[0] != 4 else q[0] + q[1] + q[2] + q[3]
+    q = q.sum(axis=0)
     p = q[0::2] + q[1::2]
     f, low = _rfft_grid(nf, float(fs))
     p[low] = 0
