@@ -1111,6 +1111,82 @@ def _detect_blocks(env, med, start, ratio, low_ratio, alpha, hold, period, guard
     return count
 
 
+def _gate_sums(b, start, stop, pi, pj, z, pw):
+    """Sums over the rows [start, stop) of a complex baseband b (N, M): ``z[p] = sum b[n, pi[p]]
+    conj(b[n, pj[p]])`` for the pairs p, and ``pw[k] = sum |b[n, k]|^2`` (as re^2 + im^2).
+
+    z : (P,) complex128, pw : (M,) float64, overwritten. One pass over the gate, every pair's
+    and channel's sums side by side (numpy's products and axis-0 sums took ~70 us a ping).
+    """
+    m = b.shape[1]
+    npair = pi.shape[0]
+    zr = np.zeros(npair)
+    zi = np.zeros(npair)
+    for k in range(m):
+        pw[k] = 0.0
+    for n in range(start, stop):
+        for k in range(m):
+            v = b[n, k]
+            pw[k] += v.real * v.real + v.imag * v.imag
+        for p in range(npair):
+            u = b[n, pi[p]]
+            w = b[n, pj[p]]
+            zr[p] += u.real * w.real + u.imag * w.imag
+            zi[p] += u.imag * w.real - u.real * w.imag
+    for p in range(npair):
+        z[p] = complex(zr[p], zi[p])
+
+
+def _phase_fuse(wrapped, period, pinv, pi, pj, ij, jk, ik, tau, clos, out):
+    """Per-channel delays modulo the period from wrapped pair delays, every pair finite.
+
+    Channel 0 is the reference of the cycles: pair p = (i, j) is unwrapped about
+    ``f_i - f_j``, f_0 = 0 and f_k = -wrapped[k - 1] (the pairs (0, k) come first), into
+    [-period / 2, period / 2) about it; then the complete, equally weighted least squares
+    (``pinv`` (M, P) of the incidence matrix), its mean removed. Writes ``tau`` (M,), the
+    triangles' loop closures ``clos`` (T,), and ``out[0]`` the RMS residual, ``out[1]`` the
+    largest |closure| (NaN without a triangle). Returns False (nothing written) when a
+    wrapped delay is not finite.
+    """
+    m = tau.shape[0]
+    npair = wrapped.shape[0]
+    half = 0.5 * period
+    for p in range(npair):
+        # NaN or inf in: tested on the input (under fast-math a NaN that went through ``%`` passes
+        # both this test and math.isfinite); finite pairs give finite unwrapped ones
+        if not (wrapped[p] - wrapped[p] == 0.0):
+            return False
+    un = np.empty(npair)
+    for p in range(npair):
+        fi = 0.0 if pi[p] == 0 else -wrapped[pi[p] - 1]
+        fj = 0.0 if pj[p] == 0 else -wrapped[pj[p] - 1]
+        fd = fi - fj
+        un[p] = fd + (((wrapped[p] - fd) + half) % period - half)
+    mean = 0.0
+    for k in range(m):
+        acc = 0.0
+        for p in range(npair):
+            acc += pinv[k, p] * un[p]
+        tau[k] = acc
+        mean += acc
+    mean /= m
+    for k in range(m):
+        tau[k] -= mean
+    r2 = 0.0
+    for p in range(npair):
+        r = un[p] - (tau[pi[p]] - tau[pj[p]])
+        r2 += r * r
+    out[0] = math.sqrt(r2 / npair)
+    mx = np.nan
+    for t in range(ij.shape[0]):
+        clos[t] = un[ij[t]] + un[jk[t]] - un[ik[t]]
+        a = abs(clos[t])
+        if t == 0 or a > mx:
+            mx = a
+    out[1] = mx
+    return True
+
+
 def _compile(fn):
     return njit(fastmath=FASTMATH, cache=CACHE, nogil=True)(fn)
 
@@ -1149,6 +1225,8 @@ coherent_band = _compile_vec(_coherent_band)
 demean_taper = _compile_vec(_demean_taper)
 cycle_search = _compile(_cycle_search)
 block_energy = _compile(_block_energy)
+gate_sums = _compile(_gate_sums)
+phase_fuse = _compile(_phase_fuse)
 detect_blocks = _compile(_detect_blocks)
 # no fast-math: the same rounding as scipy's sosfilt, so results do not move
 sosfiltfilt = njit(cache=CACHE, nogil=True)(_sosfiltfilt)
@@ -1221,6 +1299,27 @@ def _echo_split(u0, m, n0, chunk, s0, chi2, backoff):
     return end
 
 
+def _chunk_sums(b, start, open_end, chunk, u0, out):
+    """``u0 = b[start:open_end].sum(axis=0)`` and ``out[t] = b[open_end + t chunk:][:chunk].sum(axis=0)``
+    for the chunks t of ``out`` (C, M): the echo test's sums, each in row order (numpy's own
+    order for these axis sums, so the same values; its reshape and sum took ~25 us a ping)."""
+    m = b.shape[1]
+    for k in range(m):
+        acc = 0.0j
+        for i in range(start, open_end):
+            acc = b[i, k] if i == start else acc + b[i, k]
+        u0[k] = acc
+    for t in range(out.shape[0]):
+        a = open_end + t * chunk
+        for k in range(m):
+            acc = b[a, k]
+            for i in range(a + 1, a + chunk):
+                acc = acc + b[i, k]
+            out[t, k] = acc
+
+
 # no fast-math: the numpy loop's rounding (the split found does not move); numpy's error model: a
 # zero sum gives an infinite variance (weight 0), as under np.errstate there
 echo_split = njit(cache=CACHE, nogil=True, error_model="numpy")(_echo_split)
+# no fast-math: adds in row order, as numpy's
+chunk_sums = njit(cache=CACHE, nogil=True)(_chunk_sums)

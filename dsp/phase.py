@@ -43,7 +43,7 @@ from .._validate import (
     check_window,
 )
 from .filters import _design
-from .fusion import FusedDelays, _fuse_complete, fuse_pair_delays
+from .fusion import FusedDelays, _complete_design, _fuse_complete, fuse_pair_delays
 from .gating import gate_window
 from .crosscorr import channel_pairs
 
@@ -229,14 +229,20 @@ def _pair_columns(m: int) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[n
 
 def _phase_pairs(b: NDArray, f: float, s: int, e: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """:func:`phase_pair_delays` of checked arguments."""
-    seg = b[s:e]
+    d, coh, _ = _phase_pairs_power(b, f, s, e)
+    return d, coh
+
+
+def _phase_pairs_power(b: NDArray, f: float, s: int, e: int) -> tuple[NDArray, NDArray, NDArray]:
+    """:func:`_phase_pairs` and each channel's energy ``sum |b_k|^2`` over the gate."""
     _, pi, pj = _pair_columns(b.shape[1])
-    z = np.sum(seg[:, pi] * np.conj(seg[:, pj]), axis=0)
-    pw = np.sum(np.abs(seg) ** 2, axis=0)
+    z = np.empty(pi.shape[0], dtype=np.complex128)
+    pw = np.empty(b.shape[1])
+    K.gate_sums(b, s, e, pi, pj, z, pw)
     with np.errstate(invalid="ignore", divide="ignore"):
         coh = np.abs(z) / np.sqrt(pw[pi] * pw[pj])
     period = 1.0 / f
-    return _wrap(-np.angle(z) / (2.0 * np.pi * f), period), np.nan_to_num(coh)
+    return _wrap(-np.angle(z) / (2.0 * np.pi * f), period), np.nan_to_num(coh), pw
 
 
 def channel_phase_delays(wrapped_pair_s: ArrayLike, n_channels: int, period_s: float) -> FusedDelays:
@@ -269,6 +275,16 @@ def channel_phase_delays(wrapped_pair_s: ArrayLike, n_channels: int, period_s: f
 def _consistent_channel_phases(wrapped_pair_s, m, period):
     """Per-channel delays modulo the period from wrapped pair delays (channel 0 reference)."""
     _, pi, pj = _pair_columns(m)
+    # every pair finite (the usual case): one kernel, the same to round-off as the numpy steps
+    # below (their calls on six values took ~40 us a ping)
+    _, pinv, tri, ij, jk, ik = _complete_design(m)
+    tau = np.empty(m)
+    clos = np.empty(tri.shape[0])
+    fig = np.empty(2)
+    if K.phase_fuse(np.ascontiguousarray(wrapped_pair_s, dtype=np.float64), float(period), pinv, pi, pj,
+                    ij, jk, ik, tau, clos, fig):
+        used = np.full(1, pi.shape[0], dtype=np.int64)
+        return FusedDelays(tau, fig[0], clos, fig[1], used[0], tri)  # one row's scalars, as _fuse_complete's
     f = np.zeros(m)
     f[1:] = -wrapped_pair_s[: m - 1]  # pairs (0, k) come first, in k order
     fd = f[pi] - f[pj]
@@ -314,7 +330,8 @@ def leading_edge_times(
 
 def _edges(b: NDArray, s: int, e: int, fraction: float, plateau_from: int | None) -> NDArray[np.float64]:
     """:func:`leading_edge_times` of checked arguments."""
-    mag = np.abs(b)
+    mag = np.empty(b.shape)  # |b| of the gate only: the crossings and the plateau read no other row
+    np.abs(b[s:e], out=mag[s:e])
     p0 = s if plateau_from is None else min(max(int(plateau_from), s), e - 1)
     plateau = _percentile0(mag[p0:e], 90.0)
     out = np.empty(b.shape[1])
@@ -551,6 +568,9 @@ class PingerDelays:
         Carrier used to turn phase into time (estimated if asked).
     start, stop : int
         The gate used, sample indices into the block.
+    gate_energy : ndarray, shape (M,)
+        Each channel's baseband energy over the gate, ``sum |b_k|^2`` (squared sample units;
+        noise included).
     """
 
     delays_s: NDArray[np.float64]
@@ -563,6 +583,7 @@ class PingerDelays:
     carrier_hz: float
     start: int
     stop: int
+    gate_energy: NDArray[np.float64]
 
 
 def pinger_delays(
@@ -656,7 +677,7 @@ def pinger_delays(
         plateau_from = None
     f = _carrier(bb, fs, f0, gs, ge) if refine_carrier else f0
     period = 1.0 / f
-    wrapped, coh = _phase_pairs(bb, f, gs, ge)
+    wrapped, coh, energy = _phase_pairs_power(bb, f, gs, ge)
     fused = _consistent_channel_phases(wrapped, x.shape[1], period)
     edges = _edges(bb, gs, ge, 0.5, plateau_from) / fs
     res = _resolve_checked(fused.delays_s, edges, f, p, c, coarse_sigma_s, consistency_sigma, consistency_ref)
@@ -673,6 +694,7 @@ def pinger_delays(
         float(f),
         int(gs),
         int(ge),
+        energy,
     )
 
 
@@ -741,7 +763,7 @@ def _pinger_gate(bb, fs, p, c, margin_s, window_s, pre_s, threshold_db, peak_db,
     rel = check_positive(peak_db, "peak_db", "dB")
     # above the noise, and not so far below the ping that a filter's
     # pre-response (zero-phase low-pass) opens the gate early at high SNR
-    peak = pw[s0:e0].max(axis=0).max()
+    peak = pw[s0:e0].max()  # one pass over the rows (max(axis=0) first: 50 us a ping, the same value)
     level = np.maximum(noise * 10.0 ** (thr / 10.0), peak * 10.0 ** (-rel / 10.0))
     t = np.empty(m)
     K.first_crossings(pw, level, s0, e0, t)
@@ -891,7 +913,8 @@ def _echo_free_stop(b, start, open_end, s0, chunk, chi2, backoff) -> int:
     n_chunks = (b.shape[0] - open_end) // chunk
     if n_chunks <= 0:
         return open_end
-    u0 = b[start:open_end].sum(axis=0)
-    m = b[open_end:open_end + n_chunks * chunk].reshape(n_chunks, chunk, -1).sum(axis=1)
+    u0 = np.empty(b.shape[1], dtype=np.complex128)
+    m = np.empty((n_chunks, b.shape[1]), dtype=np.complex128)
+    K.chunk_sums(b, start, open_end, chunk, u0, m)
     end = K.echo_split(u0, m, open_end - start, chunk, s0, chi2, backoff)
     return open_end + end * chunk

@@ -408,7 +408,12 @@ def solve(
     r, single = _check_rows(range_diffs_m, geometry.n_sensors, "range_diffs_m", "metres")
     n = r.shape[0]
     sig = None
-    if sigma_m is not None:
+    if isinstance(sigma_m, (float, int, np.floating, np.integer)) and not isinstance(sigma_m, bool):
+        # one noise for every row (a pipeline's call): the same array, without the broadcast's cost
+        if not (math.isfinite(sigma_m) and sigma_m >= 0):
+            raise InputError(f"sigma_m must be finite and >= 0 metres; got {sigma_m!r}")
+        sig = np.full(n, float(sigma_m))
+    elif sigma_m is not None:
         sig = np.ascontiguousarray(
             np.broadcast_to(np.asarray(sigma_m, dtype=np.float64), (n,))
         )
@@ -418,23 +423,10 @@ def solve(
     az_std = el_std = rng_std = _constant(np.nan, (n,))
     if sig is not None and n and stds:
         az_std, el_std, rng_std = _propagate(r, geometry, method, up, out, sig, parallel, mr, xr)
-    sol = Solution(
-        method=method,
-        direction=out["direction"],
-        azimuth=out["azimuth"],
-        elevation=out["elevation"],
-        range_m=out["range_m"],
-        consistency=out["consistency"],
-        flags=out["flags"],
-        up_vertex=out["up_vertex"],
-        face_elevation=out["face_elevation"],
-        azimuth_std=az_std,
-        elevation_std=el_std,
-        range_std_m=rng_std,
-        alt_direction=out["alt_direction"],
-        alt_range_m=out["alt_range_m"],
-    )
-    return sol._squeezed() if single else sol
+    out.update(azimuth_std=az_std, elevation_std=el_std, range_std_m=rng_std)
+    if single:  # the one row's values, as Solution._squeezed gives them (one Solution built, not two)
+        out = {k: v[0] for k, v in out.items()}
+    return Solution(method=method, **out)
 
 
 def _check_up(up_vertex) -> int:

@@ -229,3 +229,67 @@ def test_joint_peaks_matches_reference(seed, bound):
     K.joint_peaks(r, bounds, tau0, start)
     np.testing.assert_array_equal(tau0, ref_tau0)
     np.testing.assert_allclose(start, ref_start, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("m,seed", [(2, 1), (4, 2), (5, 3)])
+def test_gate_sums_matches_numpy(m, seed):
+    """The pinger's pair products and channel energies of a gate: numpy's sums to round-off."""
+    rng = np.random.default_rng(seed)
+    b = (rng.standard_normal((700, m)) + 1j * rng.standard_normal((700, m))) * 1e-3
+    pr = np.array(list(itertools.combinations(range(m), 2)))
+    z = np.empty(pr.shape[0], dtype=np.complex128)
+    pw = np.empty(m)
+    for s, e in ((0, 700), (123, 456), (300, 300)):
+        K.gate_sums(b, s, e, pr[:, 0], pr[:, 1], z, pw)
+        seg = b[s:e]
+        np.testing.assert_allclose(z, np.sum(seg[:, pr[:, 0]] * np.conj(seg[:, pr[:, 1]]), axis=0),
+                                   rtol=1e-13, atol=1e-300)
+        np.testing.assert_allclose(pw, np.sum(np.abs(seg) ** 2, axis=0), rtol=1e-13, atol=1e-300)
+
+
+def test_chunk_sums_equal_numpy():
+    """The echo test's gate and chunk sums are numpy's, to the bit (the same adds in the same order)."""
+    rng = np.random.default_rng(7)
+    for m, n, s, oe, ch in ((4, 1543, 373, 480, 13), (3, 200, 0, 0, 7), (8, 90, 10, 89, 1)):
+        b = rng.standard_normal((n, m)) + 1j * rng.standard_normal((n, m))
+        nc = (n - oe) // ch
+        u0 = np.empty(m, dtype=np.complex128)
+        out = np.empty((nc, m), dtype=np.complex128)
+        K.chunk_sums(b, s, oe, ch, u0, out)
+        np.testing.assert_array_equal(u0, b[s:oe].sum(axis=0))
+        np.testing.assert_array_equal(out, b[oe:oe + nc * ch].reshape(nc, ch, m).sum(axis=1))
+
+
+@pytest.mark.parametrize("m", [2, 3, 4, 6])
+def test_phase_fuse_matches_the_numpy_steps(m):
+    """Unwrapping about channel 0 and the complete least squares: the numpy formulation to round-off."""
+    from tetraloc.dsp.fusion import _complete_design
+
+    rng = np.random.default_rng(m)
+    pr = np.array(list(itertools.combinations(range(m), 2)))
+    a, pinv, tri, ij, jk, ik = _complete_design(m)
+    period = 1.0 / 37_500.0
+    for _ in range(50):
+        tau_true = rng.uniform(-3, 3, m) * period
+        d = tau_true[pr[:, 0]] - tau_true[pr[:, 1]] + 0.05 * period * rng.standard_normal(pr.shape[0])
+        wrapped = (d + 0.5 * period) % period - 0.5 * period
+        f = np.zeros(m)
+        f[1:] = -wrapped[: m - 1]
+        fd = f[pr[:, 0]] - f[pr[:, 1]]
+        un = fd + ((wrapped - fd + 0.5 * period) % period - 0.5 * period)
+        ref = pinv @ un
+        ref -= ref.mean()
+        tau = np.empty(m)
+        clos = np.empty(tri.shape[0])
+        fig = np.empty(2)
+        assert K.phase_fuse(wrapped, period, pinv, pr[:, 0], pr[:, 1], ij, jk, ik, tau, clos, fig)
+        np.testing.assert_allclose(tau, ref, rtol=0, atol=1e-12 * period)
+        assert fig[0] == pytest.approx(np.sqrt(np.mean((un - a @ ref) ** 2)), rel=1e-9, abs=1e-15 * period)
+        ref_clos = un[ij] + un[jk] - un[ik]
+        np.testing.assert_allclose(clos, ref_clos, rtol=0, atol=1e-15 * period)
+        if tri.shape[0]:
+            assert fig[1] == pytest.approx(np.max(np.abs(ref_clos)), rel=1e-12, abs=1e-15 * period)
+        else:
+            assert np.isnan(fig[1])
+    wrapped[-1] = np.nan
+    assert not K.phase_fuse(wrapped, period, pinv, pr[:, 0], pr[:, 1], ij, jk, ik, tau, clos, fig)

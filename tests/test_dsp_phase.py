@@ -137,3 +137,25 @@ def test_pinger_errors():
         dsp.pinger_delays(block, FS, F0, POS, C_WATER, start=0, stop=300)
     with pytest.raises(ValueError, match="speed of propagation must be a finite positive"):
         dsp.resolve_cycles(np.zeros(4), np.zeros(4), F0, POS, 0.0)
+
+
+def test_pinger_gate_energy_and_channel_phases_match_numpy():
+    """``PingerDelays.gate_energy`` is the gate's sum of |b|^2, and the fused channel phases are
+    ``fuse_pair_delays`` of the unwrapped pairs (the kernels' results, to round-off)."""
+    u = random_directions(1, 11)[0]
+    x, _ = pinger_capture(POS, u, C_WATER, FS, snr_db=25.0, seed=11)
+    pdl = dsp.pinger_delays(x, FS, F0, POS, C_WATER)
+    bb = dsp.baseband(x, FS, F0, 0.4 * F0)
+    seg = bb[pdl.start:pdl.stop]
+    np.testing.assert_allclose(pdl.gate_energy, np.sum(np.abs(seg) ** 2, axis=0), rtol=1e-12)
+    wrapped, _ = dsp.phase_pair_delays(bb, pdl.carrier_hz, start=pdl.start, stop=pdl.stop)
+    period = 1.0 / pdl.carrier_hz
+    got = dsp.channel_phase_delays(wrapped, 4, period)
+    pr = dsp.channel_pairs(4)
+    f = np.concatenate([[0.0], -wrapped[:3]])
+    fd = f[pr[:, 0]] - f[pr[:, 1]]
+    ref = dsp.fuse_pair_delays(fd + ((wrapped - fd + 0.5 * period) % period - 0.5 * period))
+    np.testing.assert_allclose(got.delays_s, ref.delays_s, rtol=0, atol=1e-12 * period)
+    assert float(got.residual_rms_s) == pytest.approx(float(ref.residual_rms_s), rel=1e-6, abs=1e-16)
+    np.testing.assert_allclose(got.loop_closure_s, ref.loop_closure_s, rtol=0, atol=1e-15)
+    assert int(got.n_pairs_used) == 6

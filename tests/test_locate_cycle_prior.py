@@ -55,3 +55,13 @@ def test_prior_lowers_cycle_slips_at_low_snr():
     slips_learnt, slips_fixed = int(np.sum(learnt > 1.0)), int(np.sum(fixed > 1.0))
     print(f"14 dB: gross errors {slips_learnt} of {learnt.size} with the prior, {slips_fixed} of {fixed.size} without")
     assert slips_learnt < slips_fixed
+
+
+def test_prior_median_is_numpys():
+    """The cycle prior's median of the last consistencies (sorted in Python) is numpy's, to the bit."""
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 5, 6, 31, 32):
+        q = (1.0 + 0.01 * rng.standard_normal(n)).tolist()
+        ref = float(np.median(np.asarray(q)))
+        assert L._median(q) == ref
+        assert L._median([abs(v - ref) for v in q]) == float(np.median(np.abs(np.asarray(q) - ref)))

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 import solver_reference as ref
 
+from tetraloc import solver
+from tetraloc.errors import InputError
 from tetraloc.solver import angular_rms_bound, regular_tetrahedron, solve
 from tetraloc.solver._solve import SIMD_MIN_ROWS
 
@@ -175,3 +178,29 @@ def test_farfield_std_kernel_is_the_numpy_formula_whatever_the_batch(n_rows):
     for i in (0, n_rows - 1):
         one = solve(r[i], G, "farfield", sigma_m=SIGMA_M)
         assert one.azimuth_std == sol.azimuth_std[i] and one.elevation_std == sol.elevation_std[i]
+
+
+@pytest.mark.parametrize("method", ["farfield", "simplex", "exact"])
+def test_scalar_sigma_gives_the_array_sigmas_results(method):
+    """A scalar ``sigma_m`` (a pipeline's call) gives, to the bit, what the same noise per row gives;
+    one row in gives the batch's first row."""
+    rng = np.random.default_rng(5)
+    g = solver.regular_tetrahedron(0.1)
+    u = rng.standard_normal((3, 3))
+    r = solver.far_field_range_differences(u / np.linalg.norm(u, axis=1)[:, None], g)
+    r = r + 1e-4 * rng.standard_normal(r.shape)
+    for sigma in (1e-4, np.float64(2e-4), 0):
+        a = solver.solve(r, g, method, sigma_m=sigma)
+        b = solver.solve(r, g, method, sigma_m=np.full(3, float(sigma)))
+        one = solver.solve(r[0], g, method, sigma_m=sigma)
+        for f in dataclasses.fields(a):
+            va, vb, v1 = getattr(a, f.name), getattr(b, f.name), getattr(one, f.name)
+            if f.name == "method":
+                assert va == vb == v1
+                continue
+            np.testing.assert_array_equal(va, vb, err_msg=f.name)
+            np.testing.assert_array_equal(v1, va[0], err_msg=f.name)
+            assert np.shape(v1) == np.shape(va[0]), f.name
+    for bad in (-1e-4, float("nan"), float("inf")):
+        with pytest.raises(InputError, match="sigma_m must be finite and >= 0 metres"):
+            solver.solve(r, g, method, sigma_m=bad)

@@ -98,9 +98,8 @@ class PingerPhase:
             est.status, est.reason = "no_source", f"ping not usable: {exc}"
             return est
         # first-order carrier-phase noise of each channel over the window (module notes)
-        seg = bb[start:stop]
-        n_w = seg.shape[0]
-        energy = np.maximum(np.sum(np.abs(seg) ** 2, axis=0) - n_w * p_noise, 1e-300)
+        n_w = pdl.stop - pdl.start
+        energy = np.maximum(pdl.gate_energy - n_w * p_noise, 1e-300)
         var_phase = s0 / (2.0 * energy) * (1.0 + n_w * p_noise / energy)
         sigma_model = math.sqrt(float(np.mean(var_phase))) / (2.0 * math.pi * pdl.carrier_hz)
         sigma = max(sigma_model, float(pdl.residual_rms_s), 1e-6 / fs)
@@ -142,10 +141,17 @@ class PingerPhase:
         hist = self._q_hist.get(use.tobytes())
         if hist is None or len(hist) < _CYCLE_PRIOR_MIN:
             return 1.0, _CYCLE_PRIOR_SIGMA_MAX
-        q = np.asarray(hist)
-        ref = float(np.median(q))
-        spread = 1.4826 * float(np.median(np.abs(q - ref)))
+        ref = _median(hist)
+        spread = 1.4826 * _median([abs(v - ref) for v in hist])
         return ref, min(_CYCLE_PRIOR_SIGMA_MAX, max(_CYCLE_PRIOR_SIGMA_MIN, 4.0 * spread))
+
+
+def _median(values: list[float]) -> float:
+    """``float(numpy.median(values))`` of a few finite floats, by sorting (the same value: the middle one,
+    or the two middle ones' sum halved; numpy's call costs ~15 us, on every ping)."""
+    v = sorted(values)
+    h = len(v) // 2
+    return v[h] if len(v) % 2 else (v[h - 1] + v[h]) / 2.0
 
 
 @functools.lru_cache(maxsize=32)
