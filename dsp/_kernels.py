@@ -1111,12 +1111,15 @@ def _detect_blocks(env, med, start, ratio, low_ratio, alpha, hold, period, guard
     return count
 
 
-def _gate_sums(b, start, stop, pi, pj, z, pw):
-    """Sums over the rows [start, stop) of a complex baseband b (N, M): ``z[p] = sum b[n, pi[p]]
-    conj(b[n, pj[p]])`` for the pairs p, and ``pw[k] = sum |b[n, k]|^2`` (as re^2 + im^2).
+def _gate_sums(b, start, stop, pi, pj, z, pw, coh):
+    """Sums over the rows [start, stop) of a finite complex baseband b (N, M): ``z[p] = sum
+    b[n, pi[p]] conj(b[n, pj[p]])`` for the pairs p, ``pw[k] = sum |b[n, k]|^2`` (as re^2 + im^2),
+    and the pairs' coherence ``coh[p] = |z[p]| / sqrt(pw[pi[p]] pw[pj[p]])`` (0 where a channel's
+    energy is 0, and then z[p] = 0 too).
 
-    z : (P,) complex128, pw : (M,) float64, overwritten. One pass over the gate, every pair's
-    and channel's sums side by side (numpy's products and axis-0 sums took ~70 us a ping).
+    z : (P,) complex128, pw : (M,), coh : (P,) float64, overwritten. One pass over the gate,
+    every pair's and channel's sums side by side, the four-channel case unrolled (numpy's
+    products and axis-0 sums took ~70 us a ping).
     """
     m = b.shape[1]
     npair = pi.shape[0]
@@ -1124,17 +1127,68 @@ def _gate_sums(b, start, stop, pi, pj, z, pw):
     zi = np.zeros(npair)
     for k in range(m):
         pw[k] = 0.0
-    for n in range(start, stop):
-        for k in range(m):
-            v = b[n, k]
-            pw[k] += v.real * v.real + v.imag * v.imag
-        for p in range(npair):
-            u = b[n, pi[p]]
-            w = b[n, pj[p]]
-            zr[p] += u.real * w.real + u.imag * w.imag
-            zi[p] += u.imag * w.real - u.real * w.imag
+    if (m == 4 and npair == 6 and pi[0] == 0 and pi[1] == 0 and pi[2] == 0 and pi[3] == 1 and pi[4] == 1
+            and pi[5] == 2 and pj[0] == 1 and pj[1] == 2 and pj[2] == 3 and pj[3] == 2 and pj[4] == 3
+            and pj[5] == 3):
+        # the pairs in channel_pairs order, unrolled
+        p0 = p1 = p2 = p3 = 0.0
+        r01 = r02 = r03 = r12 = r13 = r23 = 0.0
+        i01 = i02 = i03 = i12 = i13 = i23 = 0.0
+        for n in range(start, stop):
+            a0 = b[n, 0].real
+            c0 = b[n, 0].imag
+            a1 = b[n, 1].real
+            c1 = b[n, 1].imag
+            a2 = b[n, 2].real
+            c2 = b[n, 2].imag
+            a3 = b[n, 3].real
+            c3 = b[n, 3].imag
+            p0 += a0 * a0 + c0 * c0
+            p1 += a1 * a1 + c1 * c1
+            p2 += a2 * a2 + c2 * c2
+            p3 += a3 * a3 + c3 * c3
+            r01 += a0 * a1 + c0 * c1
+            i01 += c0 * a1 - a0 * c1
+            r02 += a0 * a2 + c0 * c2
+            i02 += c0 * a2 - a0 * c2
+            r03 += a0 * a3 + c0 * c3
+            i03 += c0 * a3 - a0 * c3
+            r12 += a1 * a2 + c1 * c2
+            i12 += c1 * a2 - a1 * c2
+            r13 += a1 * a3 + c1 * c3
+            i13 += c1 * a3 - a1 * c3
+            r23 += a2 * a3 + c2 * c3
+            i23 += c2 * a3 - a2 * c3
+        pw[0] = p0
+        pw[1] = p1
+        pw[2] = p2
+        pw[3] = p3
+        zr[0] = r01
+        zr[1] = r02
+        zr[2] = r03
+        zr[3] = r12
+        zr[4] = r13
+        zr[5] = r23
+        zi[0] = i01
+        zi[1] = i02
+        zi[2] = i03
+        zi[3] = i12
+        zi[4] = i13
+        zi[5] = i23
+    else:
+        for n in range(start, stop):
+            for k in range(m):
+                v = b[n, k]
+                pw[k] += v.real * v.real + v.imag * v.imag
+            for p in range(npair):
+                u = b[n, pi[p]]
+                w = b[n, pj[p]]
+                zr[p] += u.real * w.real + u.imag * w.imag
+                zi[p] += u.imag * w.real - u.real * w.imag
     for p in range(npair):
         z[p] = complex(zr[p], zi[p])
+        den = math.sqrt(pw[pi[p]] * pw[pj[p]])
+        coh[p] = math.sqrt(zr[p] * zr[p] + zi[p] * zi[p]) / den if den > 0.0 else 0.0
 
 
 def _phase_fuse(wrapped, period, pinv, pi, pj, ij, jk, ik, tau, clos, out):

@@ -238,11 +238,10 @@ def _phase_pairs_power(b: NDArray, f: float, s: int, e: int) -> tuple[NDArray, N
     _, pi, pj = _pair_columns(b.shape[1])
     z = np.empty(pi.shape[0], dtype=np.complex128)
     pw = np.empty(b.shape[1])
-    K.gate_sums(b, s, e, pi, pj, z, pw)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        coh = np.abs(z) / np.sqrt(pw[pi] * pw[pj])
+    coh = np.empty(pi.shape[0])
+    K.gate_sums(b, s, e, pi, pj, z, pw, coh)
     period = 1.0 / f
-    return _wrap(-np.angle(z) / (2.0 * np.pi * f), period), np.nan_to_num(coh), pw
+    return _wrap(-np.angle(z) / (2.0 * np.pi * f), period), coh, pw
 
 
 def channel_phase_delays(wrapped_pair_s: ArrayLike, n_channels: int, period_s: float) -> FusedDelays:
@@ -682,7 +681,7 @@ def pinger_delays(
     edges = _edges(bb, gs, ge, 0.5, plateau_from) / fs
     res = _resolve_checked(fused.delays_s, edges, f, p, c, coarse_sigma_s, consistency_sigma, consistency_ref)
     pr, _, _ = _pair_columns(x.shape[1])
-    coarse = edges - np.nanmean(edges)
+    coarse = edges - edges.mean()  # every edge is finite here (_resolve_checked refuses NaN): nanmean's value
     return PingerDelays(
         res.delays_s,
         res.delays_s[pr[:, 0]] - res.delays_s[pr[:, 1]],

@@ -237,14 +237,21 @@ def test_gate_sums_matches_numpy(m, seed):
     rng = np.random.default_rng(seed)
     b = (rng.standard_normal((700, m)) + 1j * rng.standard_normal((700, m))) * 1e-3
     pr = np.array(list(itertools.combinations(range(m), 2)))
+    b[:, -1] *= 0.01  # coherences well below 1 too
     z = np.empty(pr.shape[0], dtype=np.complex128)
     pw = np.empty(m)
-    for s, e in ((0, 700), (123, 456), (300, 300)):
-        K.gate_sums(b, s, e, pr[:, 0], pr[:, 1], z, pw)
-        seg = b[s:e]
-        np.testing.assert_allclose(z, np.sum(seg[:, pr[:, 0]] * np.conj(seg[:, pr[:, 1]]), axis=0),
-                                   rtol=1e-13, atol=1e-300)
-        np.testing.assert_allclose(pw, np.sum(np.abs(seg) ** 2, axis=0), rtol=1e-13, atol=1e-300)
+    coh = np.empty(pr.shape[0])
+    for order in (pr, pr[::-1]):  # channel_pairs order (unrolled for four channels), and another
+        for s, e in ((0, 700), (123, 456), (300, 300)):
+            K.gate_sums(b, s, e, order[:, 0], order[:, 1], z, pw, coh)
+            seg = b[s:e]
+            ref_z = np.sum(seg[:, order[:, 0]] * np.conj(seg[:, order[:, 1]]), axis=0)
+            ref_pw = np.sum(np.abs(seg) ** 2, axis=0)
+            np.testing.assert_allclose(z, ref_z, rtol=1e-13, atol=1e-300)
+            np.testing.assert_allclose(pw, ref_pw, rtol=1e-13, atol=1e-300)
+            with np.errstate(invalid="ignore"):
+                ref_coh = np.nan_to_num(np.abs(ref_z) / np.sqrt(ref_pw[order[:, 0]] * ref_pw[order[:, 1]]))
+            np.testing.assert_allclose(coh, ref_coh, rtol=1e-13, atol=0)
 
 
 def test_chunk_sums_equal_numpy():
