@@ -941,6 +941,28 @@ def _sos_step(sos, z, cur):
             cur[k] = xn
 
 
+def _mix(x, re, im, y):
+    """``y[:, :M] = x * re`` and ``y[:, M:] = x * im`` for x (N, M), re and im (N, 1): numpy's
+    broadcast products into the halves of y (one product each, the same values), without its
+    ~40 us of short inner loops on a ping."""
+    n, m = x.shape
+    for i in range(n):
+        r = re[i, 0]
+        q = im[i, 0]
+        for k in range(m):
+            v = x[i, k]
+            y[i, k] = v * r
+            y[i, m + k] = v * q
+
+
+def _to_complex(y, b):
+    """``b.real = y[:, :M]; b.imag = y[:, M:]`` for b (N, M) complex: the same values copied."""
+    n, m = b.shape
+    for i in range(n):
+        for k in range(m):
+            b[i, k] = complex(y[i, k], y[i, m + k])
+
+
 def _sosfiltfilt(sos, zi0, x, padlen, ext, out):
     """Forward-backward second-order-section filter of every channel, as ``scipy.signal.sosfiltfilt``.
 
@@ -1282,6 +1304,9 @@ block_energy = _compile(_block_energy)
 gate_sums = _compile(_gate_sums)
 phase_fuse = _compile(_phase_fuse)
 detect_blocks = _compile(_detect_blocks)
+# no fast-math: one product or copy per value, as numpy's
+mix = njit(cache=CACHE, nogil=True)(_mix)
+to_complex = njit(cache=CACHE, nogil=True)(_to_complex)
 # no fast-math: the same rounding as scipy's sosfilt, so results do not move
 sosfiltfilt = njit(cache=CACHE, nogil=True)(_sosfiltfilt)
 

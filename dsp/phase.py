@@ -138,16 +138,14 @@ def _baseband(x: NDArray, fs: float, f0: float, bw: float, order: int = 4) -> ND
     # real and imaginary parts side by side: one pass of the numba forward-backward filter
     # (scipy.signal.sosfiltfilt's arithmetic) with the design cached per (fs, cut-off, order)
     y = np.empty((x.shape[0], 2 * m))
-    np.multiply(x, re, out=y[:, :m])
-    np.multiply(x, im, out=y[:, m:])
+    K.mix(x, re, im, y)
     sos, zi, _ = _design(fs, None, bw / 2, order)
     padlen = min(3 * (2 * len(sos) + 1), x.shape[0] - 1)
     ext = np.empty((x.shape[0] + 2 * padlen, 2 * m))
     out = np.empty_like(y)
     K.sosfiltfilt(sos, zi, y, padlen, ext, out)
     b = np.empty((x.shape[0], m), dtype=np.complex128)
-    b.real = out[:, :m]
-    b.imag = out[:, m:]
+    K.to_complex(out, b)
     return b
 
 

@@ -300,3 +300,22 @@ def test_phase_fuse_matches_the_numpy_steps(m):
             assert np.isnan(fig[1])
     wrapped[-1] = np.nan
     assert not K.phase_fuse(wrapped, period, pinv, pr[:, 0], pr[:, 1], ij, jk, ik, tau, clos, fig)
+
+
+def test_mix_and_to_complex_are_numpys_steps():
+    """The baseband's mixing and its complex assembly give numpy's broadcast products and copies,
+    to the bit."""
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((301, 4))
+    ph = 2 * np.pi * 0.19 * np.arange(301)
+    re, im = (2 * np.cos(ph))[:, None], (-2 * np.sin(ph))[:, None]
+    y = np.empty((301, 8))
+    K.mix(x, re, im, y)
+    np.testing.assert_array_equal(y[:, :4], x * re)
+    np.testing.assert_array_equal(y[:, 4:], x * im)
+    b = np.empty((301, 4), dtype=np.complex128)
+    K.to_complex(y, b)
+    ref = np.empty_like(b)
+    ref.real = y[:, :4]
+    ref.imag = y[:, 4:]
+    np.testing.assert_array_equal(b, ref)
