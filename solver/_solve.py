@@ -238,13 +238,11 @@ def _run(
         "elevation": np.empty(n),
         "consistency": np.empty(n),
         "flags": np.zeros(n, dtype=np.uint16),
-        # outputs a method does not compute: read-only views, no memory per row
-        "up_vertex": _constant(-1, (n,), np.int8),
-        "face_elevation": _constant(np.nan, (n,)),
-        "range_m": _constant(np.nan, (n,)),
-        "alt_direction": _constant(np.nan, (n, 3)),
-        "alt_range_m": _constant(np.nan, (n,)),
     }
+    # outputs a method does not compute: read-only views, no memory per row
+    up_none, nan_rows, nan_dirs = _absent(n)
+    out.update(up_vertex=up_none, face_elevation=nan_rows, range_m=nan_rows, alt_direction=nan_dirs,
+               alt_range_m=nan_rows)
     if method == "simplex":
         out["up_vertex"] = np.full(n, -1, dtype=np.int8)
         out["face_elevation"] = np.empty(n)
@@ -277,6 +275,13 @@ def _run(
             out["alt_direction"], out["alt_range_m"],
         )
     return out
+
+
+@functools.lru_cache(maxsize=64)
+def _absent(n: int) -> tuple[NDArray, NDArray, NDArray]:
+    """The constants of outputs not computed, for n rows: up vertex -1 (n,), NaN (n,) and NaN (n, 3)
+    (one cached look-up for the five outputs of a call)."""
+    return _constant(-1, (n,), np.int8), _constant(np.nan, (n,)), _constant(np.nan, (n, 3))
 
 
 def _constant(value, shape, dtype=np.float64) -> NDArray:
@@ -420,7 +425,7 @@ def solve(
         if np.any(~(np.isfinite(sig) & (sig >= 0))):
             raise InputError(f"sigma_m must be finite and >= 0 metres; got {sigma_m!r}")
     out = _run(r, geometry, method, up, tol, parallel, sig, mr, xr)
-    az_std = el_std = rng_std = _constant(np.nan, (n,))
+    az_std = el_std = rng_std = _absent(n)[1]
     if sig is not None and n and stds:
         az_std, el_std, rng_std = _propagate(r, geometry, method, up, out, sig, parallel, mr, xr)
     out.update(azimuth_std=az_std, elevation_std=el_std, range_std_m=rng_std)
