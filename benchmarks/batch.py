@@ -40,13 +40,12 @@ def make_archive(folder: str, n_files: int, seconds: float, fs_hz: float = 48000
 def _cluster(n_workers: int, paths: list[str], work: str, stack) -> dict:
     """Start a cluster of ``n_workers`` (timed: its start-up) and run the archive on it once (numba's
     cache loaded in every worker, the files in the page cache)."""
-    from distributed import Client
-
     from tetraloc.pipelines.batch import local_cluster
 
+    # no Client of our own on it: tetraloc.batch connects by address, and an idle client's
+    # heartbeats would only add work on the two cores
     t0 = time.perf_counter()
     lc = stack.enter_context(local_cluster(n_workers, dashboard=False, silence_logs=50))
-    stack.enter_context(Client(lc))
     startup = time.perf_counter() - t0
     warm: dict = {}
     _batch(lc.scheduler_address, paths, os.path.join(work, f"warm{n_workers}"), warm)

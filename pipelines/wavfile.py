@@ -291,7 +291,10 @@ class WavReader:
         """Frames ``start:stop`` as stored, unconverted: a read-only view of the memory map.
 
         For a step that works on the integers (or floats) as stored and converts only what it
-        keeps, with :func:`convert`. The read position does not move.
+        keeps, with :func:`convert`. The read position does not move. The view reads the file
+        itself: if another program cuts the file short while the view is held, touching the
+        lost part kills the process (SIGBUS, which Python cannot catch; :meth:`read` checks the
+        size first and raises ``OSError`` instead). Copy what must outlive such a change.
 
         Returns
         -------
