@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Literal, get_args
 
 import numpy as np
@@ -109,13 +109,6 @@ class Solution:
 
     def __len__(self) -> int:
         return 1 if self.flags.ndim == 0 else int(self.flags.shape[0])
-
-    def _squeezed(self) -> Solution:
-        kw = {f.name: getattr(self, f.name) for f in fields(self)}
-        for k, v in kw.items():
-            if isinstance(v, np.ndarray):
-                kw[k] = v[0]
-        return Solution(**kw)
 
 
 @dataclass(frozen=True)
@@ -429,7 +422,7 @@ def solve(
     if sig is not None and n and stds:
         az_std, el_std, rng_std = _propagate(r, geometry, method, up, out, sig, parallel, mr, xr)
     out.update(azimuth_std=az_std, elevation_std=el_std, range_std_m=rng_std)
-    if single:  # the one row's values, as Solution._squeezed gives them (one Solution built, not two)
+    if single:  # the one row's values (numpy scalars, and (3,) directions)
         out = {k: v[0] for k, v in out.items()}
     return Solution(method=method, **out)
 
