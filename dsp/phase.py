@@ -43,7 +43,7 @@ from .._validate import (
     check_window,
 )
 from .filters import _design
-from .fusion import FusedDelays, _complete_design, _fuse_complete, fuse_pair_delays
+from .fusion import FusedDelays, _complete_design, fuse_pair_delays
 from .gating import gate_window
 from .crosscorr import channel_pairs
 
@@ -272,8 +272,8 @@ def channel_phase_delays(wrapped_pair_s: ArrayLike, n_channels: int, period_s: f
 def _consistent_channel_phases(wrapped_pair_s, m, period):
     """Per-channel delays modulo the period from wrapped pair delays (channel 0 reference)."""
     _, pi, pj = _pair_columns(m)
-    # every pair finite (the usual case): one kernel, the same to round-off as the numpy steps
-    # below (their calls on six values took ~40 us a ping)
+    # every pair finite (the usual case): one kernel, the complete equally weighted least squares
+    # of fuse_pair_delays to round-off (numpy's calls on six values took ~40 us a ping)
     _, pinv, tri, ij, jk, ik = _complete_design(m)
     tau = np.empty(m)
     clos = np.empty(tri.shape[0])
@@ -281,14 +281,12 @@ def _consistent_channel_phases(wrapped_pair_s, m, period):
     if K.phase_fuse(np.ascontiguousarray(wrapped_pair_s, dtype=np.float64), float(period), pinv, pi, pj,
                     ij, jk, ik, tau, clos, fig):
         used = np.full(1, pi.shape[0], dtype=np.int64)
-        return FusedDelays(tau, fig[0], clos, fig[1], used[0], tri)  # one row's scalars, as _fuse_complete's
+        return FusedDelays(tau, fig[0], clos, fig[1], used[0], tri)  # one row's scalars, as fuse_pair_delays'
+    # a pair is not finite: its unwrapped delay is NaN too, and fuse_pair_delays leaves it out
     f = np.zeros(m)
     f[1:] = -wrapped_pair_s[: m - 1]  # pairs (0, k) come first, in k order
     fd = f[pi] - f[pj]
-    unwrapped = fd + _wrap(wrapped_pair_s - fd, period)
-    if np.isfinite(unwrapped).all():  # fuse_pair_delays's complete, equally weighted case
-        return _fuse_complete(unwrapped, m)
-    return fuse_pair_delays(unwrapped)
+    return fuse_pair_delays(fd + _wrap(wrapped_pair_s - fd, period))
 
 
 def leading_edge_times(

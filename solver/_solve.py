@@ -453,7 +453,7 @@ def _propagate(r, geometry, method, up, out, sig, parallel, min_range_m, max_ran
         az_std, el_std = np.empty(n), np.empty(n)
         _pick(K.farfield_std, n, parallel)(r, _prepared(geometry).pinv, out["azimuth"], out["elevation"], sig,
                                            az_std, el_std)
-        return az_std, el_std, _constant(np.nan, (n,))
+        return az_std, el_std, _absent(n)[1]
     h = 1e-6 * _prepared(geometry).scale_m
     jac = np.empty((n, 3, m))
     jr = np.empty((n, m))
