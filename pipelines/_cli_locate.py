@@ -140,8 +140,9 @@ def add_common(p: argparse.ArgumentParser, output_format: bool = True) -> None:
                    help="continuous mode: each block's estimate integrates the last SECONDS up to its end "
                         "(a stationary source: less noise, slower to follow; default: the block alone)")
     p.add_argument("--fallback-s", type=float, default=0.4, metavar="SECONDS",
-                   help="continuous mode: a block that shows no source is tried again on the last SECONDS up to "
-                        "its end, at a tenth of --pfa (weak or reverberant sources answer every block; flagged "
+                   help="continuous mode: a block that shows no source, or whose delays fit no direction, is tried "
+                        "again on the last SECONDS up to its end, then (if a sound started within it) on twice "
+                        "that, each at a tenth of --pfa (weak or reverberant sources answer every block; flagged "
                         "'integrated'); 0 turns it off (default 0.4)")
     p.add_argument("--fuse-s", type=float, default=0.5, metavar="SECONDS",
                    help="continuous mode: average a block's delays with those of the last SECONDS' blocks that "

@@ -274,6 +274,61 @@ def test_fallback_window_answers_every_block_of_a_weak_reverberant_source():
             assert e.samples[0] == max(0, e.samples[1] - 19200) and e.samples[1] % 4800 == 0
 
 
+def test_widened_fallback_answers_a_talker_at_low_drr_and_right():
+    """Real speech (espeak-ng) 4 m from a 0.1 m array, RT60 0.4 s, DRR -7.8 dB (the room bench's cell
+    scene): four voiced blocks find no source on their own 0.1 s nor on the 0.4 s fallback; the
+    block's energy stands above the quietest of the last 0.8 s, and that window answers them
+    within a few degrees. Without the fallback none of the four answers."""
+    sc = rooms.scene(14001, 0.4, 0.1, 4.0, "speech")
+    est = _run(sc)
+    alone = _run(sc, fallback_s=None)
+    widened = [k for k, e in enumerate(est) if e.status == "ok" and e.samples[1] - e.samples[0] == 38400]
+    assert {7, 9, 16, 23} <= set(widened), widened
+    assert all(alone[k].status == "no_source" for k in (7, 9, 16, 23))
+    ok, err, _ = _errors_and_z([est[k] for k in widened], sc)
+    assert all("integrated" in e.flags for e in ok) and np.max(err) < 8.0, err
+    voiced = [e for e, v in zip(est, sc.voiced, strict=False) if v]
+    assert sum(e.status == "ok" for e in voiced) >= 0.9 * len(voiced)
+    # the same estimates however the samples arrive (the windows are cut by absolute block)
+    o = LocateOptions(sc.geometry, 343.0, mode="continuous")
+    core = BlockCore(o, sc.fs, 4, "continuous")
+    cuts = np.cumsum(np.random.default_rng(2).integers(1, 9000, 100))
+    got = []
+    for a, b in zip(np.r_[0, cuts[cuts < sc.x.shape[0]]], np.r_[cuts[cuts < sc.x.shape[0]], sc.x.shape[0]],
+                    strict=True):
+        got += core.feed(sc.x[a:b])
+    got += core.flush()
+    assert [(e.status, e.flags, e.samples) for e in got] == [(e.status, e.flags, e.samples) for e in est]
+
+
+def test_widened_fallback_is_not_tried_on_a_stationary_diffuse_field(monkeypatch):
+    """The 0.8 s window's test is not calibrated for a diffuse field (its allowance is too small
+    there): without the activity condition two blocks of this diffuse field pass it; with it none,
+    since a stationary field's blocks stay within a few dB of each other."""
+    from tetraloc.pipelines.core import continuous
+
+    x, g = rooms.diffuse_noise(1, 0.05, spectrum="white", duration_s=3.0)
+    assert not any(e.status == "ok" for e in _located(x, g, rooms.FS))
+    monkeypatch.setattr(continuous, "ACTIVE_DB", -100.0)
+    late = [e for e in _located(x, g, rooms.FS) if e.status == "ok"]
+    assert late and all(e.samples[1] - e.samples[0] == 38400 for e in late)
+
+
+def test_block_whose_delays_fit_no_direction_is_tried_on_its_fallback():
+    """A voiced block whose own delays fit no single direction (a reflection as strong as the
+    direct sound in a pair; far-field consistency 0.44) answers from its 0.4 s fallback window,
+    whose delays do (0.98), flagged ``integrated``; without the fallback it stays "no source"."""
+    sc = rooms.scene(11001, 0.4, 0.05, 4.0, "speech")
+    alone = _run(sc, fallback_s=None)
+    est = _run(sc)
+    for k in (6, 17):
+        assert alone[k].status == "no_source" and alone[k].reason.startswith("the delays fit no single direction")
+        assert est[k].status == "ok" and "integrated" in est[k].flags and est[k].consistency >= 0.5
+        assert est[k].samples == (est[k].samples[1] - 19200, 4800 * (k + 1))
+    ok, err, _ = _errors_and_z([est[6], est[17]], sc)
+    assert np.max(err) < 8.0, err
+
+
 def test_fallback_option_is_checked():
     with pytest.raises(ValueError, match="fallback integration time"):
         LocateOptions(solver.regular_tetrahedron(0.1), 343.0, fallback_s=0.01)

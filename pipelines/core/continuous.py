@@ -52,6 +52,9 @@ MIN_CONSISTENCY = 0.5
 #: How the reason of a block that failed the detection test begins (the blocks the fallback
 #: window is tried on; the other "no source" reasons -- silence, dead channels -- are not retried).
 NO_COHERENT_SOURCE = "no coherent source"
+#: How the reason of a block whose delays fit no single direction begins (far-field consistency
+#: below MIN_CONSISTENCY; such a block is tried on its fallback and onset windows too).
+NO_SINGLE_DIRECTION = "the delays fit no single direction"
 #: Blocks whose mean GCC peak is below this have their pair peaks checked against the plane-wave
 #: steered response (dsp.steered_lobe_check); stronger blocks are left alone (their GCC lobe is clear).
 LOBE_CHECK_PEAK = 0.5
@@ -71,8 +74,19 @@ CYCLE_TRACK_RATE_DEG_S = 30.0
 CYCLE_TRACK_MAX_S = 5.0
 
 #: The fallback window's test (``fallback_s``) runs at this fraction of ``pfa``, so that a
-#: block's two chances together pass noise alone in at most 1.1 ``pfa`` of blocks.
+#: block's chances together pass noise alone in at most 1.2 ``pfa`` of blocks (the block, and two
+#: fallback windows at 0.1 ``pfa`` each).
 FALLBACK_PFA = 0.1
+#: A block whose fallback window finds no source either is tried on a window this many times as
+#: long, if the block is active (:data:`ACTIVE_DB`).
+FALLBACK_WIDEN = 2.0
+#: A block is *active* when its energy is this far (dB) above the least of the whole blocks in its
+#: widened fallback window: a sound started within the window. A stationary diffuse field's block
+#: energies stay within 2.7 dB of each other over 0.8 s (48 captures of the room bench's diffuse
+#: fields); a talker's voiced blocks in a reverberant room stand 6-19 dB above the window's
+#: quietest. Only active blocks are tried on the widened window, where the detection test's
+#: diffuse-field allowance is too small: diffuse fields passed it in 8 of 1440 blocks.
+ACTIVE_DB = 6.0
 
 #: Block fusion (``fuse_s``, docs/method.md section 8.13): an earlier block's channel delays join a
 #: block's when their difference's chi-square (the two blocks' delay noise) has at most this upper
@@ -126,11 +140,12 @@ class ContinuousEstimator:
         #: samples of the analysis window that ends each block (``integrate_s``)
         self.window_n = self.block_n if setup.o.integrate_s is None else max(
             self.block_n, int(round(setup.o.integrate_s * setup.fs)))
-        #: samples of the longer window a block without a detected source is tried on (``fallback_s``)
+        #: samples of the longer windows a block without a detected source is tried on, shortest
+        #: first (``fallback_s`` and :data:`FALLBACK_WIDEN` times it); the longest of them
         fb = setup.o.fallback_s
-        self.fallback_n = 0 if fb is None else int(round(fb * setup.fs))
-        if self.fallback_n <= self.window_n:
-            self.fallback_n = 0
+        n1 = 0 if fb is None else int(round(fb * setup.fs))
+        self.fallback_ns = [n for n in (n1, int(round(FALLBACK_WIDEN * n1))) if n > self.window_n]
+        self.fallback_n = max(self.fallback_ns, default=0)
         #: samples over which a block's delays are fused with earlier blocks' (``fuse_s``; 0: off)
         fu = setup.o.fuse_s
         self.fuse_n = 0 if (fu is None or setup.o.integrate_s is not None
@@ -172,8 +187,12 @@ class ContinuousEstimator:
             b = min(a + bn, n_fed)
             if b - a >= max(16, bn // 4):
                 w = max(0, a - extra)
-                fw = max(0, b - self.fallback_n)
-                longer = (buf.take(fw, b), fw) if self.fallback_n and fw < w else None
+                longer, last = [], w
+                for fn in self.fallback_ns:
+                    fw = max(0, b - fn)
+                    if fw < last:  # longer than the window before it (the capture's start may cut it)
+                        longer.append((buf.take(fw, b), fw))
+                        last = fw
                 blocks.append((buf.take(w, b), w, longer, self._onset_window(buf, a, b)))
             self.next_block = a + bn
         out = self.batch(blocks) if blocks else []
@@ -230,29 +249,37 @@ class ContinuousEstimator:
         return self.batch([(x, start)])[0]
 
     def batch(self, blocks: list[tuple]) -> list[Estimate]:
-        """Estimates of analysis blocks ``(samples, start)`` or ``(samples, start, longer)``, each on its own.
+        """Estimates of analysis blocks ``(samples, start[, longer[, onset]])``, each on its own.
 
-        ``longer``: None, or ``(samples, start)`` of the longer window a block in which
-        the detection test finds no source is tried on (``fallback_s``).
+        ``longer``: None, or a list of ``(samples, start)``, the longer windows ending with the
+        block, shortest first, that a block is tried on where its own window finds no source
+        or its delays fit no single direction (``fallback_s``; the second window only if the
+        block is active, :data:`ACTIVE_DB`); ``onset``: None or ``(samples, start)``, the onset
+        window tried after them (docs/method.md sections 8.10 and 8.11).
 
         Every block goes through the same arithmetic as alone (health, band, GCC,
         fusion); only the solver runs once on the stacked delays of the blocks that
         reach it with the same sensors (its rows are independent), which saves the
         per-call overhead when a reader delivers many blocks at once.
         """
-        setup = self.setup
         out: list[Estimate] = []
         pending: dict[tuple[bytes, bool], list] = {}
         integrated: list[Estimate] = []
         onsets: list[Estimate] = []
+        #: blocks answered from their own window, to try again where their delays fit no direction
+        second: list[tuple[int, tuple]] = []
         for blk in blocks:
             r = self.delays(blk[0], blk[1])
             longer = blk[2] if len(blk) > 2 else None
             onset = blk[3] if len(blk) > 3 else None
             failed = r[1] is None and r[0].reason is not None and r[0].reason.startswith(NO_COHERENT_SOURCE)
             own = r[1] is not None  # answered from the block's own window
-            if longer is not None and failed:
-                r2 = self.delays(longer[0], longer[1], pfa=self.setup.o.pfa * FALLBACK_PFA)
+            for j, win in enumerate(longer or ()):
+                if not failed:
+                    break
+                if j and not self._active(win[0]):
+                    break
+                r2 = self.delays(win[0], win[1], pfa=self.setup.o.pfa * FALLBACK_PFA)
                 if r2[1] is not None:
                     r, failed = r2, False
                     integrated.append(r2[0])
@@ -264,13 +291,82 @@ class ContinuousEstimator:
                     onsets.append(r2[0])
             if own and self.fuse_n and not np.iscomplexobj(blk[0]) and int(r[1].sum()) >= 4:
                 r = self._fused(r, blk[1] + blk[0].shape[0])
+            if own and (longer or onset is not None):
+                second.append((len(out), blk))
             out.append(r[0])
-            if r[1] is not None:
-                est, use, delays, sigma, peak, at_bound, spec = r
-                if int(use.sum()) >= 4:
-                    pending.setdefault((use.tobytes(), bool(np.iscomplexobj(blk[0]))), []).append(r)
-                else:
-                    _finish(solve(setup, delays, use, sigma, est), peak, at_bound)
+            self._queue(r, blk[0], pending)
+        self._solve(pending)
+        # A block whose own delays fit no single direction (a reflection as strong as the direct
+        # sound in one pair) is tried on its fallback window, then on its onset window, as a block
+        # without a detected source is (docs/method.md section 8.10).
+        pending = {}
+        again: list[tuple[int, Estimate, tuple, tuple | None]] = []
+        for i, blk in second:
+            if not (out[i].reason or "").startswith(NO_SINGLE_DIRECTION):
+                continue
+            onset = blk[3] if len(blk) > 3 else None
+            for j, win in enumerate(blk[2] if len(blk) > 2 and blk[2] else ()):
+                if j and not self._active(win[0]):
+                    break
+                r2 = self.delays(win[0], win[1], pfa=self.setup.o.pfa * FALLBACK_PFA)
+                if r2[1] is not None:  # the first window that passes the test is the one tried
+                    again.append((i, r2[0], blk, onset))
+                    self._queue(r2, blk[0], pending)
+                    break
+            else:
+                if onset is not None:
+                    again.append((i, out[i], blk, onset))
+        self._solve(pending)
+        pending = {}
+        last: list[tuple[int, Estimate]] = []
+        for i, est, _, onset in again:
+            if est is not out[i] and est.status == "ok":
+                out[i] = est
+                integrated.append(est)
+            elif onset is not None:
+                r2 = self.delays(onset[0], onset[1], diffuse=False)
+                if r2[1] is not None:
+                    last.append((i, r2[0]))
+                    self._queue(r2, onset[0], pending)
+        self._solve(pending)
+        for i, est in last:
+            if est.status == "ok":
+                out[i] = est
+                onsets.append(est)
+        for est in integrated:
+            if est.status == "ok":
+                est.flags = [*est.flags, "integrated"]
+        for est in onsets:
+            if est.status == "ok":
+                est.flags = [*est.flags, "onset"]
+        return out
+
+    def _active(self, x: NDArray) -> bool:
+        """Whether the block that ends the window ``x`` is :data:`ACTIVE_DB` above the least energy of
+        the window's whole blocks (counted back from its end; each channel without its block mean)."""
+        bn = self.block_n
+        k = x.shape[0] // bn
+        if k < 2:
+            return False
+        y = x[x.shape[0] - k * bn:].reshape(k, bn, -1)
+        e = np.abs(y - y.mean(axis=1, keepdims=True)) ** 2 if np.iscomplexobj(y) else \
+            (y - y.mean(axis=1, keepdims=True)) ** 2
+        e = e.sum(axis=(1, 2))
+        return bool(e[-1] >= e.min() * 10.0 ** (ACTIVE_DB / 10.0))
+
+    def _queue(self, r: tuple, x: NDArray, pending: dict) -> None:
+        """Queue ``r`` of :meth:`delays` for the batch's solve (4+ sensors), or solve it now."""
+        if r[1] is None:
+            return
+        est, use, delays, sigma, peak, at_bound, spec = r
+        if int(use.sum()) >= 4:
+            pending.setdefault((use.tobytes(), bool(np.iscomplexobj(x))), []).append(r)
+        else:
+            _finish(solve(self.setup, delays, use, sigma, est), peak, at_bound)
+
+    def _solve(self, pending: dict) -> None:
+        """Solve the queued blocks, one solver call per set of sensors, and finish their estimates."""
+        setup = self.setup
         for (_, radio), group in pending.items():
             use = group[0][1]
             d = np.stack([g[2] for g in group])
@@ -284,13 +380,6 @@ class ContinuousEstimator:
                 if self.sphere is not None:
                     est = self.sphere.refine(est, spec, use)
                 _finish(est, peak, at_bound)
-        for est in integrated:
-            if est.status == "ok":
-                est.flags = [*est.flags, "integrated"]
-        for est in onsets:
-            if est.status == "ok":
-                est.flags = [*est.flags, "onset"]
-        return out
 
     def _fused(self, r: tuple, end: int) -> tuple:
         """``r`` of :meth:`delays` with its channel delays averaged with the earlier blocks' of the
@@ -654,7 +743,7 @@ def _finish(est: Estimate, peak: float, at_bound: NDArray) -> None:
     if est.status == "ok" and est.mode == "full" and est.consistency is not None \
             and est.consistency < MIN_CONSISTENCY:
         est.status = "no_source"
-        est.reason = (f"the delays fit no single direction (far-field consistency {est.consistency:.2f}, "
+        est.reason = (f"{NO_SINGLE_DIRECTION} (far-field consistency {est.consistency:.2f}, "
                       "1 for one source): a diffuse field, or several sources")
         est.azimuth_deg = est.elevation_deg = est.range_m = None
         est.azimuth_std_deg = est.elevation_std_deg = None

@@ -52,7 +52,12 @@ class LocateOptions:
         passes: a weak or reverberant source then still gives an estimate every
         block, a moving one a slightly late one (the estimate is flagged
         ``integrated``, its ``time_s`` the window's centre). The second test runs at
-        a tenth of ``pfa``, so noise alone passes in at most ``1.1 pfa`` of blocks.
+        a tenth of ``pfa``. A block that finds no source there either, and whose
+        energy stands at least 6 dB above the quietest block of the last
+        ``2 fallback_s`` (a sound started within it), is tried on that window too,
+        at a tenth of ``pfa``: noise alone passes in at most ``1.2 pfa`` of blocks.
+        A block whose own delays fit no single direction is tried on the same
+        windows (docs/method.md section 8.10).
         ``None`` turns it off; ignored where ``integrate_s`` is as long or longer.
     fuse_s : float >= block_s, or None
         Continuous mode, sound captures on a free-field array: a block's channel
