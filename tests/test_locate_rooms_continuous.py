@@ -312,6 +312,9 @@ def test_widened_fallback_is_not_tried_on_a_stationary_diffuse_field(monkeypatch
     monkeypatch.setattr(continuous, "ACTIVE_DB", -100.0)
     late = [e for e in _located(x, g, rooms.FS) if e.status == "ok"]
     assert late and all(e.samples[1] - e.samples[0] == 38400 for e in late)
+    # integrate_s as long as fallback_s turns both fallback windows off, the widened one too
+    core = BlockCore(LocateOptions(g, 343.0, mode="continuous", integrate_s=0.5), rooms.FS, 4, "continuous")
+    assert all(e.samples[1] - e.samples[0] <= 24000 for e in core.feed(x) + core.flush())
 
 
 def test_block_whose_delays_fit_no_direction_is_tried_on_its_fallback():

@@ -144,7 +144,9 @@ class ContinuousEstimator:
         #: first (``fallback_s`` and :data:`FALLBACK_WIDEN` times it); the longest of them
         fb = setup.o.fallback_s
         n1 = 0 if fb is None else int(round(fb * setup.fs))
-        self.fallback_ns = [n for n in (n1, int(round(FALLBACK_WIDEN * n1))) if n > self.window_n]
+        # (both off where integrate_s is as long as fallback_s; the second is tried only on active
+        # blocks, which batch() tells by its place in the list)
+        self.fallback_ns = [n1, int(round(FALLBACK_WIDEN * n1))] if n1 > self.window_n else []
         self.fallback_n = max(self.fallback_ns, default=0)
         #: samples over which a block's delays are fused with earlier blocks' (``fuse_s``; 0: off)
         fu = setup.o.fuse_s
