@@ -307,6 +307,7 @@ class ContinuousEstimator:
             if not (out[i].reason or "").startswith(NO_SINGLE_DIRECTION):
                 continue
             onset = blk[3] if len(blk) > 3 else None
+            passed = False
             for j, win in enumerate(blk[2] if len(blk) > 2 and blk[2] else ()):
                 if j and not self._active(win[0]):
                     break
@@ -314,10 +315,10 @@ class ContinuousEstimator:
                 if r2[1] is not None:  # the first window that passes the test is the one tried
                     again.append((i, r2[0], blk, onset))
                     self._queue(r2, blk[0], pending)
+                    passed = True
                     break
-            else:
-                if onset is not None:
-                    again.append((i, out[i], blk, onset))
+            if not passed and onset is not None:
+                again.append((i, out[i], blk, onset))
         self._solve(pending)
         pending = {}
         last: list[tuple[int, Estimate]] = []
