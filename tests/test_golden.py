@@ -29,6 +29,14 @@ CASES = json.loads((HERE / "cases.json").read_text())["cases"]
 #: the figures printed (degrees, metres, ratios) are O(1e-3 .. 1e3).
 REL_TOL = 1e-9
 ABS_TOL = 1e-11
+#: Standard deviations come out of iterative fits (the curvature profile's fixed-range
+#: Gauss-Newton with step halving, docs/method.md section 4.5) that stop where a step no longer
+#: lowers the residual: an ulp in their inputs moves where they stop. numba compiles for the host
+#: CPU (vector width, fused multiply-adds), so the same code on another processor moves a
+#: reported std by up to ~3e-9 relative (measured on an AMD EPYC host against the recording's,
+#: estimates within 1e-12 there). A std is a figure of uncertainty, printed to a few digits:
+#: it is held to 1e-7, the estimates themselves to REL_TOL.
+STD_REL_TOL = 1e-7
 
 
 def _argv(case: dict) -> list[str]:
@@ -51,7 +59,8 @@ def _compare(got, want, where: str) -> None:
         for i, (g, w) in enumerate(zip(got, want, strict=True)):
             _compare(g, w, f"{where}[{i}]")
     elif isinstance(want, float) and not isinstance(want, bool):
-        assert isinstance(got, (int, float)) and math.isclose(got, want, rel_tol=REL_TOL, abs_tol=ABS_TOL), (
+        rel = STD_REL_TOL if "_std" in where.rsplit(".", 1)[-1] else REL_TOL
+        assert isinstance(got, (int, float)) and math.isclose(got, want, rel_tol=rel, abs_tol=ABS_TOL), (
             f"{where}: {got!r} != {want!r} (difference {got - want:.3g})")
     else:
         assert got == want, f"{where}: {got!r} != {want!r}"
