@@ -51,6 +51,14 @@ FAR_FIELD_EXCESS = 0.002
 #: ... and only where it fits better by at least this, in sigma^2 (Akaike's penalty
 #: for the one parameter more, kappa).
 NEAR_LR_MIN = 2.0
+#: The exact solver's Gauss-Newton stops where a step would move the direction by no more than
+#: this many machine epsilons (radians) and the inverse range by as many over the array's size
+#: (the modelled differences by a few ulps of it): beyond, it only traded ulps, up to its 12
+#: iterations, each ending in 8 failed halvings. 8: on 320,000 varied rows (docs/speed.md
+#: section 9) no flag and no choice of solution changed, directions moved by < 1e-13 rad;
+#: with 16, 57 of 200,000 far rows without a given noise lost an AMBIGUOUS flag decided on
+#: round-off.
+EXACT_STEP_ULPS = 8.0
 #: Rows of the exact solver that share one set of scratch arrays (and one task of the
 #: parallel build).
 EXACT_CHUNK_ROWS = 256
@@ -682,12 +690,17 @@ def _exact_rss(rc, pos, sq, m, ux, uy, uz, kappa):
     return rss - sf * sf / m  # whitened, as in _exact_model_step
 
 
-def _exact_refine(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, iters, out):
+def _exact_refine(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, iters, tol_u, tol_k, out):
     """Damped Gauss-Newton from a start, kappa kept >= 0.
 
     A step is taken only if it lowers the residual (halving it up to 8 times),
     so the iteration cannot run away where the range is poorly determined; an
     inverse range that would go negative stops at 0 (a source at infinity).
+    The iteration also stops where the step itself is no larger than ``tol_u``
+    (radians) and ``tol_k`` (1/m): at round-off, where the step only moves the
+    point by ulps and its halvings, each a residual evaluation, rarely pass; and,
+    with ``tol_k > 0``, at once where a start at kappa = 0 steps to negative kappa
+    (0, 0: only the tests above stop it).
     Leaves (ux, uy, uz, kappa) in ``out[0:4]`` and, at that point, the residual
     sum of squares and the variance factor of kappa in ``out[4:6]``.
     """
@@ -696,11 +709,19 @@ def _exact_refine(rc, pos, sq, m, ux, uy, uz, kappa, fix_kappa, iters, out):
     cz = uz
     ck = kappa
     fresh = False  # out[4:12] holds the model step at (cx, cy, cz, ck)
-    for _ in range(iters):
+    for it in range(iters):
         _exact_model_step(rc, pos, sq, m, cx, cy, cz, ck, fix_kappa, out)
         fresh = True
         rss0 = out[4]
         if not (rss0 == rss0) or not (out[6] == out[6]) or not (out[9] == out[9]):
+            break
+        if (out[6] * out[6] + out[7] * out[7] + out[8] * out[8] <= tol_u * tol_u
+                and abs(out[9]) <= tol_k):
+            break
+        if it == 0 and ck == 0.0 and out[9] < 0.0 and tol_k > 0.0:
+            # started at infinity and pointed beyond it: every halving would hold kappa at 0
+            # and move the direction by the coupled step, which seldom helps; the caller fits
+            # the far field with kappa fixed instead
             break
         lam = 1.0
         moved = False
@@ -759,6 +780,9 @@ def _exact_rows(
     scale = 0.0
     for k in range(m):
         scale = max(scale, math.sqrt(sq[k]))
+    # a step this small moves the modelled differences by a few ulps of the array's size
+    tol_u = EXACT_STEP_ULPS * EPS
+    tol_k = EXACT_STEP_ULPS * EPS / scale
     # scratch per chunk of rows, not per row
     nchunks = (nrows + EXACT_CHUNK_ROWS - 1) // EXACT_CHUNK_ROWS
     for chunk in prange(nchunks):
@@ -852,15 +876,15 @@ def _exact_rows(
                     pn = math.sqrt(px * px + py * py + pz * pz)
                     if not pn > 0.0:
                         continue
-                    _exact_refine(rc, pos, sq, m, px / pn, py / pn, pz / pn, 1.0 / pn, False, 12, work)
+                    _exact_refine(rc, pos, sq, m, px / pn, py / pn, pz / pn, 1.0 / pn, False, 12, tol_u, tol_k, work)
                 else:
                     # from the far field: finds the far solution when round-off in the
                     # quadratic's leading coefficient has lost it (very distant sources)
-                    _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, False, 12, work)
+                    _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, False, 12, tol_u, tol_k, work)
                     if work[3] <= 0.0 or not (work[3] == work[3]):
                         # beyond infinity is infinity: the far-field fit with kappa = 0
                         vk = work[5]
-                        _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 6, work)
+                        _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 6, tol_u, tol_k, work)
                         work[3] = 0.0
                         for i in range(12):
                             far[i] = work[i]
@@ -891,7 +915,7 @@ def _exact_rows(
             # The far-field fit (kappa = 0), the hypothesis a near solution is tested against
             # (already made above when the far-field start ran into kappa = 0).
             if not have_far:
-                _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 6, far)
+                _exact_refine(rc, pos, sq, m, fx, fy, fz, 0.0, True, 6, tol_u, tol_k, far)
             # Two sources can give the same three independent differences: a property
             # of four sensors, not of the solver. Of the near solutions (kappa > 0) that fit
             # as well as the best one within the noise (25 sigma^2, whitened), keep the one
@@ -1078,7 +1102,8 @@ def _profile_rows(r, pos, sq, kappas, start, iters, out_dir, out_rss):
                 out_dir[n, j, 2] = np.nan
                 out_rss[n, j] = np.nan
                 continue
-            _exact_refine(rc, pos, sq, m, start[n, 0], start[n, 1], start[n, 2], kappas[j], True, iters, work)
+            _exact_refine(rc, pos, sq, m, start[n, 0], start[n, 1], start[n, 2], kappas[j], True, iters, 0.0, 0.0,
+                          work)
             out_dir[n, j, 0] = work[0]
             out_dir[n, j, 1] = work[1]
             out_dir[n, j, 2] = work[2]

@@ -197,6 +197,47 @@ def test_exact_recovers_unique_near_sources():
     )
 
 
+def _far_fit_reference(r: np.ndarray, positions: np.ndarray, u0: np.ndarray) -> np.ndarray:
+    """The far-field hypothesis of docs/method.md section 4.3: the unit vector u minimising the
+    whitened residual of d_k = -u . (s_k - s_0), k = 1..3 (cov(d) ~ I + 1 1^T, so W = I - 1 1^T / 4),
+    by Gauss-Newton on the sphere, iterated well past convergence."""
+    e = positions[1:] - positions[0]
+    d = r[1:] - r[0]
+    w = np.eye(3) - 1.0 / 4.0
+    u = ref.unit(u0)
+    for _ in range(60):
+        t1 = ref.unit(np.cross(u, [0.0, 0.0, 1.0] if abs(u[2]) < 0.9 else [1.0, 0.0, 0.0]))
+        t2 = np.cross(u, t1)
+        f = -e @ u - d
+        jac = -e @ np.column_stack([t1, t2])
+        step = np.linalg.solve(jac.T @ w @ jac, -(jac.T @ w @ f))
+        u = ref.unit(u + step[0] * t1 + step[1] * t2)
+    return u
+
+
+def test_exact_far_field_fit_on_noisy_differences_is_converged():
+    """The Gauss-Newton stops once its step is a few ulps (the solver's EXACT_STEP_ULPS): on
+    noisy far sources, where the far field is kept (FARFIELD_FALLBACK), the direction is the
+    far-field hypothesis's own minimum, not a point a few steps short of it."""
+    # an irregular tetrahedron: on a regular one the far-field minimum is the normalised least
+    # squares solution itself (its Gram matrix is isotropic), the start, and no step is taken
+    rng = np.random.default_rng(26)
+    pos = P + rng.normal(0, 0.05, P.shape)
+    geom = ArrayGeometry(pos)
+    u = random_directions(400, 25)
+    sigma = 1e-3
+    r = ref.plane_wave(u, pos) + rng.normal(0, sigma, (len(u), 4))
+    sol = solve(r, geom, "exact", sigma_m=sigma)
+    kept = np.nonzero(sol.flags & flags.FARFIELD_FALLBACK)[0]
+    assert len(kept) > 200, len(kept)
+    err = np.array([ref.angle_between(sol.direction[i], _far_fit_reference(r[i], pos, u[i]))
+                    for i in kept])
+    # the kernel takes a step only where the residual falls in float64: near the minimum the
+    # residual is flat to ~EPS relative, which resolves the direction to ~1e-9 rad here (the code
+    # before the step tolerance: 6.0e-10), against a direction std of ~3e-3 rad
+    assert err.max() <= 1e-8, f"far-field fit off its minimum by up to {err.max():.3g} rad"
+
+
 def test_exact_ambiguous_pairs_contain_the_truth():
     p = near_sources(1500, 22)
     sol = solve(range_differences(p, G), G, "exact")
