@@ -5,7 +5,11 @@ Two signals, each over SNR -10..30 dB (``snr_db`` as in
 white-noise variance per channel):
 
 - ``broadband``: Gaussian noise flat over [F1, F2] = [300, 12000] Hz in air
-  (c = 343 m/s), 48 kHz, tetra:0.1, continuous mode, 0.1 s blocks, band given;
+  (c = 343 m/s), 48 kHz, tetra:0.1, continuous mode, 0.1 s blocks, band given,
+  block fusion off (``fuse_s=None``): the bound below is that of one block, and a
+  fused estimate (the default ``fuse_s`` of 0.5 s, docs/method.md section 8.13)
+  draws on up to five blocks' samples, so it may go below it (measured with
+  fusion on, 2026-12-24: RMS / bound 0.71 from -10 dB up);
 - ``broadband_auto``: the same captures located without the band: the
   pipeline's own band finder, as ``tetraloc locate`` does by default (the
   bound is the same: the source's band);
@@ -108,7 +112,7 @@ def _options(case: str, g) -> LocateOptions:
     if case.startswith("broadband"):
         band = None if p.get("auto_band") else (p["lo"], p["hi"])
         return LocateOptions(g, p["c"], mode="continuous", band_hz=band, block_s=p["block_s"],
-                             weighting=p.get("weighting", "scot"))
+                             weighting=p.get("weighting", "scot"), fuse_s=None)
     return LocateOptions(g, p["c"], mode="ping", period_s=p["period_s"], carrier_hz=p["f0"])
 
 
