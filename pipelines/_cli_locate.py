@@ -496,7 +496,7 @@ def _run_locate(args, source: str | RadioCapture, fs: float, n_channels: int, ra
     if summary.get("frames_read", 0) < summary.get("frames_expected", 0):
         msg += f"; the file ended after {summary['frames_read']} of {summary['frames_expected']} frames"
     if ok:
-        msg += "; " + capture_scale(estimates, args.speed_m_s, args.method).describe()
+        msg += "; " + capture_scale(estimates, args.speed_m_s, args.method, geometry.aperture_m).describe()
     print(msg, file=sys.stderr)
     for w in [*summary.get("warnings", []), *run_warnings(estimates, args.speed_m_s)]:
         print(f"tetraloc: warning: {w}", file=sys.stderr)

@@ -19,10 +19,14 @@ from tetraloc._validate import check_speed
 
 from .locate import Estimate
 
-__all__ = ["CaptureScale", "capture_scale", "MIN_ESTIMATES", "SCALE_METHODS"]
+__all__ = ["CaptureScale", "capture_scale", "MIN_ESTIMATES", "SCALE_METHODS", "CURVATURE_Q_PER_APERTURE"]
 
 #: Fewest usable estimates for a capture scale: below this the median's spread is not measured.
 MIN_ESTIMATES = 5
+#: A plane-wave fit of a source at range R moves the consistency by at most this many times
+#: aperture / R (noise-free, every direction of a regular tetrahedron, R from 1.5 to 20 apertures:
+#: 0.410-0.418), the limit of what a near source's curvature can explain.
+CURVATURE_Q_PER_APERTURE = 0.42
 #: Solvers whose consistency measures the scale: the plane-wave ones. The exact solver fits a near
 #: source's curvature (and fits a wrong c with a near "source"), so its rows do not.
 SCALE_METHODS = ("farfield", "simplex")
@@ -49,6 +53,15 @@ class CaptureScale:
         ``sqrt(q)`` and its standard error: the array's size over its stated size, at the stated c.
     reason : str or None
         Why no scale is reported (None when it is).
+    near_field : int
+        Of the ``n`` estimates used, those flagged ``near_field``: a near source's curvature moves
+        the consistency as a wrong speed or array size does, and four sensors cannot tell the two
+        apart (docs/method.md section 4.5).
+    near_range_m : float
+        Where they are half or more and the array's aperture was given: the farthest range at
+        which curvature alone could move the consistency that far from 1,
+        ``CURVATURE_Q_PER_APERTURE * aperture / |1 - q|`` (NaN otherwise). The summary names it
+        when it is beyond the aperture (a source outside the array).
     """
 
     speed_m_s: float
@@ -60,6 +73,9 @@ class CaptureScale:
     array_scale: float = math.nan
     array_scale_std: float = math.nan
     reason: str | None = None
+    near_field: int = 0
+    near_range_m: float = math.nan
+    aperture_m: float = math.nan
 
     @property
     def reported(self) -> bool:
@@ -69,9 +85,14 @@ class CaptureScale:
         """One phrase for the run's summary, e.g. ``the capture implies c = 343.0 +- 0.1 m/s ...``."""
         if self.reason is not None:
             return f"no capture scale: {self.reason}"
-        return (f"the capture implies c = {_pm(self.implied_speed_m_s, self.implied_speed_std_m_s, 1)} m/s, or an "
+        text = (f"the capture implies c = {_pm(self.implied_speed_m_s, self.implied_speed_std_m_s, 1)} m/s, or an "
                 f"array {_pm(self.array_scale, self.array_scale_std, 4)} times its stated size at {self.speed_m_s:.1f} "
                 f"m/s (median consistency {self.consistency:.4f} of {self.n} estimates)")
+        if 2 * self.near_field >= self.n and not self.near_range_m < self.aperture_m:
+            where = f" within about {self.near_range_m:.2g} m" if math.isfinite(self.near_range_m) else ""
+            text += (f", or a source{where}: {self.near_field} of them are flagged near_field, and a wavefront's "
+                     "curvature moves the consistency as a wrong speed does")
+        return text
 
     def to_dict(self) -> dict:
         def num(v: float) -> float | None:
@@ -80,7 +101,8 @@ class CaptureScale:
         return {"speed_m_s": self.speed_m_s, "n": self.n, "consistency": num(self.consistency),
                 "consistency_std": num(self.consistency_std), "implied_speed_m_s": num(self.implied_speed_m_s),
                 "implied_speed_std_m_s": num(self.implied_speed_std_m_s), "array_scale": num(self.array_scale),
-                "array_scale_std": num(self.array_scale_std), "reason": self.reason}
+                "array_scale_std": num(self.array_scale_std), "reason": self.reason, "near_field": self.near_field,
+                "near_range_m": num(self.near_range_m)}
 
 
 def _pm(value: float, std: float, least: int) -> str:
@@ -95,7 +117,8 @@ def _usable(e: Estimate) -> bool:
             and math.isfinite(q) and q > 0 and "delay_at_bound" not in e.flags)
 
 
-def capture_scale(estimates: Iterable[Estimate], speed_m_s: float, method: str = "farfield") -> CaptureScale:
+def capture_scale(estimates: Iterable[Estimate], speed_m_s: float, method: str = "farfield",
+                  aperture_m: float | None = None) -> CaptureScale:
     """The capture's own scale from the far-field consistency of its located estimates.
 
     Parameters
@@ -107,6 +130,10 @@ def capture_scale(estimates: Iterable[Estimate], speed_m_s: float, method: str =
         The speed of sound the run used, m/s.
     method : {"farfield", "simplex", "exact"}
         The run's solver; with ``exact`` no scale is reported (see :data:`SCALE_METHODS`).
+    aperture_m : float, optional
+        The array's aperture (``ArrayGeometry.aperture_m``), m: with it, estimates flagged
+        ``near_field`` are weighed against the range at which curvature could explain the
+        consistency (``CaptureScale.near_range_m``).
 
     Returns
     -------
@@ -146,6 +173,11 @@ def capture_scale(estimates: Iterable[Estimate], speed_m_s: float, method: str =
     fused = statistics.fmean(max(1, int(e.blocks_fused)) for e, _ in used)
     dq = 1.2533 * 1.4826 * mad * math.sqrt(fused / n)
     root = math.sqrt(q)
+    near = sum(1 for e, _ in used if "near_field" in e.flags)
+    near_range = math.nan
+    if aperture_m is not None and 2 * near >= n:
+        near_range = CURVATURE_Q_PER_APERTURE * float(aperture_m) / abs(1.0 - q) if q != 1.0 else math.inf
     return CaptureScale(c, n, consistency=q, consistency_std=dq, implied_speed_m_s=c / root,
                         implied_speed_std_m_s=0.5 * c * dq / (q * root), array_scale=root,
-                        array_scale_std=0.5 * dq / root)
+                        array_scale_std=0.5 * dq / root, near_field=near, near_range_m=near_range,
+                        aperture_m=math.nan if aperture_m is None else float(aperture_m))

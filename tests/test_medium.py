@@ -207,6 +207,23 @@ def test_capture_scale_is_not_reported_where_it_means_nothing():
     for e in rows[-3:]:
         e.mode = "degraded"
     assert capture_scale(rows, 343.0).n == 4
+    # rows flagged near_field: a near source's curvature and a wrong speed move the consistency
+    # alike; the scale is reported (a wrong speed flags rows near_field too) and says so
+    near = capture_scale(_rows([0.93] * 8, flags=["near_field"]) + _rows([0.93] * 2), 343.0)
+    assert near.reported and near.near_field == 8 and "or a source: 8 of them" in near.describe()
+    # with the aperture: curvature moves q by at most 0.42 aperture / range, so q = 0.93 on a 0.2 m
+    # aperture is a source within 1.2 m or a wrong speed, and q = 0.53 on a 0.1 m one (a speed
+    # 27 % off) no source outside the array
+    near_rows = _rows([0.93] * 8, flags=["near_field"])
+    close = capture_scale(near_rows, 343.0, aperture_m=0.2)
+    assert close.near_range_m == pytest.approx(0.42 * 0.2 / 0.07)
+    assert "or a source within about 1.2 m: 8 of them" in close.describe()
+    off = capture_scale(_rows([0.53] * 5, flags=["near_field"]), 250.0, aperture_m=0.1)
+    assert off.reported and off.near_field == 5 and off.near_range_m < 0.1
+    assert "near_field" not in off.describe()
+    # fewer than half flagged: no remark
+    assert "near_field" not in capture_scale(_rows([0.93] * 6, flags=["near_field"]) + _rows([0.93] * 7),
+                                             343.0).describe()
     nan = capture_scale(_rows([1.0] * 4), 343.0).to_dict()
     assert nan["implied_speed_m_s"] is None and nan["reason"]
 
