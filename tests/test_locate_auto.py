@@ -61,3 +61,33 @@ def test_a_single_tone_burst_is_a_ping():
 def test_continuous_noise_stays_continuous():
     x = np.random.default_rng(5).standard_normal((2 * FS, 4))
     assert decide_mode(x, FS) == "continuous"
+
+
+def test_impulsive_sounds_at_a_steady_period_by_chance_go_continuous():
+    """Claps or coughs whose intervals happen to agree (here exactly) are new noise each time,
+    unlike an emitter's pulses: the waveform test keeps them continuous."""
+    rng = np.random.default_rng(6)
+    for kind in ("clap", "cough"):
+        x = _capture([(0.1 + 0.45 * k, _burst(kind, rng)) for k in range(4)])
+        assert decide_mode(x, FS) == "continuous", kind
+
+
+def test_pulse_similarity_tells_a_repeated_pulse_from_new_noise():
+    from tetraloc.pipelines.core.auto import pulse_similarity
+
+    rng = np.random.default_rng(7)
+    clap = _burst("clap", rng)
+    starts = [0.1 + 0.45 * k for k in range(4)]
+    onsets = np.array([int(t * FS) for t in starts])
+    same = _capture([(t, clap) for t in starts])
+    assert pulse_similarity(same, onsets, FS, 0.015) > 0.99
+    # an onset found a little late (the envelope's threshold) is within the lag searched
+    assert pulse_similarity(same, onsets + np.array([0, 40, -30, 10]), FS, 0.015) > 0.99
+    new = _capture([(t, _burst("clap", rng)) for t in starts])
+    assert pulse_similarity(new, onsets, FS, 0.015) < 0.5
+    # a long low thump is compared over the pulse's length, not a few of its cycles
+    doors = _capture([(t, _burst("door", rng)) for t in starts], seconds=2.2)
+    assert pulse_similarity(doors, onsets, FS, 0.2) < 0.6
+    # no two pulses inside the capture: nothing measured
+    assert np.isnan(pulse_similarity(same, onsets[:1], FS))
+    assert np.isnan(pulse_similarity(same[: onsets[1] + 100], onsets[:2], FS, 0.015))

@@ -18,7 +18,8 @@ from .block import BlockCore
 from .options import Estimate, LocateError, LocateOptions
 from .ping import PING_THRESHOLD_DB, narrowband_carrier
 
-__all__ = ["AUTO_DECIDE_S", "REPEAT_MIN_ONSETS", "REPEAT_TOLERANCE", "decide_mode", "CoreStarter"]
+__all__ = ["AUTO_DECIDE_S", "REPEAT_MIN_ONSETS", "REPEAT_TOLERANCE", "REPEAT_WAVEFORM_MIN", "decide_mode",
+           "CoreStarter"]
 
 #: ``auto`` mode: seconds of input looked at before the mode is chosen.
 AUTO_DECIDE_S = 2.0
@@ -28,6 +29,14 @@ AUTO_DECIDE_S = 2.0
 #: agree within :data:`REPEAT_TOLERANCE` of their median.
 REPEAT_MIN_ONSETS = 3
 REPEAT_TOLERANCE = 0.1
+#: ... and where the pulses repeat as waveforms too: the median over consecutive pulses of the
+#: normalised correlation of their starts (the pulses' loud length, within :data:`REPEAT_WINDOW_S`;
+#: the best lag within :data:`REPEAT_LAG_S`, all channels) is at least this. Pulses of one emitter
+#: arrive by the same paths each time; claps or coughs that happen to come at steady intervals are
+#: new noise each time (docs/method.md section 9).
+REPEAT_WAVEFORM_MIN = 0.8
+REPEAT_WINDOW_S = (0.01, 0.05)
+REPEAT_LAG_S = 0.002
 
 
 def decide_mode(x: NDArray, fs_hz: float) -> str:
@@ -48,15 +57,62 @@ def decide_mode(x: NDArray, fs_hz: float) -> str:
     duty = float(np.mean(loud))
     if not 0 < duty < 0.3:
         return "continuous"
-    onsets = _event_starts(loud, fs_hz)
+    onsets, lengths = _events(loud, fs_hz)
     if onsets.size >= REPEAT_MIN_ONSETS:
         gaps = np.diff(onsets.astype(np.float64))
-        if np.ptp(gaps) <= REPEAT_TOLERANCE * np.median(gaps):
+        if np.ptp(gaps) <= REPEAT_TOLERANCE * np.median(gaps) and \
+                not pulse_similarity(y, onsets, fs_hz, float(np.median(lengths)) / fs_hz) < REPEAT_WAVEFORM_MIN:
             return "ping"
     for o in onsets[:4]:  # a tone burst: most of the pulse's energy near one frequency
         if narrowband_carrier(y[int(o):], fs_hz) > 0:
             return "ping"
     return "continuous"
+
+
+def pulse_similarity(y: NDArray, onsets: NDArray, fs_hz: float, length_s: float = 0.0) -> float:
+    """The median over consecutive pulses of the normalised correlation of their starts, all
+    channels together, at the best lag within :data:`REPEAT_LAG_S` of the onsets' difference: about
+    1 for pulses that repeat (one emitter's, by the same paths) and well below for new noise each
+    time (claps, coughs). NaN when no two pulses have their windows inside ``y``.
+
+    Parameters
+    ----------
+    y : ndarray, shape (n_samples, n_channels)
+        Real samples without their mean.
+    onsets : ndarray of int
+        Sample indices where the pulses start, ascending.
+    fs_hz : float
+        Sampling rate, Hz.
+    length_s : float
+        The pulses' length, s: the window compared is this long, within :data:`REPEAT_WINDOW_S`
+        and at most half the pulses' least interval (a long low thump compared over a few of its
+        cycles alone would look alike every time).
+
+    Returns
+    -------
+    float
+        The median correlation, at most 1.
+    """
+    if len(onsets) < 2:
+        return float("nan")
+    gaps = np.diff(np.asarray(onsets, dtype=np.int64))
+    lo, hi = REPEAT_WINDOW_S
+    w = max(8, min(int(round(min(max(length_s, lo), hi) * fs_hz)), int(gaps.min()) // 2))
+    lag = max(1, int(round(REPEAT_LAG_S * fs_hz)))
+    pre = lag // 4  # a pulse's energy starts a little before its envelope crosses the threshold
+    y2 = y.reshape(y.shape[0], -1)
+    scores = []
+    for o0, o1 in zip(onsets[:-1], onsets[1:], strict=True):
+        a0, a1 = int(o0) - pre, int(o1) - pre - lag
+        if a0 < 0 or a1 < 0 or a1 + w + 2 * lag > y2.shape[0]:
+            continue
+        ref = y2[a0:a0 + w]
+        seg = y2[a1:a1 + w + 2 * lag]
+        num = sum(np.correlate(seg[:, c], ref[:, c], mode="valid") for c in range(y2.shape[1]))
+        e = np.concatenate([[0.0], np.cumsum(np.sum(seg * seg, axis=1))])
+        den = np.sqrt(float(np.sum(ref * ref)) * np.maximum(e[w:] - e[:-w], 1e-300))
+        scores.append(float(np.max(num / den)))
+    return float(np.median(scores)) if scores else float("nan")
 
 
 #: Loud stretches closer than this (s) are one event (a decaying sound dips and rises).
@@ -65,14 +121,20 @@ _EVENT_GAP_S = 0.02
 
 def _event_starts(loud: NDArray, fs_hz: float) -> NDArray:
     """Sample indices where loud events start: one per event, however long it rings."""
+    return _events(loud, fs_hz)[0]
+
+
+def _events(loud: NDArray, fs_hz: float) -> tuple[NDArray, NDArray]:
+    """(starts, lengths) of the loud events, in samples: one per event, however long it rings."""
     rises = np.flatnonzero(np.diff(loud.astype(np.int8), prepend=np.int8(0)) == 1)
     falls = np.flatnonzero(np.diff(loud.astype(np.int8), append=np.int8(0)) == -1)
     if rises.size == 0:
-        return rises
+        return rises, rises
     gap = int(round(_EVENT_GAP_S * fs_hz))
     keep = np.ones(rises.size, dtype=bool)
     keep[1:] = rises[1:] - falls[:-1] > gap
-    return rises[keep]
+    ends = falls[np.flatnonzero(np.append(keep[1:], True))]  # each event's last fall
+    return rises[keep], ends - rises[keep] + 1
 
 
 class CoreStarter:
