@@ -147,6 +147,10 @@ def add_common(p: argparse.ArgumentParser, output_format: bool = True) -> None:
     p.add_argument("--fuse-s", type=float, default=0.5, metavar="SECONDS",
                    help="continuous mode: average a block's delays with those of the last SECONDS' blocks that "
                         "agree with them (a still source; flagged 'fused'); 0 turns it off (default 0.5)")
+    p.add_argument("--tail-s", type=float, default=0.3, metavar="SECONDS",
+                   help="continuous mode: a block 5 dB or more below one located within the last SECONDS, from "
+                        "another direction, is that louder sound's reverberant tail and answers 'no source'; "
+                        "0 turns it off (default 0.3)")
     p.add_argument("--weighting", default="scot", choices=("scot", "phat", "roth", "ht", "none"),
                    help="GCC weighting (default scot: near the delay bound in free field; phat whitens "
                         "every bin alike)")
@@ -219,6 +223,7 @@ def options_from_args(args, geometry: solver.ArrayGeometry | None = None, *,
         integrate_s=args.integrate_s,
         fallback_s=args.fallback_s if args.fallback_s else None,
         fuse_s=args.fuse_s if args.fuse_s else None,
+        tail_s=args.tail_s if args.tail_s else None,
         weighting=args.weighting,
         limiter=args.limiter,
         period_s=args.period_s,

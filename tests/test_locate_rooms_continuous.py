@@ -411,3 +411,51 @@ def test_fusion_does_not_count_blocks_that_err_alike_as_independent():
     for a, f in zip(alone[4:], fused[4:], strict=True):
         assert f.azimuth_deg == pytest.approx(a.azimuth_deg, abs=1e-9)
         assert f.elevation_std_deg == pytest.approx(a.elevation_std_deg, rel=1e-6)
+
+
+@pytest.mark.parametrize("args", [(3220, 0.2, 0.2, 2.0), (1706, 0.2, 0.2, 4.0)])
+def test_a_claps_reverberant_tail_is_no_source(args):
+    """The blocks after a clap hold its reflections, not its direct sound: a strong one (a wall, the
+    ceiling) fits a direction 100 deg off with a std of a degree. Such a block, 5 dB or more below the
+    clap's and from another direction, answers "reverberant tail" (docs/method.md section 8.14);
+    the clap's own blocks stay located and right."""
+    sc = rooms.scene(*args, "clap", duration_s=2.0)
+
+    def run(**kw):
+        core = BlockCore(LocateOptions(sc.geometry, 343.0, mode="continuous", **kw), sc.fs, 4, "continuous")
+        est = core.feed(sc.x) + core.flush()
+        err = [rooms.angle_deg(e.azimuth_deg, e.elevation_deg, sc.azimuth_deg, sc.elevation_deg)
+               for e in est if e.status == "ok"]
+        return est, np.array(err)
+
+    est, err = run()
+    tails = [e for e in est if (e.reason or "").startswith("reverberant tail")]
+    assert tails and all(e.azimuth_deg is None and e.status == "no_source" for e in tails)
+    assert "deg away" in tails[0].reason and "--tail-s" in tails[0].reason
+    assert err.size >= 6 and err.max() < 3.0, np.round(err, 1)
+    off, err_off = run(tail_s=None)
+    assert not any((e.reason or "").startswith("reverberant tail") for e in off)
+    assert err_off.max() > 20.0  # what the test removes
+    assert err_off.size > err.size
+
+
+def test_a_quieter_source_right_after_a_louder_one_waits_out_the_tail():
+    """The price of the test: a source 10 dB quieter than one located just before it, from another
+    direction, is taken for the louder one's tail for the first tail_s; then it is located. In free
+    field there is no tail, and ``tail_s=None`` locates it at once."""
+    g, a = _steady(seed=5, snr_db=20, azimuth_deg=100.0, duration_s=1.0)
+    _, b = _steady(seed=6, snr_db=20, azimuth_deg=160.0, duration_s=1.0)
+    x = np.concatenate([a, 10 ** (-10 / 20) * b])
+    est = _blocks(g, x)
+    assert all(e.status == "ok" for e in est[:10])
+    late = [e.status for e in est[10:]]
+    assert late[:3] == ["no_source"] * 3 and all(s == "ok" for s in late[4:]), late
+    assert all(abs(e.azimuth_deg - 160.0) < 1.0 for e in est[10:] if e.status == "ok")
+    assert all(e.status == "ok" for e in _blocks(g, x, tail_s=None))
+
+
+def test_tail_option_is_checked():
+    g = solver.regular_tetrahedron(0.1)
+    for bad in (0.0, -0.1, math.inf):
+        with pytest.raises(ValueError, match="reverberant-tail time must be > 0 s"):
+            LocateOptions(g, 343.0, tail_s=bad)

@@ -98,6 +98,16 @@ FUSE_SCATTER_P = 0.05
 #: Flag of an estimate whose delays were averaged with earlier blocks'.
 FUSED = "fused"
 
+#: Reverberant tails (``tail_s``, docs/method.md section 8.14): a located block at least this many
+#: dB below a block located within ``tail_s`` before it ...
+TAIL_DB = 5.0
+#: ... whose direction differs from that block's by more than this many times their combined std ...
+TAIL_SIGMAS = 5.0
+#: ... and by more than this (degrees) holds the louder sound's reflections: "no source".
+TAIL_MIN_DEG = 3.0
+#: How the reason of such a block begins.
+REVERBERANT_TAIL = "reverberant tail"
+
 
 @functools.lru_cache(maxsize=64)
 def _chi2_quantile(dof: int, upper_p: float) -> float:
@@ -156,6 +166,11 @@ class ContinuousEstimator:
             self.fuse_n = 0
         #: earlier blocks' (end sample, sensors, channel delays, delay noise) for the fusion
         self._fuse_history: list[tuple[int, bytes, list[float], float]] = []
+        #: reverberant tails: samples looked back (``tail_s``; 0: off), and the located blocks' (end
+        #: sample, block power, unit direction, std in radians) within it
+        ta = setup.o.tail_s
+        self.tail_n = 0 if ta is None else int(round(ta * setup.fs))
+        self._tail_history: list[tuple[int, float, tuple[float, float, float], float]] = []
         self.next_block = 0
         self.skipped_nonfinite = 0
         self._plans: dict = {}
@@ -342,7 +357,54 @@ class ContinuousEstimator:
         for est in onsets:
             if est.status == "ok":
                 est.flags = [*est.flags, "onset"]
+        if self.tail_n:
+            self._tails(out, blocks)
         return out
+
+    def _tails(self, out: list[Estimate], blocks: list[tuple]) -> None:
+        """Mark "no source" the located blocks of ``out`` that are a louder earlier sound's reverberant
+        tail (:data:`TAIL_DB`, :data:`TAIL_SIGMAS`, :data:`TAIL_MIN_DEG`; docs/method.md section 8.14),
+        in block order, against the sounds located (this batch's and earlier) that end within the
+        estimate's window or ``tail_s`` before it. An onset window's estimate is a sound's start, direct
+        sound, and is kept."""
+        for est, blk in zip(out, blocks, strict=True):
+            if np.iscomplexobj(blk[0]):
+                continue
+            end = int(blk[1]) + blk[0].shape[0]
+            if self._tail_history and self._tail_history[0][0] < end - self.tail_n - self.fallback_n:
+                self._tail_history = [h for h in self._tail_history if h[0] >= end - self.tail_n - self.fallback_n]
+            if est.status != "ok" or est.azimuth_deg is None or est.elevation_deg is None:
+                continue
+            ws = int(est.samples[0])
+            y = _window_of(blk, ws)
+            power = float(np.mean((y - y.mean(axis=0)) ** 2)) * y.shape[1]
+            az, el = math.radians(est.azimuth_deg), math.radians(est.elevation_deg)
+            u = (math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el))
+            sd = math.radians(math.hypot((est.azimuth_std_deg or 0.0) * math.cos(el), est.elevation_std_deg or 0.0))
+            if "onset" not in est.flags:
+                louder = power * 10.0 ** (TAIL_DB / 10.0)
+                for h_end, h_power, h_u, h_sd in reversed(self._tail_history):  # the latest first
+                    if h_power < louder or not ws - self.tail_n <= h_end < end:
+                        continue
+                    dot = u[0] * h_u[0] + u[1] * h_u[1] + u[2] * h_u[2]
+                    sep = math.acos(max(-1.0, min(1.0, dot)))
+                    if sep > max(TAIL_SIGMAS * math.hypot(sd, h_sd), math.radians(TAIL_MIN_DEG)):
+                        self._tail(est, 10.0 * math.log10(h_power / power) if power > 0 else math.inf,
+                                   (end - h_end) / self.setup.fs, math.degrees(sep))
+                        self._fuse_history = [f for f in self._fuse_history if f[0] != end]  # nor fused with
+                        break
+            if est.status == "ok":
+                self._tail_history.append((end, power, u, sd))
+
+    @staticmethod
+    def _tail(est: Estimate, db: float, dt_s: float, sep_deg: float) -> None:
+        est.status, est.mode = "no_source", None
+        est.reason = (f"{REVERBERANT_TAIL} ({db:.0f} dB below the sound located {dt_s:.2f} s before this block's "
+                      f"end, {sep_deg:.0f} deg away): its reflections, not a source of its own (--tail-s)")
+        est.azimuth_deg = est.elevation_deg = est.range_m = None
+        est.azimuth_std_deg = est.elevation_std_deg = None
+        est.mirror_azimuth_deg = est.mirror_elevation_deg = None
+        est.quality = None
 
     def _active(self, x: NDArray) -> bool:
         """Whether the block that ends the window ``x`` is :data:`ACTIVE_DB` above the least energy of
@@ -742,10 +804,21 @@ def _fuse(pair_delays_s: NDArray) -> tuple[NDArray, float]:
     return fused.delays_s, float(fused.residual_rms_s)
 
 
+def _window_of(blk: tuple, start: int) -> NDArray:
+    """The samples of ``blk`` (``(samples, start[, longer[, onset]])``) whose window starts at ``start``
+    (the block's own where none does)."""
+    if len(blk) > 3 and blk[3] is not None and int(blk[3][1]) == start:
+        return blk[3][0]
+    for win in (blk[2] if len(blk) > 2 and blk[2] else ()):
+        if int(win[1]) == start:
+            return win[0]
+    return blk[0]
+
+
 def _finish(est: Estimate, peak: float, at_bound: NDArray) -> None:
     if est.status == "ok" and est.mode == "full" and est.consistency is not None \
             and est.consistency < MIN_CONSISTENCY:
-        est.status = "no_source"
+        est.status, est.mode = "no_source", None
         est.reason = (f"{NO_SINGLE_DIRECTION} (far-field consistency {est.consistency:.2f}, "
                       "1 for one source): a diffuse field, or several sources")
         est.azimuth_deg = est.elevation_deg = est.range_m = None

@@ -75,6 +75,15 @@ class LocateOptions:
         Blocks answered from a fallback or onset window are neither fused nor
         fused with. ``None`` turns it off, and so does ``integrate_s`` (its windows
         overlap).
+    tail_s : float > 0, or None
+        Continuous mode, real samples: a located block whose energy is at least
+        5 dB below that of a block located within the last ``tail_s`` seconds,
+        and whose direction differs from that block's by more than five times
+        their combined std (and 3 degrees), holds the louder sound's reflections
+        (a clap's, a word's reverberant tail) rather than a source of its own: it
+        is "no source" (docs/method.md section 8.14). ``None`` turns it off (a
+        quieter second source right after a louder one is then located within
+        the louder one's reverberation too).
     weighting : str
         GCC weighting ("scot", default; "phat", "roth", "ht", "none"). SCOT
         whitens by the smoothed auto-spectra, so the bins where this block's
@@ -154,6 +163,7 @@ class LocateOptions:
     integrate_s: float | None = None
     fallback_s: float | None = 0.4
     fuse_s: float | None = 0.5
+    tail_s: float | None = 0.3
     weighting: dsp.Weighting = "scot"
     limiter: dsp.LimiterMode | None = None
     period_s: float | None = None
@@ -195,6 +205,8 @@ class LocateOptions:
         if self.fuse_s is not None and not (self.fuse_s >= self.block_s and math.isfinite(self.fuse_s)):
             raise LocateError(f"fusion time must be at least the block length ({self.block_s:g} s) and finite, "
                               f"or None; got {self.fuse_s!r} s")
+        if self.tail_s is not None and not (self.tail_s > 0 and math.isfinite(self.tail_s)):
+            raise LocateError(f"reverberant-tail time must be > 0 s and finite, or None; got {self.tail_s!r} s")
         if self.limiter not in (None, "hard", "soft"):
             raise LocateError(f"limiter must be hard or soft; got {self.limiter!r}")
         if self.weighting not in dsp.WEIGHTINGS:
