@@ -377,7 +377,7 @@ class ContinuousEstimator:
                 continue
             ws = int(est.samples[0])
             y = _window_of(blk, ws)
-            power = float(np.mean((y - y.mean(axis=0)) ** 2)) * y.shape[1]
+            power = float(dsp.block_energy(y, y.shape[0])[0]) / y.shape[0]  # summed over the channels
             az, el = math.radians(est.azimuth_deg), math.radians(est.elevation_deg)
             u = (math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el))
             sd = math.radians(math.hypot((est.azimuth_std_deg or 0.0) * math.cos(el), est.elevation_std_deg or 0.0))
