@@ -5,7 +5,9 @@
 Everything runs on one core (``--core``, default 1; every subprocess inherits
 the affinity) with BLAS / OpenMP / numba threads = 1. ``--quick`` uses fewer
 trials, a coarser grid for the grid-search peers and shorter captures, and
-finishes in a few minutes.
+finishes in a few minutes. ``--update --parts 3`` measures part 3 only and puts it
+into the latest.json already in ``--out`` (the other parts' figures kept; the
+report's header says which parts were re-measured, when, at which commit).
 """
 
 from __future__ import annotations
@@ -52,6 +54,11 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
+
+
+#: The latest.json keys each part writes (``--update`` replaces these).
+PART_KEYS = {1: ("crlb",), 2: ("pipeline",), 3: ("peers",), 4: ("speed", "sonar"), 5: ("sphere",),
+             6: ("radio",), 7: ("batch",)}
 
 
 def machine(core: int) -> dict:
@@ -340,7 +347,11 @@ def write_report(res: dict, out: str) -> None:
             f"pyroomacoustics {mc['pyroomacoustics']}, commit {mc['commit']}; "
             f"`python -m benchmarks{' --quick' if res['quick'] else ''}` took {res['runtime_s']:.0f} s."
             + (f" Text and tables rendered from that run's latest.json by commit {res['rendered_by']} "
-               "(`--render`)." if res.get("rendered_by") else ""))
+               "(`--render`)." if res.get("rendered_by") else "")
+            + "".join(f" Part{'s' if len(u['parts']) > 1 else ''} {', '.join(map(str, u['parts']))} re-measured "
+                      f"{u['date']} at commit {u['commit']} (`--update --parts {','.join(map(str, u['parts']))}`, "
+                      f"{u['runtime_s']:.0f} s); the other parts' figures are the first run's."
+                      for u in res.get("updates", ())))
     md = ["# tetraloc benchmarks", "", head, ""]
     if "crlb" in t:
         c = res["crlb"]
@@ -541,6 +552,9 @@ def main(argv=None) -> int:
     ap.add_argument("--parts", default="1,2,3,4,5,6,7",
                     help="comma-separated subset of 1,2,3,4,5,6,7 (5: rigid sphere, 6: radio carrier phase, 7: batch "
                          "on 1 and 2 Dask workers, which use every core)")
+    ap.add_argument("--update", action="store_true",
+                    help="measure only --parts and put them into the latest.json already in --out, keeping the "
+                         "other parts' figures; the report says which parts were re-measured, at which commit")
     ap.add_argument("--render", action="store_true",
                     help="measure nothing: rewrite the findings, report.md and README_performance.md from the "
                          "latest.json in --out (after a change to the report's text)")
@@ -557,6 +571,19 @@ def main(argv=None) -> int:
         print(f"rendered {args.out}/report.md and README_performance.md from {path}")
         return 0
     parts = {int(x) for x in args.parts.split(",") if x.strip()}
+    if not parts <= set(PART_KEYS):
+        ap.error(f"--parts takes numbers among {sorted(PART_KEYS)}; got {args.parts!r}")
+    previous = None
+    if args.update:
+        path = os.path.join(args.out, "latest.json")
+        try:
+            with open(path) as fh:
+                previous = json.load(fh)
+        except (OSError, ValueError) as exc:
+            ap.error(f"--update needs the latest.json of an earlier run in --out ({path}): {exc}")
+        if bool(previous.get("quick")) != args.quick:
+            ap.error(f"{path} is from a {'--quick' if previous.get('quick') else 'full'} run: update it with "
+                     f"{'--quick' if previous.get('quick') else 'no --quick'}, or run every part")
     os.makedirs(args.out, exist_ok=True)
     t0 = time.perf_counter()
 
@@ -615,6 +642,20 @@ def main(argv=None) -> int:
             print(batch_bench.table(res["batch"]), flush=True)
             log("part 7 (batch) done")
     res["runtime_s"] = time.perf_counter() - t0
+    if previous is not None:  # the other parts' figures stay as measured; say what was measured when
+        m = res["machine"]
+        upd = {"parts": sorted(parts), "commit": m["commit"], "date": m["date"], "runtime_s": res["runtime_s"]}
+        for part in parts:
+            for key in PART_KEYS[part]:
+                if key in res:
+                    previous[key] = res[key]
+                else:
+                    previous.pop(key, None)
+                if key in res["timings_s"]:
+                    previous.setdefault("timings_s", {})[key] = res["timings_s"][key]
+        previous["updates"] = [*previous.get("updates", []), upd]
+        previous.pop("rendered_by", None)
+        res = previous
     res["findings"] = findings(res)
     with open(os.path.join(args.out, "latest.json"), "w") as fh:
         json.dump(_clean(res), fh, indent=1, allow_nan=False)

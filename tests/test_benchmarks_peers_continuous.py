@@ -102,3 +102,19 @@ def test_render_with_the_continuous_section(tmp_path, cont):
         for name in ("tetraloc (auto)", "tetraloc_continuous", *peers.CONT_PEERS):
             assert f"\n| {name} | " in text.split("| method | located fraction |")[1], name
     assert "Continuous sources (2 scenes" in report  # the finding
+
+
+def test_update_measures_one_part_and_keeps_the_others(tmp_path):
+    res = _old_results()
+    (tmp_path / "latest.json").write_text(json.dumps(res))
+    cmd = [sys.executable, "-m", "benchmarks", "--update", "--parts", "6", "--out", str(tmp_path)]
+    refused = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert refused.returncode != 0 and "is from a --quick run" in refused.stderr  # a full part in a quick file
+    assert json.loads((tmp_path / "latest.json").read_text()) == res  # nothing written
+    subprocess.run([*cmd, "--quick"], cwd=ROOT, check=True, capture_output=True, timeout=300)
+    out = json.loads((tmp_path / "latest.json").read_text())
+    assert out["peers"] == res["peers"] and out["machine"] == res["machine"]  # the first run's, as measured
+    assert out["radio"]["rows"] and [u["parts"] for u in out["updates"]] == [[6]]
+    report = (tmp_path / "report.md").read_text()
+    assert "Part 6 re-measured" in report and "the other parts' figures are the first run's" in report
+    assert "| tetraloc_continuous | 3 |" in report  # the kept part still rendered
