@@ -14,7 +14,7 @@ import soundfile as sf
 
 import tetraloc
 from tetraloc.pipelines import LocateError, LocateOptions, locate_blocks, locate_file, open_sigmf
-from tetraloc.pipelines.simulate import BandNoise, simulate_capture
+from tetraloc.pipelines.simulate import BandNoise, Ping, simulate_capture
 from tetraloc.pipelines.simulate.radio import Emitter, simulate_radio, write_sigmf
 from tetraloc.solver import regular_tetrahedron
 
@@ -46,6 +46,22 @@ def test_sound_samples_give_the_same_estimates_as_the_file(tmp_path, mode):
     assert want and got == want
     assert sum(e["status"] == "ok" for e in got) >= len(got) - 1
     assert summary["frames_read"] == x.shape[0] and summary["estimates"] == len(got)
+
+
+@pytest.mark.parametrize("mode", ["ping", "auto"])
+def test_pings_in_blocks_of_any_length_give_the_same_estimates_as_the_file(tmp_path, mode):
+    """The pulse detector's envelope is summed as the samples arrive: the cuts must not show."""
+    g = regular_tetrahedron(0.05)
+    cap = simulate_capture(g, 1482.0, Ping(0.004, 0.1, 0.013, f0_hz=37_500.0), fs_hz=192_000.0, duration_s=0.7,
+                           snr_db=20.0, azimuth=math.radians(60.0), elevation=math.radians(-5.0), seed=3)
+    path = str(tmp_path / "p.wav")
+    sf.write(path, 0.5 * cap.samples / np.max(np.abs(cap.samples)), 192_000, subtype="FLOAT")
+    opts = LocateOptions(geometry=g, speed_m_s=1482.0, mode=mode)
+    want = [e.to_dict() for e in locate_file(path, opts)]
+    x, fs = sf.read(path, dtype="float64", always_2d=True)
+    got = [e.to_dict() for e in locate_blocks(_cuts(x, 3), opts, fs)]
+    assert got == want and sum(e["status"] == "ok" for e in want) >= 6
+    assert all(e["kind"] == "ping" for e in want)
 
 
 def test_complex_blocks_give_the_same_estimates_as_the_sigmf_file(tmp_path):

@@ -92,6 +92,11 @@ class PingEstimator:
         self.tail_n = int(round(0.03 * fs)) + int(math.ceil(setup.transit_s * fs))
         self.next_frame = 0
         self.last_onset = -(10**18)
+        # the envelope's blocks as the samples arrive, while they are still in cache (a frame
+        # is 0.5 s; computed at the frame, its samples had left the cache): blocks
+        # env_b0, env_b0 + 1, ... of env_n samples
+        self._env = np.empty(0)
+        self._env_b0 = 0
         self.period_s = setup.o.period_s
         self.onsets: list[int] = []
         self.noise_power: float | None = None  # detector's noise floor (block energy)
@@ -104,6 +109,7 @@ class PingEstimator:
     def drain(self, buf: SampleBuffer, final: bool) -> list[Estimate]:
         """Estimates of the pulses in every frame complete in ``buf`` (all of it when ``final``)."""
         out: list[Estimate] = []
+        self._extend_envelope(buf)
         while self.next_frame + self.frame_n + self.tail_n <= buf.n_fed or (
             final and self.next_frame < buf.n_fed
         ):
@@ -111,6 +117,20 @@ class PingEstimator:
             self.next_frame += self.frame_n
         buf.trim(max(0, self.next_frame - self.head_n))
         return out
+
+    def _extend_envelope(self, buf: SampleBuffer) -> None:
+        """The envelope of the blocks completed since the last call (and none the buffer no longer holds)."""
+        L = self.env_n
+        lo = -(-buf.start // L)  # the buffer's first whole block
+        hi = buf.n_fed // L
+        first = self._env_b0 + self._env.shape[0]
+        if first < lo:
+            self._env, self._env_b0, first = np.empty(0), lo, lo
+        drop = max(0, lo - self._env_b0)
+        self._env_b0 += drop
+        self._env = self._env[drop:]
+        if hi > first:
+            self._env = np.concatenate((self._env, dsp.block_energy(buf.take(first * L, hi * L), L)))
 
     def frame(self, buf: SampleBuffer, frame_start: int) -> list[Estimate]:
         """Scan the envelope blocks of one frame with the detector; locate the pulses found.
@@ -131,7 +151,7 @@ class PingEstimator:
         e1 = min(fb0 + n_blocks + 1, buf.n_fed // L)  # one block of look-ahead for the median
         if e1 <= fb0:
             return []
-        env = dsp.block_energy(buf.take(e0 * L, e1 * L), L)
+        env = self._env[e0 - self._env_b0:e1 - self._env_b0]  # :meth:`_extend_envelope`'s
         period_b = int(round(self.period_s * fs / L)) if self.period_s else 0
         holdoff = 0.8 * self.period_s if self.period_s else 0.05
         det = dsp.detect_block_onsets(
