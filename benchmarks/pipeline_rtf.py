@@ -17,7 +17,7 @@ duration (default 2 s and 60 s) into a temporary folder, then located:
   start-up included;
 - ``read only``: the reader the pipeline uses (``open_capture``: the memory-mapped
   WAV reader of ``pipelines.wavfile`` for PCM WAV, soundfile for FLAC) reading the
-  capture in the pipeline's blocks (1 s) into one reused float64 buffer, as
+  capture in the pipeline's blocks (1 s, at most ``READ_BLOCK_BYTES``) into one reused float64 buffer, as
   ``locate_file`` decodes into the core's buffer, with nothing else (the reader's
   ceiling for any pipeline);
 - ``soundfile read``: soundfile's own read of the same blocks into the same buffer,
@@ -118,7 +118,7 @@ def worker(kind: str, case: str, path: str, warm: str) -> None:
 
     c = CASES[case.split("/")[0]]
     if kind in ("read", "sfread"):
-        from tetraloc.pipelines.files import open_capture
+        from tetraloc.pipelines.files import READ_BLOCK_BYTES, open_capture
 
         def opener(p):
             return open_capture(p) if kind == "read" else sf.SoundFile(p)
@@ -126,7 +126,7 @@ def worker(kind: str, case: str, path: str, warm: str) -> None:
         with opener(warm) as f:  # imports, the numba cache of the conversion kernels
             f.read(1000, dtype="float64", always_2d=True)
         with opener(path) as f:
-            n = int(round(f.samplerate))  # locate_file's default read_block_s = 1
+            n = min(int(round(f.samplerate)), READ_BLOCK_BYTES // (8 * f.channels))  # locate_file's default read
             buf = np.empty((n, f.channels))  # one buffer, as the core's: no fresh pages per block
             t0, c0 = time.perf_counter(), time.process_time()
             frames = 0

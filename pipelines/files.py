@@ -16,10 +16,16 @@ from .locate import CoreStarter, Estimate, LocateError, LocateOptions
 from .radio import RadioCapture, is_sigmf_path, open_sigmf
 from .wavfile import open_wav
 
-__all__ = ["CaptureInfo", "open_capture", "open_sound_file", "locate_file", "locate_blocks", "PHASE_CAL_OFF_CENTRE"]
+__all__ = ["CaptureInfo", "open_capture", "open_sound_file", "locate_file", "locate_blocks", "PHASE_CAL_OFF_CENTRE",
+           "READ_BLOCK_BYTES"]
 
 #: Flag of the estimates of a complex capture tuned elsewhere than the array's phase calibration.
 PHASE_CAL_OFF_CENTRE = "phase_cal_off_centre"
+
+#: The most a sound file's default read decodes at a time, bytes of float64 samples (1.5 MiB: the
+#: block is still in a core's cache when the pulse detector's envelope and the GCC read it again;
+#: 1 s at 48 kHz, 0.256 s at 192 kHz for four channels; docs/speed.md section 10).
+READ_BLOCK_BYTES = 3 << 19
 
 
 @dataclass(frozen=True)
@@ -241,7 +247,7 @@ def locate_file(
     path: str | os.PathLike | RadioCapture,
     options: LocateOptions,
     *,
-    read_block_s: float = 1.0,
+    read_block_s: float | None = None,
     progress: Callable[[int, int], None] | None = None,
     summary: dict | None = None,
 ) -> Iterator[Estimate]:
@@ -255,8 +261,10 @@ def locate_file(
         :class:`~.radio.RadioCapture` (:func:`~.radio.open_iq` for raw IQ) is read as
         complex baseband; its centre frequency fills ``options.center_hz`` when that is None.
     options : LocateOptions
-    read_block_s : float
-        Seconds read at a time.
+    read_block_s : float, optional
+        Seconds read at a time. Default: 1 s of a sound file, or less where 1 s of its
+        samples as float64 would exceed :data:`READ_BLOCK_BYTES` (0.256 s of four channels
+        at 192 kHz); 1 s of a radio capture. The estimates do not depend on it.
     progress : callable(frames_done, frames_total), optional
     summary : dict, optional
         Filled with ``mode``, ``fs_hz``, ``n_channels``, ``duration_s``,
@@ -266,7 +274,8 @@ def locate_file(
     """
     if isinstance(path, RadioCapture) or is_sigmf_path(path):
         f = path if isinstance(path, RadioCapture) else open_sigmf(path, real_as_baseband=True)
-        yield from _locate_radio(f, options, read_block_s=read_block_s, progress=progress, summary=summary)
+        yield from _locate_radio(f, options, read_block_s=1.0 if read_block_s is None else read_block_s,
+                                 progress=progress, summary=summary)
         return
     f = open_capture(path)
     with f:
@@ -281,7 +290,8 @@ def locate_file(
                 f"capture has {f.channels} channel(s); a tetrahedral array needs 4 (or 3 for the "
                 "degraded mode)"
             )
-        n_read = max(1, int(round(read_block_s * fs)))
+        n_read = max(1, int(round(read_block_s * fs))) if read_block_s is not None else \
+            max(1, min(int(round(fs)), READ_BLOCK_BYTES // (8 * f.channels)))
         core = CoreStarter(options, fs, f.channels)  # auto: decides from the first seconds
         total = f.frames
         tally = _Tally()
