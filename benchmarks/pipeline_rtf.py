@@ -17,7 +17,7 @@ duration (default 2 s and 60 s) into a temporary folder, then located:
   start-up included;
 - ``read only``: the reader the pipeline uses (``open_capture``: the memory-mapped
   WAV reader of ``pipelines.wavfile`` for PCM WAV, soundfile for FLAC) reading the
-  capture in the pipeline's blocks (1 s, at most ``READ_BLOCK_BYTES``) into one reused float64 buffer, as
+  capture in the pipeline's blocks (1 s; ``READ_BLOCK_BYTES`` at most in ping mode) into one reused float64 buffer, as
   ``locate_file`` decodes into the core's buffer, with nothing else (the reader's
   ceiling for any pipeline);
 - ``soundfile read``: soundfile's own read of the same blocks into the same buffer,
@@ -126,7 +126,9 @@ def worker(kind: str, case: str, path: str, warm: str) -> None:
         with opener(warm) as f:  # imports, the numba cache of the conversion kernels
             f.read(1000, dtype="float64", always_2d=True)
         with opener(path) as f:
-            n = min(int(round(f.samplerate)), READ_BLOCK_BYTES // (8 * f.channels))  # locate_file's default read
+            n = int(round(f.samplerate))  # locate_file's default read: 1 s, at most READ_BLOCK_BYTES in ping mode
+            if c["mode"] == "ping":
+                n = min(n, READ_BLOCK_BYTES // (8 * f.channels))
             buf = np.empty((n, f.channels))  # one buffer, as the core's: no fresh pages per block
             t0, c0 = time.perf_counter(), time.process_time()
             frames = 0

@@ -22,9 +22,10 @@ __all__ = ["CaptureInfo", "open_capture", "open_sound_file", "locate_file", "loc
 #: Flag of the estimates of a complex capture tuned elsewhere than the array's phase calibration.
 PHASE_CAL_OFF_CENTRE = "phase_cal_off_centre"
 
-#: The most a sound file's default read decodes at a time, bytes of float64 samples (1.5 MiB: the
-#: block is still in a core's cache when the pulse detector's envelope and the GCC read it again;
-#: 1 s at 48 kHz, 0.256 s at 192 kHz for four channels; docs/speed.md section 10).
+#: The most a sound file's default read decodes at a time in ping mode, bytes of float64 samples
+#: (1.5 MiB: the block is still in a core's cache when the pulse detector's envelope reads it again;
+#: 0.256 s at 192 kHz for four channels). Continuous mode reads 1 s: it solves a read's blocks
+#: together, and smaller reads cost more than they save (docs/speed.md section 10).
 READ_BLOCK_BYTES = 3 << 19
 
 
@@ -262,9 +263,9 @@ def locate_file(
         complex baseband; its centre frequency fills ``options.center_hz`` when that is None.
     options : LocateOptions
     read_block_s : float, optional
-        Seconds read at a time. Default: 1 s of a sound file, or less where 1 s of its
+        Seconds read at a time. Default: 1 s, and in ping mode less where 1 s of the
         samples as float64 would exceed :data:`READ_BLOCK_BYTES` (0.256 s of four channels
-        at 192 kHz); 1 s of a radio capture. The estimates do not depend on it.
+        at 192 kHz). The estimates do not depend on it.
     progress : callable(frames_done, frames_total), optional
     summary : dict, optional
         Filled with ``mode``, ``fs_hz``, ``n_channels``, ``duration_s``,
@@ -290,8 +291,9 @@ def locate_file(
                 f"capture has {f.channels} channel(s); a tetrahedral array needs 4 (or 3 for the "
                 "degraded mode)"
             )
-        n_read = max(1, int(round(read_block_s * fs))) if read_block_s is not None else \
-            max(1, min(int(round(fs)), READ_BLOCK_BYTES // (8 * f.channels)))
+        n_read = max(1, int(round((1.0 if read_block_s is None else read_block_s) * fs)))
+        # ping mode (from the start, or once auto mode has chosen it): reads that stay in cache
+        n_ping = n_read if read_block_s is not None else max(1, min(n_read, READ_BLOCK_BYTES // (8 * f.channels)))
         core = CoreStarter(options, fs, f.channels)  # auto: decides from the first seconds
         total = f.frames
         tally = _Tally()
@@ -299,12 +301,13 @@ def locate_file(
 
         def pieces() -> Iterator[np.ndarray | int]:
             while True:
-                room = core.reserve(n_read)  # decode straight into the core's buffer
+                n = n_ping if core.mode == "ping" else n_read
+                room = core.reserve(n)  # decode straight into the core's buffer
                 try:
                     if room is None:
-                        blk = f.read(n_read, dtype="float64", always_2d=True)
+                        blk = f.read(n, dtype="float64", always_2d=True)
                     else:
-                        blk = f.read(n_read, dtype="float64", always_2d=True, out=room)
+                        blk = f.read(n, dtype="float64", always_2d=True, out=room)
                 except RuntimeError as exc:  # truncated or corrupt data
                     raise LocateError(f"capture {f.name!r}: reading stopped at frame {tally.frames}: {exc}") from None
                 if blk.shape[0] == 0:

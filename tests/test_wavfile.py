@@ -466,7 +466,7 @@ def test_locate_file_gives_the_same_estimates_with_either_reader(tmp_path):
                 files._FAST_WAV = True
         assert got[0] and got[0] == got[1], mode
         assert sum(e["status"] == "ok" for e in got[0]) >= (4 if mode == "ping" else 1), mode
-        # the default read (READ_BLOCK_BYTES: 0.256 s of these four channels) changes nothing
+        # the default read (in ping mode READ_BLOCK_BYTES: 0.256 s of these four channels) changes nothing
         assert [e.to_dict() for e in files.locate_file(p, LocateOptions(g, 1482.0, mode=mode))] == got[0], mode
     assert files.READ_BLOCK_BYTES // (8 * 4) == 49_152
 
