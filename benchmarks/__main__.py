@@ -504,8 +504,11 @@ def findings(res: dict) -> list[str]:
                      f"located {tc['n']} blocks of {n_blocks} (about {3 * tc['scenes']} of them hold a burst's "
                      f"direct sound), median {_f(tc['median_deg'])} deg, p95 {_f(tc['p95_deg'])} deg; by RT60: "
                      + ", ".join(f"{k} s {_f(v['median_deg'])}" for k, v in tc["by_rt60"].items())
-                     + ". Between the bursts it answers from the reverberant tail and from the last 0.4 s "
-                     "(the fallback window), hence the p95; auto mode takes ping mode for such captures, and "
+                     + (". Between the bursts it answers from the reverberant tail and from the last 0.4 s "
+                        "(the fallback window), hence the p95" if tc["p95_deg"] > 10.0 else
+                        ". Between the bursts the blocks of a burst's reverberant tail answer no source (the tail "
+                        "test, docs/method.md section 8.14), the others from the last 0.4 s (the fallback window)")
+                     + "; auto mode takes ping mode for such captures, and "
                      "SRP on the whole capture gives a median of " + _f(q["SRP"]["median_deg"]) + " deg.")
         qc = q.get("continuous")
         if qc:
