@@ -118,7 +118,7 @@ def worker(kind: str, case: str, path: str, warm: str) -> None:
 
     c = CASES[case.split("/")[0]]
     if kind in ("read", "sfread"):
-        from tetraloc.pipelines.files import READ_BLOCK_BYTES, open_capture
+        from tetraloc.pipelines.files import open_capture, read_block_frames
 
         def opener(p):
             return open_capture(p) if kind == "read" else sf.SoundFile(p)
@@ -126,9 +126,7 @@ def worker(kind: str, case: str, path: str, warm: str) -> None:
         with opener(warm) as f:  # imports, the numba cache of the conversion kernels
             f.read(1000, dtype="float64", always_2d=True)
         with opener(path) as f:
-            n = int(round(f.samplerate))  # locate_file's default read: 1 s, at most READ_BLOCK_BYTES in ping mode
-            if c["mode"] == "ping":
-                n = min(n, READ_BLOCK_BYTES // (8 * f.channels))
+            n = read_block_frames(f.samplerate, f.channels, c["mode"])  # locate_file's default read
             buf = np.empty((n, f.channels))  # one buffer, as the core's: no fresh pages per block
             t0, c0 = time.perf_counter(), time.process_time()
             frames = 0

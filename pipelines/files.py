@@ -17,7 +17,7 @@ from .radio import RadioCapture, is_sigmf_path, open_sigmf
 from .wavfile import open_wav
 
 __all__ = ["CaptureInfo", "open_capture", "open_sound_file", "locate_file", "locate_blocks", "PHASE_CAL_OFF_CENTRE",
-           "READ_BLOCK_BYTES"]
+           "READ_BLOCK_BYTES", "read_block_frames"]
 
 #: Flag of the estimates of a complex capture tuned elsewhere than the array's phase calibration.
 PHASE_CAL_OFF_CENTRE = "phase_cal_off_centre"
@@ -27,6 +27,31 @@ PHASE_CAL_OFF_CENTRE = "phase_cal_off_centre"
 #: 0.256 s at 192 kHz for four channels). Continuous mode reads 1 s: it solves a read's blocks
 #: together, and smaller reads cost more than they save (docs/speed.md section 10).
 READ_BLOCK_BYTES = 3 << 19
+
+
+def read_block_frames(fs_hz: float, n_channels: int, mode: str | None, read_block_s: float | None = None) -> int:
+    """Frames :func:`locate_file` reads at a time from a sound file whose core runs ``mode``.
+
+    Parameters
+    ----------
+    fs_hz : float
+        Sampling rate, Hz.
+    n_channels : int
+        Channels of the capture.
+    mode : str or None
+        The core's mode (None: auto mode, not decided yet).
+    read_block_s : float, optional
+        Seconds per read; default 1 s, and in ping mode at most :data:`READ_BLOCK_BYTES` of
+        float64 samples.
+
+    Returns
+    -------
+    int >= 1
+    """
+    n = max(1, int(round((1.0 if read_block_s is None else read_block_s) * fs_hz)))
+    if read_block_s is None and mode == "ping":  # reads that stay in cache for the envelope
+        n = max(1, min(n, READ_BLOCK_BYTES // (8 * n_channels)))
+    return n
 
 
 @dataclass(frozen=True)
@@ -291,9 +316,6 @@ def locate_file(
                 f"capture has {f.channels} channel(s); a tetrahedral array needs 4 (or 3 for the "
                 "degraded mode)"
             )
-        n_read = max(1, int(round((1.0 if read_block_s is None else read_block_s) * fs)))
-        # ping mode (from the start, or once auto mode has chosen it): reads that stay in cache
-        n_ping = n_read if read_block_s is not None else max(1, min(n_read, READ_BLOCK_BYTES // (8 * f.channels)))
         core = CoreStarter(options, fs, f.channels)  # auto: decides from the first seconds
         total = f.frames
         tally = _Tally()
@@ -301,7 +323,7 @@ def locate_file(
 
         def pieces() -> Iterator[np.ndarray | int]:
             while True:
-                n = n_ping if core.mode == "ping" else n_read
+                n = read_block_frames(fs, f.channels, core.mode, read_block_s)  # auto mode may have chosen ping
                 room = core.reserve(n)  # decode straight into the core's buffer
                 try:
                     if room is None:

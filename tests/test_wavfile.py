@@ -469,6 +469,8 @@ def test_locate_file_gives_the_same_estimates_with_either_reader(tmp_path):
         # the default read (in ping mode READ_BLOCK_BYTES: 0.256 s of these four channels) changes nothing
         assert [e.to_dict() for e in files.locate_file(p, LocateOptions(g, 1482.0, mode=mode))] == got[0], mode
     assert files.READ_BLOCK_BYTES // (8 * 4) == 49_152
+    assert files.read_block_frames(fs, 4, "ping") == 49_152 and files.read_block_frames(fs, 4, "continuous") == 192_000
+    assert files.read_block_frames(fs, 4, None) == 192_000 and files.read_block_frames(fs, 4, "ping", 1.0) == 192_000
 
 
 def test_public_names():
