@@ -11,7 +11,10 @@ Baselines:
 Each method's rate is also given as a fraction of the memory copy's, and with the
 bytes a solve reads and writes per row (the input, and the output arrays the public
 call allocates and fills; outputs a method does not compute are constant views that
-take no memory per row): the copy reads and writes the input's 32 bytes.
+take no memory per row): the copy reads and writes the input's 32 bytes. ``farfield`` and
+``simplex`` are also timed writing into an earlier solution's arrays (``solve(..., out=)``),
+the like of the copy into an existing array: a new array's pages are zeroed by the system on
+first touch, which is most of these two solvers' time on millions of rows.
 
 Run:  python benchmarks/solver_throughput.py [--rows 4000000] [--repeat 3]
 (part 4 of ``python -m benchmarks``). Prints a table and the ratios. Not a test:
@@ -123,6 +126,14 @@ def main(argv=None) -> int:
             t = _best_time(lambda method=method, par=par: solver.solve(r, g, method, parallel=par),
                            rep)
             rates[f"{method} ({label})"] = n / t
+    # the same into the arrays of an earlier solution (solve(..., out=)): no new pages to zero, as
+    # the copy above writes into an existing array
+    for method in ("simplex", "farfield"):
+        for par, label in ((False, "1 thread"), (True, f"{numba.get_num_threads()} threads")):
+            prev = solver.solve(r, g, method, parallel=par)
+            t = _best_time(lambda method=method, par=par, prev=prev: solver.solve(r, g, method, parallel=par,
+                                                                                   out=prev), args.repeat)
+            rates[f"{method} ({label}, out=)"] = n / t
 
     # check the baseline agrees with the solver, so the comparison is like for like
     ref = numpy_farfield(r[:1000], prep.pinv, prep.gram)[0]
@@ -148,9 +159,15 @@ def main(argv=None) -> int:
               f"{best * (rd + wr) / 1e9:.2f} GB/s moved (the copy {copy * 64 / 1e9:.2f} GB/s)")
     print()
     for method in solver.METHODS:
-        best = max(v for k, v in rates.items() if k.startswith(method + " "))
+        best = max(v for k, v in rates.items() if k.startswith(method + " ") and "out=" not in k)
         print(f"{method:8} best {best / base:6.2f}x numpy vectorised LS, {best / lst:9,.0f}x per-row "
               f"lstsq, {best / copy:5.3f} of a memory copy")
+    new_copy = rates["memory copy to a new array"]
+    for method in ("simplex", "farfield"):
+        best = max(v for k, v in rates.items() if k.startswith(method + " ") and "out=" not in k)
+        into = max(v for k, v in rates.items() if k.startswith(method + " ") and "out=" in k)
+        print(f"{method:8} into new arrays {best / new_copy:5.3f} of a copy into a new array; with out= "
+              f"{into / copy:5.3f} of a copy into an existing array")
     return 0
 
 

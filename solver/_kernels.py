@@ -62,6 +62,9 @@ EXACT_STEP_ULPS = 8.0
 #: Rows of the exact solver that share one set of scratch arrays (and one task of the
 #: parallel build).
 EXACT_CHUNK_ROWS = 256
+#: The exact solver's number of sensors, fixed when it is compiled: 0 in the build for any
+#: number (read from the rows), 4 in the build for tetrahedra (``exact4``; see _compile).
+_EXACT_SENSORS = 0
 #: Rows per task of the SIMD kernels' parallel build: input and outputs (82-91 bytes a
 #: row) well within a core's L2 cache.
 SIMD_CHUNK_ROWS = 4096
@@ -776,7 +779,10 @@ def _exact_rows(
     out_alt, out_alt_range : the other solution where two fit within 25 sigma^2
     (flag AMBIGUOUS; the far field has range inf), else NaN.
     """
-    nrows, m = r.shape
+    nrows = r.shape[0]
+    # the number of sensors: a constant in the build for four (the inlined model steps' loops over
+    # the sensors unroll, about 12 % faster), else the rows' width
+    m = _EXACT_SENSORS if _EXACT_SENSORS > 0 else r.shape[1]
     scale = 0.0
     for k in range(m):
         scale = max(scale, math.sqrt(sq[k]))
@@ -1174,12 +1180,17 @@ def _simplex4_chunks(
         )
 
 
-def _compile(fn, parallel, fastmath=FASTMATH):
-    if parallel:
+def _compile(fn, parallel, fastmath=FASTMATH, constants=None):
+    """numba build of a row kernel; ``constants``: module globals the build sees with other values
+    (numba compiles globals in as constants), e.g. ``{"_EXACT_SENSORS": 4}``."""
+    if parallel or constants:
         # numba's on-disk cache is keyed by the function's qualified name, not by the
-        # parallel flag: without a name of its own the parallel build would load the
-        # serial one from the cache and run on one thread
-        fn = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_parallel",
+        # parallel flag or the globals: without a name of its own the parallel build would load
+        # the serial one from the cache and run on one thread
+        suffix = "".join(f"_{k.strip('_').lower()}{v}" for k, v in (constants or {}).items())
+        # (a copy of the globals only for other constants: it holds the names bound so far)
+        fn = types.FunctionType(fn.__code__, {**fn.__globals__, **constants} if constants else fn.__globals__,
+                                fn.__name__ + suffix + ("_parallel" if parallel else ""),
                                 fn.__defaults__, fn.__closure__)
         fn.__qualname__ = fn.__name__
     # numpy's error model: a division by zero gives inf or NaN, which the kernels check
@@ -1218,6 +1229,9 @@ simplex = (_compile(_simplex_rows, False), _compile(_simplex_rows, True))
 _simplex4_serial = _compile(_simplex4_rows, False)
 simplex4 = (_simplex4_serial, _compile(_simplex4_chunks, True))
 exact = (_compile(_exact_rows, False), _compile(_exact_rows, True))
+#: the exact solver built for four sensors (the same source, the loops over sensors unrolled)
+exact4 = (_compile(_exact_rows, False, constants={"_EXACT_SENSORS": 4}),
+          _compile(_exact_rows, True, constants={"_EXACT_SENSORS": 4}))
 face = (_compile(_face_rows, False), _compile(_face_rows, True))
 profile = (_compile(_profile_rows, False), _compile(_profile_rows, True))
 #: no fast-math here: with it the serial build's row loop vectorises, and a row's std would depend

@@ -222,27 +222,28 @@ def _run(
     sigma: NDArray[np.float64] | None = None,
     min_range_m: float = 0.0,
     max_range_m: float = math.inf,
+    into: dict[str, NDArray] | None = None,
 ) -> dict[str, NDArray]:
+    """The kernel's outputs for the rows ``r``: new arrays, or those of ``into`` (checked by
+    :func:`_out_arrays`), which every kernel writes in full for every row."""
     n, m = r.shape
     prep = _prepared(geometry)
-    out: dict[str, NDArray] = {
-        "direction": np.empty((n, 3)),
-        "azimuth": np.empty(n),
-        "elevation": np.empty(n),
-        "consistency": np.empty(n),
-        "flags": np.zeros(n, dtype=np.uint16),
-    }
     # outputs a method does not compute: read-only views, no memory per row
     up_none, nan_rows, nan_dirs = _absent(n)
-    out.update(up_vertex=up_none, face_elevation=nan_rows, range_m=nan_rows, alt_direction=nan_dirs,
-               alt_range_m=nan_rows)
-    if method == "simplex":
-        out["up_vertex"] = np.full(n, -1, dtype=np.int8)
-        out["face_elevation"] = np.empty(n)
-    elif method == "exact":
-        out["range_m"] = np.empty(n)
-        out["alt_direction"] = np.empty((n, 3))
-        out["alt_range_m"] = np.empty(n)
+    out: dict[str, NDArray] = dict(up_vertex=up_none, face_elevation=nan_rows, range_m=nan_rows,
+                                   alt_direction=nan_dirs, alt_range_m=nan_rows)
+    if into is not None:
+        out.update(into)
+    else:
+        out.update(direction=np.empty((n, 3)), azimuth=np.empty(n), elevation=np.empty(n),
+                   consistency=np.empty(n), flags=np.zeros(n, dtype=np.uint16))
+        if method == "simplex":
+            out["up_vertex"] = np.full(n, -1, dtype=np.int8)
+            out["face_elevation"] = np.empty(n)
+        elif method == "exact":
+            out["range_m"] = np.empty(n)
+            out["alt_direction"] = np.empty((n, 3))
+            out["alt_range_m"] = np.empty(n)
     if n == 0:
         return out
     simd = m == 4 and n >= SIMD_MIN_ROWS
@@ -261,13 +262,51 @@ def _run(
     else:
         ainv, sq = _prepared_exact(geometry)
         sig = np.zeros(n) if sigma is None else np.ascontiguousarray(sigma, dtype=np.float64)
-        _pick(K.exact, n, parallel)(
+        _pick(K.exact4 if m == 4 else K.exact, n, parallel)(
             r, prep.centred, ainv, sq, prep.pinv, prep.gram, sig,
             1.0 / min_range_m if min_range_m > 0 else np.inf, 1.0 / max_range_m, tol, out["direction"],
             out["azimuth"], out["elevation"], out["consistency"], out["flags"], out["range_m"],
             out["alt_direction"], out["alt_range_m"],
         )
     return out
+
+
+#: The outputs each method's kernel writes (for ``solve(..., out=)``): name -> (trailing shape, dtype).
+_WRITTEN: dict[str, dict[str, tuple[tuple[int, ...], type]]] = {
+    "farfield": {"direction": ((3,), np.float64), "azimuth": ((), np.float64), "elevation": ((), np.float64),
+                 "consistency": ((), np.float64), "flags": ((), np.uint16)},
+}
+_WRITTEN["simplex"] = {**_WRITTEN["farfield"], "up_vertex": ((), np.int8), "face_elevation": ((), np.float64)}
+_WRITTEN["exact"] = {**_WRITTEN["farfield"], "range_m": ((), np.float64), "alt_direction": ((3,), np.float64),
+                     "alt_range_m": ((), np.float64)}
+
+
+def _out_arrays(out: object, method: str, r: NDArray[np.float64], single: bool) -> dict[str, NDArray]:
+    """The arrays of ``out`` that ``method``'s kernel will overwrite, after checking that it can."""
+    if not isinstance(out, Solution):
+        raise InputError(f"out must be a Solution returned by an earlier solve(); got {type(out).__name__}")
+    if single or out.flags.ndim != 1:
+        raise InputError("out= works with batches: give range_diffs_m of shape (N, M) and an out solved from "
+                         "(N, M) rows, not a single row")
+    if out.method != method:
+        raise InputError(f"out holds a {out.method!r} solution and cannot take the outputs of method {method!r}: "
+                         f"pass an out solved with method={method!r}")
+    n = r.shape[0]
+    arrays = {}
+    for name, (tail, dtype) in _WRITTEN[method].items():
+        a = getattr(out, name)
+        if not (isinstance(a, np.ndarray) and a.shape == (n, *tail) and a.dtype == dtype
+                and a.flags.c_contiguous and a.flags.writeable):
+            raise InputError(
+                f"out.{name} cannot take {n} rows: it must be a writeable C-contiguous {np.dtype(dtype).name} "
+                f"array of shape {(n, *tail)}; got {getattr(a, 'shape', None)} "
+                f"(pass an out solved from {n} rows by the same method, or no out)"
+            )
+        if np.may_share_memory(a, r):
+            raise InputError(f"out.{name} overlaps range_diffs_m: the solve would overwrite its own input; "
+                             "pass input and out in separate arrays")
+        arrays[name] = a
+    return arrays
 
 
 @functools.lru_cache(maxsize=64)
@@ -315,6 +354,7 @@ def solve(
     consistency_tol: float = CONSISTENCY_TOL,
     parallel: bool | None = None,
     stds: bool = True,
+    out: Solution | None = None,
 ) -> Solution:
     """Direction (and, with ``method="exact"``, range) of a source from range differences.
 
@@ -371,10 +411,18 @@ def solve(
         (default). ``False`` leaves them NaN and skips the work (for ``exact`` 2 M more
         kernel runs); ``sigma_m`` still drives the ``exact`` method's choice between the
         near and the far solution.
+    out : Solution, optional
+        A solution returned by an earlier call with the same method and number of rows:
+        its arrays are overwritten with this call's results instead of allocating new
+        ones (numpy's ``out=``). Worth it for large batches solved again and again: for
+        ``farfield`` and ``simplex`` on millions of rows, most of a call's time is the
+        system zeroing the new arrays' pages (docs/speed.md section 11). The standard
+        deviations are new arrays when computed. The earlier solution's values are lost.
 
     Returns
     -------
     Solution
+        With ``out``: a Solution holding ``out``'s arrays.
 
     Examples
     --------
@@ -417,14 +465,15 @@ def solve(
         )
         if np.any(~(np.isfinite(sig) & (sig >= 0))):
             raise InputError(f"sigma_m must be finite and >= 0 metres; got {sigma_m!r}")
-    out = _run(r, geometry, method, up, tol, parallel, sig, mr, xr)
+    into = None if out is None else _out_arrays(out, method, r, single)
+    res = _run(r, geometry, method, up, tol, parallel, sig, mr, xr, into)
     az_std = el_std = rng_std = _absent(n)[1]
     if sig is not None and n and stds:
-        az_std, el_std, rng_std = _propagate(r, geometry, method, up, out, sig, parallel, mr, xr)
-    out.update(azimuth_std=az_std, elevation_std=el_std, range_std_m=rng_std)
+        az_std, el_std, rng_std = _propagate(r, geometry, method, up, res, sig, parallel, mr, xr)
+    res.update(azimuth_std=az_std, elevation_std=el_std, range_std_m=rng_std)
     if single:  # the one row's values (numpy scalars, and (3,) directions)
-        out = {k: v[0] for k, v in out.items()}
-    return Solution(method=method, **out)
+        res = {k: v[0] for k, v in res.items()}
+    return Solution(method=method, **res)
 
 
 def _check_up(up_vertex) -> int:
@@ -533,7 +582,7 @@ def solve_delays(
     sigma_s : float or array_like, optional
         Delay noise standard deviation in seconds, for the uncertainty outputs.
     **kwargs
-        Passed to :func:`solve` (``up_vertex``, ``consistency_tol``, ``parallel``, ``stds``).
+        Passed to :func:`solve` (``up_vertex``, ``consistency_tol``, ``parallel``, ``stds``, ``out``).
     """
     c = check_speed(speed_m_s)
     r, single = _check_rows(delays_s, geometry.n_sensors, "delays_s", "seconds")
@@ -746,5 +795,9 @@ def warmup() -> None:
     for method in METHODS:
         for par in (False, True):
             solve(r, g, method, parallel=par)
+    # the exact solver's build for other sensor counts (the one above is built for four)
+    g5 = ArrayGeometry(np.vstack([g.positions_m, [0.0, 0.0, -0.3]]))
+    for par in (False, True):
+        solve(np.zeros((2, 5)) + [0.1, 0, 0, 0, 0], g5, "exact", parallel=par)
     for par in (False, True):
         solve_degraded(r[:, :3], g, (0, 1, 2), parallel=par)

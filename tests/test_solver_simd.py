@@ -73,3 +73,43 @@ def test_simd_kernels_match_row_kernels(method, up, parallel):
         if method == "simplex":
             fe = ~np.isnan(ref["face_elevation"])
             np.testing.assert_allclose(big.face_elevation[fe], ref["face_elevation"][fe], rtol=0, atol=FACE_ABS)
+
+
+@pytest.mark.parametrize("parallel", [0, 1])
+def test_exact_build_for_four_sensors_matches_the_general_build(parallel):
+    """``exact4`` (the sensor count compiled in, its loops unrolled) against the build that reads
+    the count from the rows, on near and far sources with and without a given noise: the same
+    flags, NaN rows and choices of solution; values to round-off of the Gauss-Newton's stopping
+    point (its steps stop at a few ulps, which the order of the sums moves)."""
+    from tetraloc.solver import _kernels as K
+    from tetraloc.solver._solve import _prepared, _prepared_exact
+
+    g = regular_tetrahedron(0.1)
+    rng = np.random.default_rng(11)
+    n = 3000
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    src = u * np.exp(rng.uniform(np.log(0.15), np.log(100), n))[:, None]
+    d = np.linalg.norm(src[:, None, :] - g.centred_m[None], axis=2)
+    r = np.ascontiguousarray(d - d[:, :1] + rng.normal(0, 1e-5, (n, 4)))
+    r[0] = np.nan
+    r[1] = 0.0
+    prep = _prepared(g)
+    ainv, sq = _prepared_exact(g)
+    for sig in (np.zeros(n), np.full(n, 1e-5)):
+        outs = []
+        for kernels in (K.exact, K.exact4):
+            o = [np.empty((n, 3)), np.empty(n), np.empty(n), np.empty(n), np.zeros(n, np.uint16), np.empty(n),
+                 np.empty((n, 3)), np.empty(n)]
+            kernels[parallel](r, prep.centred, ainv, sq, prep.pinv, prep.gram, sig, np.inf, 0.0, 0.25, *o)
+            outs.append(o)
+        (d0, az0, el0, q0, f0, rg0, alt0, altr0), (d1, az1, el1, q1, f1, rg1, alt1, altr1) = outs
+        np.testing.assert_array_equal(f0, f1)
+        for a, b in ((d0, d1), (rg0, rg1), (alt0, alt1), (altr0, altr1)):
+            np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+        ok = ~np.isnan(d0[:, 0])
+        assert ok.sum() >= n - 2
+        np.testing.assert_allclose(d1[ok], d0[ok], rtol=0, atol=1e-10)
+        fin = np.isfinite(rg0)
+        assert fin.sum() > n // 4  # near sources with a reported range are in the test
+        np.testing.assert_allclose(rg1[fin], rg0[fin], rtol=1e-7)
