@@ -13,6 +13,8 @@ same source under ``NUMBA_DISABLE_JIT=1`` (``f.py_func``).
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 from .._numba import CACHE, njit
@@ -41,6 +43,32 @@ def _pcm24(src, out):
         out[i] = v * _SCALE_32
 
 
+def _pcm24_words(src, out):
+    """:func:`_pcm24` four samples at a time from three 32-bit words (a little-endian host only).
+
+    Four samples are 12 bytes: three little-endian words w0, w1, w2 whose bytes are the samples'
+    bytes in order; each sample's three bytes are shifted to the top of an int32 as in
+    :func:`_pcm24` (the same int32, so the same value to the bit) with shifts and masks of whole
+    words instead of three byte loads, which the compiler turns into SIMD code (2-3x on data in
+    cache). The words may be unaligned (a data chunk starts at any even offset). The last
+    samples, fewer than four, as :func:`_pcm24`.
+    """
+    nq = out.size // 4
+    w = src[: 12 * nq].view(np.uint32)
+    for q in range(nq):
+        w0 = w[3 * q]
+        w1 = w[3 * q + 1]
+        w2 = w[3 * q + 2]
+        out[4 * q] = np.int32(w0 << np.uint32(8)) * _SCALE_32
+        out[4 * q + 1] = np.int32(((w0 >> np.uint32(16)) & np.uint32(0xFF00)) | (w1 << np.uint32(16))) * _SCALE_32
+        out[4 * q + 2] = np.int32(((w1 >> np.uint32(8)) & np.uint32(0xFFFF00)) | (w2 << np.uint32(24))) * _SCALE_32
+        out[4 * q + 3] = np.int32(w2 & np.uint32(0xFFFFFF00)) * _SCALE_32
+    for i in range(4 * nq, out.size):
+        j = 3 * i
+        v = np.int32((np.uint32(src[j]) << 8) | (np.uint32(src[j + 1]) << 16) | (np.uint32(src[j + 2]) << 24))
+        out[i] = v * _SCALE_32
+
+
 def _pcm32(src, out):
     """int32 samples -> out, / 2**31.
 
@@ -62,6 +90,8 @@ def _compile(fn):
 
 
 pcm16 = _compile(_pcm16)
-pcm24 = _compile(_pcm24)
+#: the word kernel where the host's words are little-endian, as the file's
+pcm24 = _compile(_pcm24_words if sys.byteorder == "little" else _pcm24)
+pcm24_bytes = _compile(_pcm24)
 pcm32 = _compile(_pcm32)
 copy = _compile(_copy)

@@ -410,6 +410,29 @@ def test_kernels_are_their_plain_python_sources():
             assert np.array_equal(a, b), (kern, dt)
 
 
+def test_pcm24_word_kernel_is_the_byte_kernel_at_every_length_and_alignment():
+    """PCM_24 unpacked four samples from three words (the build for little-endian hosts) against
+    the three-byte loop, to the bit: every remainder of four, every offset of the words, both
+    output types, the extremes of the 24-bit range."""
+    rng = np.random.default_rng(2)
+    buf = rng.integers(0, 256, 3 * 64 + 3, dtype=np.uint8)
+    buf[3:9] = [0, 0, 0x80, 0xFF, 0xFF, 0x7F]  # -2**23 and 2**23 - 1
+    for offset in range(4):
+        for n in list(range(14)) + [61]:
+            src = buf[offset:offset + 3 * n]
+            for dt in (np.float64, np.float32):
+                a = np.empty(n, dtype=dt)
+                b = np.empty(n, dtype=dt)
+                _wavkernels.pcm24(src, a)
+                _wavkernels.pcm24_bytes(src, b)
+                assert np.array_equal(a, b), (offset, n, dt)
+                _wavkernels.pcm24.py_func(src, b)
+                assert np.array_equal(a, b), (offset, n, dt)
+    ends = np.empty(2)
+    _wavkernels.pcm24(buf[3:9], ends)
+    assert ends.tolist() == [-1.0, 1.0 - 2.0 ** -23]
+
+
 #: Chunks libsndfile skips whatever they hold, and PEAK, which it refuses when it is not one.
 _CHUNK_IDS = st.sampled_from([b"LIST", b"JUNK", b"bext", b"cue ", b"inst", b"id3 ", b"abcd", b"PEAK"])
 
