@@ -43,7 +43,8 @@ estimator (tetraloc's default method and every peer) carries the wavefront
 curvature bias of a source only a few tens of edges away, so small errors are
 floored by it where ``edge / dist`` is large.
 
-Run: python benchmarks/rooms.py [--quick] [--json OUT]
+Run: python benchmarks/rooms.py [--quick] [--json OUT]; ``--std-scenes 10`` measures only the
+reported std's honesty, on 10 scenes per cell (:func:`std_honesty`).
 """
 
 from __future__ import annotations
@@ -647,6 +648,60 @@ def impulsive(seeds, cells, duration_s, fs=FS):
     return out
 
 
+#: An honest std fails the per-cell test (RMS error/std within 0.5-2 on azimuth and on elevation)
+#: by chance in this fraction of cells where each scene's blocks share one error (a room's
+#: reflections and the curvature bias are the scene's, not the block's): RMS z^2 is then the mean of
+#: n_scenes chi-square(1) per angle. With the main run's 2 scenes, P(0.25 <= chi2(2) / 2 <= 4) =
+#: e^-0.25 - e^-4 = 0.760 per angle, 0.58 for both: 42 % of cells fail with a perfect std.
+def chance_failure(n_scenes: int, draws: int = 200_000, seed: int = 0) -> float:
+    """Fraction of cells failing the 0.5-2 test with an exact std when each of ``n_scenes`` scenes
+    contributes one shared Gaussian error per angle (Monte Carlo, seeded)."""
+    rng = np.random.default_rng(seed)
+    z2 = rng.chisquare(1, (draws, 2, n_scenes)).mean(axis=2)
+    ok = ((z2 >= 0.25) & (z2 <= 4.0)).all(axis=1)
+    return float(1.0 - ok.mean())
+
+
+def std_honesty(n_scenes=10, kinds=SOURCES, cells=None, duration_s=3.0, log=print):
+    """The reported std's honesty per cell on ``n_scenes`` scenes (tetraloc's default only, no peers):
+    RMS error/std of azimuth and elevation over every located evaluated block of the cell's scenes
+    (seeds as :func:`run`'s, which uses the first two). Per scene the blocks share most of their
+    error, so a cell's figure is worth about ``n_scenes`` draws per angle (:func:`chance_failure`)."""
+    cells = cells or [(rt, e, d) for rt in RT60_S for e in EDGE_M for d in DIST_M]
+    t_start = time.perf_counter()
+    out = {"n_scenes": n_scenes, "duration_s": duration_s, "chance_failure": chance_failure(n_scenes),
+           "chance_failure_2_scenes": chance_failure(2), "tables": {}}
+    for kind in kinds:
+        rows = []
+        for rt, edge, dist in cells:
+            ci = RT60_S.index(rt) * 9 + EDGE_M.index(edge) * 3 + DIST_M.index(dist)
+            za, ze, drr = [], [], []
+            for s in range(n_scenes):
+                sc = scene(1000 * ci + s, rt, edge, dist, kind, duration_s=duration_s)
+                res = evaluate(sc, 0, modes=("auto",))["tetraloc"]["auto"]
+                za += res["z_az"]
+                ze += res["z_el"]
+                drr.append(sc.drr_db)
+            zaz = float(np.sqrt(np.mean(np.square(za)))) if za else math.nan
+            zel = float(np.sqrt(np.mean(np.square(ze)))) if ze else math.nan
+            rows.append({"rt60_s": rt, "edge_m": edge, "dist_m": dist, "drr_db": float(np.mean(drr)),
+                         "n_located": len(za), "rms_z_az": zaz, "rms_z_el": zel,
+                         "honest": bool(0.5 <= zaz <= 2.0 and 0.5 <= zel <= 2.0)})
+        out["tables"][kind] = rows
+        n_ok = sum(r["honest"] for r in rows)
+        log(f"\n== {kind}: reported std, RMS error/std over {n_scenes} scenes per cell (honest: both in 0.5-2)")
+        log(f"{'RT60':>4s} {'edge':>4s} {'dist':>4s} {'DRR':>6s} {'n':>5s} {'zaz':>5s} {'zel':>5s}")
+        for r in rows:
+            log(f"{r['rt60_s']:4.1f} {r['edge_m']:4.2f} {r['dist_m']:4.1f} {r['drr_db']:6.1f} {r['n_located']:5d} "
+                f"{_fmt(r['rms_z_az']):>5s} {_fmt(r['rms_z_el']):>5s}{'' if r['honest'] else '  <-'}")
+        log(f"  honest in {n_ok} of {len(rows)} cells ({time.perf_counter() - t_start:.0f} s)")
+    log(f"\nan exact std fails the per-cell test by chance in {100 * out['chance_failure']:.0f} % of cells with "
+        f"{n_scenes} scenes each ({100 * out['chance_failure_2_scenes']:.0f} % with 2), where a scene's blocks share "
+        "one error")
+    out["wall_s"] = time.perf_counter() - t_start
+    return out
+
+
 def run(quick=False, log=print):
     if quick:
         cells = [(0.2, 0.1, 1.0), (0.4, 0.2, 2.0), (0.8, 0.1, 2.0), (0.8, 0.05, 4.0)]
@@ -691,8 +746,16 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="few cells, short scenes (a few minutes)")
     ap.add_argument("--json", metavar="OUT", help="write the figures as JSON")
+    ap.add_argument("--std-scenes", type=int, metavar="N",
+                    help="only the reported std's honesty, per cell on N scenes (tetraloc's default, no peers; "
+                         "with --quick the quick cells)")
     a = ap.parse_args(argv)
-    out = run(a.quick, log=lambda s: print(s, flush=True))
+    log = lambda s: print(s, flush=True)  # noqa: E731
+    if a.std_scenes:
+        cells = [(0.2, 0.1, 1.0), (0.4, 0.2, 2.0), (0.8, 0.1, 2.0), (0.8, 0.05, 4.0)] if a.quick else None
+        out = std_honesty(a.std_scenes, cells=cells, duration_s=2.0 if a.quick else 3.0, log=log)
+    else:
+        out = run(a.quick, log=log)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=1, default=float)

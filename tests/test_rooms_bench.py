@@ -97,3 +97,20 @@ def test_small_room_scene_end_to_end():
     assert set(r["peers"]) == set(rooms.PEERS) and all(len(v["errors"]) == 1 for v in r["peers"].values())
     row = rooms.summarise([r], speech=False)
     assert row["n_blocks"] == 10 and 0.0 <= row["auto"]["availability"] <= 1.0
+
+
+def test_chance_failure_of_an_exact_std_matches_its_closed_form():
+    """Two scenes a cell, one shared error per scene and angle: RMS z^2 is chi2(2) / 2 per angle, in
+    [0.25, 4] with probability e^-0.25 - e^-4 for each of the two angles."""
+    p_one = math.exp(-0.25) - math.exp(-4.0)
+    assert abs(rooms.chance_failure(2, draws=100_000) - (1.0 - p_one**2)) < 0.01
+    assert rooms.chance_failure(10, draws=100_000) < 0.05
+
+
+def test_std_honesty_table_of_one_cell():
+    lines = []
+    out = rooms.std_honesty(1, kinds=("white",), cells=[(0.2, 0.1, 2.0)], duration_s=1.0, log=lines.append)
+    (row,) = out["tables"]["white"]
+    assert row["n_located"] >= 5 and math.isfinite(row["rms_z_az"]) and math.isfinite(row["drr_db"])
+    assert row["honest"] == (0.5 <= row["rms_z_az"] <= 2 and 0.5 <= row["rms_z_el"] <= 2)
+    assert any("honest in" in s for s in lines)
