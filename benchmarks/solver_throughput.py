@@ -47,6 +47,17 @@ def _best_time(fn, repeat: int) -> float:
     return best
 
 
+def _best_times_in_turn(fns, repeat: int) -> list[float]:
+    """Best time of each of ``fns``, run in turn ``repeat`` times (A, B, A, B, ...)."""
+    best = [np.inf] * len(fns)
+    for _ in range(repeat):
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - t0)
+    return best
+
+
 def numpy_farfield(r: np.ndarray, pinv: np.ndarray, gram: np.ndarray):
     """Vectorised numpy version of the far-field LS solve, same outputs as the kernel (no flags).
 
@@ -120,20 +131,23 @@ def main(argv=None) -> int:
     m = args.lstsq_rows
     t = _best_time(lambda: lstsq_rows(r[:m], g.centred_m), 1)
     rates["numpy lstsq per row"] = m / t
+    into = {}
     for method in solver.METHODS:
-        rep = args.repeat if method != "exact" else 1
         for par, label in ((False, "1 thread"), (True, f"{numba.get_num_threads()} threads")):
-            t = _best_time(lambda method=method, par=par: solver.solve(r, g, method, parallel=par),
-                           rep)
-            rates[f"{method} ({label})"] = n / t
-    # the same into the arrays of an earlier solution (solve(..., out=)): no new pages to zero, as
-    # the copy above writes into an existing array
-    for method in ("simplex", "farfield"):
-        for par, label in ((False, "1 thread"), (True, f"{numba.get_num_threads()} threads")):
-            prev = solver.solve(r, g, method, parallel=par)
-            t = _best_time(lambda method=method, par=par, prev=prev: solver.solve(r, g, method, parallel=par,
-                                                                                   out=prev), args.repeat)
-            rates[f"{method} ({label}, out=)"] = n / t
+            fns = [lambda method=method, par=par: solver.solve(r, g, method, parallel=par)]
+            if method != "exact":
+                # the same into the arrays of an earlier solution (solve(..., out=)): no new pages to
+                # zero, as the copy above writes into an existing array; timed in turn with the public
+                # call, so that both see the same phases of a shared host
+                prev = solver.solve(r, g, method, parallel=par)
+                fns.append(lambda method=method, par=par, prev=prev: solver.solve(r, g, method, parallel=par,
+                                                                                   out=prev))
+            # every method repeated, exact too: one timing of it moved by 30 % between runs
+            times = _best_times_in_turn(fns, args.repeat)
+            rates[f"{method} ({label})"] = n / times[0]
+            if len(times) > 1:
+                into[f"{method} ({label}, out=)"] = n / times[1]
+    rates.update(into)
 
     # check the baseline agrees with the solver, so the comparison is like for like
     ref = numpy_farfield(r[:1000], prep.pinv, prep.gram)[0]
