@@ -210,27 +210,37 @@ def _read_rows(path: str, fmt: str) -> list[dict]:
     return pq.read_table(path).to_pylist()
 
 
-def _combine(paths: list[str], cpath: str, fmt: str) -> list[dict]:
+def _read_unit(path: str, fmt: str) -> tuple[bytes | None, list[dict]]:
+    """A results file as :func:`_combine` takes it: its bytes (JSON lines, ending with a newline; None
+    for Parquet) and its rows."""
+    if fmt != "jsonl":
+        return None, _read_rows(path, fmt)
+    with open(path, "rb") as fh:
+        data = fh.read()
+    if data and not data.endswith(b"\n"):
+        data += b"\n"
+    return data, _parse_jsonl(data)
+
+
+def _combine(paths: list[str], cpath: str, fmt: str, loaded: dict | None = None) -> list[dict]:
     """The rows of the results files ``paths`` in order, written whole to ``cpath`` as one table.
 
     JSON lines are joined as the bytes the workers wrote (each row a line of ``json.dumps``, which
     a parse and dump would give back unchanged): on 20 files of 300 rows this took the batch's
-    serial tail from 0.28 to 0.1 s, a twentieth of a two-worker run's wall time."""
+    serial tail from 0.28 to 0.1 s, a twentieth of a two-worker run's wall time. ``loaded``: the
+    files already read (:func:`_read_unit`, by path), as the batch reads each unit's results when it
+    comes in, while the workers run the others; the rest are read here."""
+    loaded = {} if loaded is None else loaded
     rows: list[dict] = []
-    if fmt != "jsonl":
-        for path in paths:
-            rows += _read_rows(path, fmt)
-        _write_rows(cpath, rows, fmt)
-        return rows
     chunks = []
     for path in paths:
-        with open(path, "rb") as fh:
-            data = fh.read()
-        if data and not data.endswith(b"\n"):
-            data += b"\n"
+        data, r = loaded[path] if path in loaded else _read_unit(path, fmt)
+        rows += r
         chunks.append(data)
-        rows += _parse_jsonl(data)
-    _write_whole(cpath, b"".join(chunks))
+    if fmt == "jsonl":
+        _write_whole(cpath, b"".join(chunks))  # type: ignore[arg-type]
+    else:
+        _write_rows(cpath, rows, fmt)
     return rows
 
 
@@ -565,6 +575,7 @@ def batch(
              "run_s": 0.0}
     t_start = time.perf_counter()
     client = cluster = None
+    loaded: dict[str, tuple[bytes | None, list[dict]]] = {}  # results read as their units came in
     startup = 0.0
     dashboard = None
     try:
@@ -578,7 +589,7 @@ def batch(
                           "skipped": skipped})
         t_run = time.perf_counter()
         _run(client, todo, options, out, fmt, span_s, lead, caps, seconds, state, save, progress,
-             len(files), hours_total, t_run)
+             len(files), hours_total, t_run, loaded)
     finally:
         if client is not None:
             client.close()
@@ -587,7 +598,7 @@ def batch(
         save()
     cpath = os.path.join(out, f"combined.{fmt}")
     rows = _combine([os.path.join(out, caps[p]["results"]) for p in files if caps[p]["state"] == "done"], cpath,
-                    fmt)
+                    fmt, loaded)
     if summary is not None:
         failed = [(p, caps[p].get("reason", "")) for p in files if caps[p]["state"] == "failed"]
         summary.update(files=len(files), done=sum(caps[p]["state"] == "done" for p in files), failed=failed,
@@ -600,8 +611,9 @@ def batch(
 
 def _run(client, todo: list[str], options: LocateOptions, out: str, fmt: str, span_s: float | None, lead: float,
          caps: dict, seconds: dict, state: dict, save: Callable[[], None], progress, n_files: int,
-         hours_total: float, t_run: float) -> None:
-    """Submit the units as Dask futures and write down each result as it comes (no queue of our own)."""
+         hours_total: float, t_run: float, loaded: dict | None = None) -> None:
+    """Submit the units as Dask futures and write down each result as it comes (no queue of our own).
+    ``loaded``: where each whole-file unit's results are read (:func:`_read_unit`) as it comes in."""
     if not todo:
         return
     from distributed import as_completed
@@ -660,6 +672,12 @@ def _run(client, todo: list[str], options: LocateOptions, out: str, fmt: str, sp
             c.update({k: v for k, v in res.items() if k in ("state", "reason", "results", "estimates", "mode",
                                                             "duration_s", "warnings")})
             finished = True
+            if loaded is not None and c["state"] == "done":
+                rpath = os.path.join(out, c["results"])
+                try:  # for the combined table, while the workers run the other units
+                    loaded[rpath] = _read_unit(rpath, fmt)
+                except (OSError, ValueError):
+                    pass  # read again (and any error raised) by _combine
         else:
             spans = c.setdefault("spans", {})
             if index == 0 and res["state"] == "done":

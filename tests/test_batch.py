@@ -110,6 +110,30 @@ def test_combine_joins_json_lines_files_whole(tmp_path):
     assert [json.loads(line) for line in lines if line.strip()] == rows
 
 
+@pytest.mark.parametrize("fmt", ["jsonl", "parquet"])
+def test_combine_takes_the_results_read_as_units_came_in(tmp_path, fmt):
+    """The batch reads each unit's results when it comes in (while the workers run the others): the
+    combined table is then the same as from the files, which are not read again."""
+    if fmt == "parquet":
+        pytest.importorskip("pyarrow")
+    from tetraloc.pipelines.batch import _combine, _read_unit, _write_rows
+
+    paths = []
+    for i, rows in enumerate([[{"x": 1.5, "s": "a"}, {"x": 2.0, "s": "b"}], [], [{"x": 0.1, "s": "c"}]]):
+        paths.append(str(tmp_path / f"u{i}.{fmt}"))
+        if rows or fmt == "jsonl":
+            _write_rows(paths[-1], rows, fmt)
+        else:
+            _write_rows(paths[-1], [{"x": 0.0, "s": "z"}], fmt)
+    want = _combine(paths, str(tmp_path / f"want.{fmt}"), fmt)
+    loaded = {p: _read_unit(p, fmt) for p in paths[:2]}
+    for p in paths[:2]:
+        os.unlink(p)  # taken from what was read
+    got = _combine(paths, str(tmp_path / f"got.{fmt}"), fmt, loaded)
+    assert got == want
+    assert (tmp_path / f"got.{fmt}").read_bytes() == (tmp_path / f"want.{fmt}").read_bytes()
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_a_unit_sets_the_workers_malloc_thresholds(tmp_path):
     """Dask starts a worker with MALLOC_TRIM_THRESHOLD_=65536, which also freezes glibc's mmap threshold at
