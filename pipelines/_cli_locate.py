@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, cast
 from tetraloc import solver
 
 from ._cli_medium import SPEED_OF_LIGHT_M_S, add_speed_options, resolve_speed
+from .core import shared
 from .files import locate_file
 from .radio import IQ_FORMATS, RadioCapture, is_sigmf_path, open_iq, open_sigmf
 from .locate import Estimate, LocateError, LocateOptions
@@ -341,8 +342,13 @@ def _sensor_names(n: int) -> str:
     return "abcdefghijklmnopqrstuvwxyz"[:n]
 
 
-def run_warnings(estimates: list[Estimate], speed_m_s: float) -> list[str]:
-    """What the rows say together that no single row says: clipping, a misfit of speed or array."""
+#: The share of located estimates flagged ``near_twin`` from which the run warns.
+NEAR_TWIN_WARN_SHARE = 0.25
+
+
+def run_warnings(estimates: list[Estimate], speed_m_s: float, aperture_m: float | None = None) -> list[str]:
+    """What the rows say together that no single row says: clipping, a misfit of speed or array, a
+    near source that fits as well as the far answer (``aperture_m``: the array's, for the ranges)."""
     out = []
     clipped: dict[int, float] = {}
     n_clip_rows = 0
@@ -371,6 +377,18 @@ def run_warnings(estimates: list[Estimate], speed_m_s: float) -> list[str]:
                         f"{speed_m_s / math.sqrt(med):.0f} m/s)")
         msg += "; check --speed-m-s, the array's size (--array) and its channel order (--channels)"
         out.append(msg)
+    twins = [e for e in ok if "near_twin" in e.flags]
+    if ok and len(twins) >= NEAR_TWIN_WARN_SHARE * len(ok):
+        where = ""
+        if aperture_m:
+            where = (f" ({shared.NEAR_TWIN_MIN_APERTURES * aperture_m:.2g}-"
+                     f"{shared.NEAR_CHECK_MIN_APERTURES * aperture_m:.2g} m away for this array)")
+        out.append(f"{len(twins)} of {len(ok)} located estimates are flagged near_twin: a source near the array"
+                   f"{where} fits their delays as well as the far one reported, and four sensors cannot tell the "
+                   "two apart; their std covers only the far answer. If the source may be that near (a room), give "
+                   "--max-range-m (the room's size), and the std covers the near answer too; with the speed of sound "
+                   "known, --method exact gives the near answer. If it is far, --min-range-m 50 (docs/method.md "
+                   "section 4.5)")
     return out
 
 
@@ -503,7 +521,7 @@ def _run_locate(args, source: str | RadioCapture, fs: float, n_channels: int, ra
     if ok:
         msg += "; " + capture_scale(estimates, args.speed_m_s, args.method, geometry.aperture_m).describe()
     print(msg, file=sys.stderr)
-    for w in [*summary.get("warnings", []), *run_warnings(estimates, args.speed_m_s)]:
+    for w in [*summary.get("warnings", []), *run_warnings(estimates, args.speed_m_s, geometry.aperture_m)]:
         print(f"tetraloc: warning: {w}", file=sys.stderr)
     if args.plot:
         plot_estimates(estimates, args.plot, title=f"{args.capture}")

@@ -195,6 +195,27 @@ def test_wrong_speed_is_said_in_the_summary(capsys):
     assert "near 34" in warn  # the delays point at about 343 m/s
 
 
+def test_a_near_twin_is_said_in_the_warnings(capsys, tmp_path):
+    """A far source from a direction where a near one (0.4-1 m from the 0.1 m array) fits as well:
+    the run warns, with the ranges and the options that decide; --min-range-m 50 silences it."""
+    import math
+
+    from tetraloc import solver
+    from tetraloc.pipelines.simulate import BandNoise, simulate_capture, write_capture
+
+    cap = simulate_capture(solver.regular_tetrahedron(0.1), 343.0, BandNoise(), azimuth=math.radians(117),
+                           elevation=0.0, duration_s=1.0, snr_db=20, seed=2)
+    p = str(tmp_path / "twin.wav")
+    write_capture(cap, p, subtype="FLOAT")
+    code, out, err = _run(capsys, "locate", p, *LOC, "--mode", "continuous")
+    assert code == 0
+    warn = [w for w in err.splitlines() if "near_twin" in w]
+    assert len(warn) == 1 and warn[0].startswith("tetraloc: warning: ")
+    assert "0.4-1 m away for this array" in warn[0] and "--max-range-m" in warn[0] and "--min-range-m 50" in warn[0]
+    code, out, err = _run(capsys, "locate", p, *LOC, "--mode", "continuous", "--min-range-m", "50")
+    assert code == 0 and "near_twin" not in err
+
+
 # -- formats -------------------------------------------------------------------------------
 def test_csv_and_jsonl_carry_the_same_numbers(capsys):
     _, js, _ = _run(capsys, "locate", AIR, *LOC, "--json")

@@ -142,6 +142,54 @@ def test_curvature_profile_floor_is_min_range(min_range_m, lo, hi):
     assert lo <= rms_z <= hi, f"RMS error/std {rms_z:.2f}"
 
 
+def test_a_near_twin_is_flagged_and_max_range_makes_the_std_cover_it():
+    """A 0.2 m array 1 m from white noise (5 apertures; RT60 0.8 s; one of the room bench's scenes,
+    benchmarks/results/rooms/std-honesty-10.txt): the far-field answer is 1.46 deg off with a std of
+    0.05 deg, as the peers are off, because a far source fits the delays about as well as the true
+    one; the exact check keeps the far field. Every such row is flagged near_twin. With the room's
+    size given (max_range_m) the std covers the near answer; with the exact method it is the answer."""
+    sc = rooms.scene(24006, 0.8, 0.2, 1.0, "white", duration_s=1.0)
+
+    def run(**kw):
+        core = BlockCore(LocateOptions(sc.geometry, 343.0, mode="continuous", **kw), sc.fs, 4, "continuous")
+        ok = [e for e in core.feed(sc.x) + core.flush() if e.status == "ok"]
+        assert len(ok) >= 9
+        err = np.array([rooms.angle_deg(e.azimuth_deg, e.elevation_deg, sc.azimuth_deg, sc.elevation_deg)
+                        for e in ok])
+        z = np.array([((e.azimuth_deg - sc.azimuth_deg + 180) % 360 - 180) / e.azimuth_std_deg for e in ok])
+        return ok, err, float(np.sqrt(np.mean(z**2)))
+
+    ok, err, z = run()
+    assert all("near_twin" in e.flags for e in ok) and 1.2 < np.median(err) < 1.7 and z > 10
+    ok, err, z = run(max_range_m=15.0)
+    assert not any("near_twin" in e.flags for e in ok) and all("near_field" in e.flags for e in ok)
+    assert 0.5 <= z <= 2.0
+    ok, err, z = run(method="exact", min_range_m=0.5, max_range_m=15.0)
+    assert np.median(err) < 0.2
+
+
+def test_a_far_source_with_a_near_twin_is_flagged_unless_known_far():
+    """Free field, 20 dB, a 0.1 m tetrahedron, from az 117 el 0, where a source 0.4-1 m away (4-10
+    apertures) fits a far source's delays as well: flagged near_twin (its std stays the noise's);
+    with min_range_m 50 no row is; from az 30 el 10 none is."""
+    from tetraloc.pipelines.simulate import BandNoise, simulate_capture
+
+    g = solver.regular_tetrahedron(0.1)
+
+    def twins(az, el, **kw):
+        cap = simulate_capture(g, 343.0, BandNoise(), azimuth=math.radians(az), elevation=math.radians(el),
+                               duration_s=1.0, snr_db=20, seed=2)
+        ok = [e for e in BlockCore(LocateOptions(g, 343.0, mode="continuous", **kw), 48000, 4,
+                                   "continuous").feed(cap.samples) if e.status == "ok"]
+        assert len(ok) >= 9
+        return sum("near_twin" in e.flags for e in ok), ok
+
+    n, ok = twins(117, 0)
+    assert n >= 5 and max(e.azimuth_std_deg for e in ok) < 0.05
+    assert twins(117, 0, min_range_m=50.0)[0] == 0
+    assert twins(30, 10)[0] == 0
+
+
 def test_door_slam_is_located_on_its_own_band_or_not_at_all():
     """A door slam (a thump below 200 Hz) in a room, auto mode (continuous): the band is the
     thump's (docs/method.md section 8.8), not the whole spectrum, where a 0.2 m array's

@@ -234,6 +234,11 @@ PROFILE_POINTS = 8
 #: The near-field check looks no nearer than this many apertures (nearer, four sensors admit spurious
 #: near solutions a few array sizes away for far sources; docs/method.md section 4.5).
 NEAR_CHECK_MIN_APERTURES = 10.0
+#: A far-field row whose exact check kept the far field while a near solution at least this many
+#: apertures away (and nearer than :data:`NEAR_CHECK_MIN_APERTURES`) fits about as well is flagged
+#: ``near_twin``: four sensors cannot tell the two apart, and its std covers only the far answer
+#: (docs/method.md section 4.5).
+NEAR_TWIN_MIN_APERTURES = 4.0
 
 
 def near_field(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s, method: str, far=None):
@@ -263,9 +268,26 @@ def near_field(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s, metho
     if far is None:
         return test
     d_az, d_el, birge = _curvature_profile(o, np.atleast_2d(d), g, sigma_s, far)
+    twin = _near_twin(o, g, test)
     if d.ndim == 1:
-        return NearCheck(test, float(d_az[0]), float(d_el[0]), float(birge[0]))
-    return NearCheck(test, d_az, d_el, birge)
+        return NearCheck(test, float(d_az[0]), float(d_el[0]), float(birge[0]), float(twin[0]))
+    return NearCheck(test, d_az, d_el, birge, twin)
+
+
+def _near_twin(o: LocateOptions, g, test) -> NDArray:
+    """Per row, the range (m) of the exact check's other solution where the check kept the far field
+    (``FARFIELD_FALLBACK``) while that near solution fits about as well (``AMBIGUOUS``) and lies between
+    :data:`NEAR_TWIN_MIN_APERTURES` and :data:`NEAR_CHECK_MIN_APERTURES` apertures (within the options'
+    range limits): closer than the curvature profile looks; NaN elsewhere."""
+    flags = np.atleast_1d(test.flags)
+    alt = np.atleast_1d(np.asarray(test.alt_range_m, dtype=np.float64))
+    lo = max(o.min_range_m, NEAR_TWIN_MIN_APERTURES * g.aperture_m)
+    hi = min(max(o.min_range_m, NEAR_CHECK_MIN_APERTURES * g.aperture_m), o.max_range_m)
+    kept_far = (flags & (solver.flags.AMBIGUOUS | solver.flags.FARFIELD_FALLBACK)) == (
+        solver.flags.AMBIGUOUS | solver.flags.FARFIELD_FALLBACK)
+    with np.errstate(invalid="ignore"):
+        twin = kept_far & (alt >= lo) & (alt < hi)
+    return np.where(twin, alt, np.nan)
 
 
 def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s, far) -> tuple[NDArray, NDArray, NDArray]:
@@ -314,13 +336,15 @@ class NearCheck:
     """:func:`near_field`'s answer: ``test`` the exact solve within the options' range limits
     (its near solution flags the row ``near_field``), the curvature profile's widest departures
     from the far-field direction (``d_az``, ``d_el``, radians), which widen the row's
-    uncertainty, and the far-field fit's Birge ratio ``sqrt(max(1, chi2))``, which scales its
-    noise std; arrays per row, or scalars for one row."""
+    uncertainty, the far-field fit's Birge ratio ``sqrt(max(1, chi2))``, which scales its
+    noise std, and ``twin_m``, the range of a near solution that fits as well (:func:`_near_twin`;
+    NaN: none), which flags the row ``near_twin``; arrays per row, or scalars for one row."""
 
     test: solver.Solution
     d_az: Any
     d_el: Any
     birge: Any
+    twin_m: Any = math.nan
 
 
 #: Flags set before the solve that :func:`fill_full` keeps.
@@ -353,7 +377,8 @@ def batch_rows(s, near=None):
         return rows, None
     if isinstance(near, NearCheck):
         test = _RowLists(near.test, ("ok", "flags", "azimuth", "elevation"))
-        return rows, NearCheck(test, _listed(near.d_az), _listed(near.d_el), _listed(near.birge))  # type: ignore[arg-type]
+        return rows, NearCheck(test, _listed(near.d_az), _listed(near.d_el), _listed(near.birge),  # type: ignore[arg-type]
+                               _listed(near.twin_m))
     return rows, _RowLists(near, ("ok", "flags", "azimuth", "elevation"))
 
 
@@ -399,6 +424,8 @@ def fill_full(est: Estimate, method: str, s, i: int | None, near=None) -> Estima
     if isinstance(near, NearCheck):  # curvature too weak for the test but above the noise
         d_az = max(abs(d_az), math.degrees(float(at(near.d_az))))
         d_el = max(abs(d_el), math.degrees(float(at(near.d_el))))
+        if math.isfinite(float(at(near.twin_m))):
+            est.flags = [*est.flags, "near_twin"]
     est.azimuth_std_deg = math.hypot(est.azimuth_std_deg, d_az)
     est.elevation_std_deg = math.hypot(est.elevation_std_deg, d_el)
     return est
