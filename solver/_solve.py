@@ -305,6 +305,10 @@ def _out_arrays(out: object, method: str, r: NDArray[np.float64], single: bool) 
         if np.may_share_memory(a, r):
             raise InputError(f"out.{name} overlaps range_diffs_m: the solve would overwrite its own input; "
                              "pass input and out in separate arrays")
+        for other, b in arrays.items():
+            if np.may_share_memory(a, b):
+                raise InputError(f"out.{name} and out.{other} share memory: each output needs its own array "
+                                 "(pass an out returned by solve())")
         arrays[name] = a
     return arrays
 
@@ -786,7 +790,10 @@ def range_from_height(
 
 
 def warmup() -> None:
-    """Compile every kernel (serial and parallel builds) now, so no later call waits for it."""
+    """Compile every kernel a four-sensor array uses (serial and parallel builds) now, so no later call
+    waits for it. The exact solver's build for other sensor counts compiles on its first use (18 s
+    serial, about a minute parallel, here): twice that in every first run was too much for the few
+    arrays that need it."""
     from .geometry import regular_tetrahedron
 
     g = regular_tetrahedron(0.5)
@@ -795,9 +802,5 @@ def warmup() -> None:
     for method in METHODS:
         for par in (False, True):
             solve(r, g, method, parallel=par)
-    # the exact solver's build for other sensor counts (the one above is built for four)
-    g5 = ArrayGeometry(np.vstack([g.positions_m, [0.0, 0.0, -0.3]]))
-    for par in (False, True):
-        solve(np.zeros((2, 5)) + [0.1, 0, 0, 0, 0], g5, "exact", parallel=par)
     for par in (False, True):
         solve_degraded(r[:, :3], g, (0, 1, 2), parallel=par)

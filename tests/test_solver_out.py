@@ -71,5 +71,7 @@ def test_out_is_refused_when_it_cannot_take_the_batch():
     overlap = dataclasses.replace(far, azimuth=buf[40 * 4 - 20: 40 * 5 - 20])
     with pytest.raises(InputError, match="out.azimuth overlaps range_diffs_m"):
         solve(rr, G, "farfield", out=overlap)
+    with pytest.raises(InputError, match="out.elevation and out.azimuth share memory"):
+        solve(r, G, "farfield", out=dataclasses.replace(far, elevation=far.azimuth))
     np.testing.assert_array_equal(far.direction, before)  # nothing was written on the way
     np.testing.assert_array_equal(rr, r)

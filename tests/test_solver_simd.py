@@ -75,12 +75,14 @@ def test_simd_kernels_match_row_kernels(method, up, parallel):
             np.testing.assert_allclose(big.face_elevation[fe], ref["face_elevation"][fe], rtol=0, atol=FACE_ABS)
 
 
-@pytest.mark.parametrize("parallel", [0, 1])
-def test_exact_build_for_four_sensors_matches_the_general_build(parallel):
+def test_exact_build_for_four_sensors_matches_the_general_build():
     """``exact4`` (the sensor count compiled in, its loops unrolled) against the build that reads
     the count from the rows, on near and far sources with and without a given noise: the same
     flags, NaN rows and choices of solution; values to round-off of the Gauss-Newton's stopping
-    point (its steps stop at a few ulps, which the order of the sums moves)."""
+    point (its steps stop at a few ulps, which the order of the sums moves). Serial builds only:
+    the parallel ones run the same source on chunks of rows, and the general one's parallel build
+    takes one to two minutes to compile for this test alone."""
+    parallel = 0
     from tetraloc.solver import _kernels as K
     from tetraloc.solver._solve import _prepared, _prepared_exact
 
