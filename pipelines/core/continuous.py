@@ -171,6 +171,9 @@ class ContinuousEstimator:
         ta = setup.o.tail_s
         self.tail_n = 0 if ta is None else int(round(ta * setup.fs))
         self._tail_history: list[tuple[int, float, tuple[float, float, float], float]] = []
+        #: the power of each window that reached the solver in this batch, by (start, length): taken
+        #: while its samples are in cache, for the tail test (the same value as taken there)
+        self._window_power: dict[tuple[int, int], float] = {}
         self.next_block = 0
         self.skipped_nonfinite = 0
         self._plans: dict = {}
@@ -377,7 +380,9 @@ class ContinuousEstimator:
                 continue
             ws = int(est.samples[0])
             y = _window_of(blk, ws)
-            power = float(dsp.block_energy(y, y.shape[0])[0]) / y.shape[0]  # summed over the channels
+            power = self._window_power.get((ws, y.shape[0]))
+            if power is None:
+                power = _window_power(y)
             az, el = math.radians(est.azimuth_deg), math.radians(est.elevation_deg)
             u = (math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el))
             sd = math.radians(math.hypot((est.azimuth_std_deg or 0.0) * math.cos(el), est.elevation_std_deg or 0.0))
@@ -395,6 +400,7 @@ class ContinuousEstimator:
                         break
             if est.status == "ok":
                 self._tail_history.append((end, power, u, sd))
+        self._window_power.clear()
 
     @staticmethod
     def _tail(est: Estimate, db: float, dt_s: float, sep_deg: float) -> None:
@@ -627,6 +633,8 @@ class ContinuousEstimator:
             fused = dsp.fuse_pair_delays(d)
             delays, residual = fused.delays_s, float(fused.residual_rms_s)
         sigma = gcc_channel_sigma_s(pk, n, band, fs, residual, weighting)
+        if self.tail_n:
+            self._window_power[(start, n)] = _window_power(x)
         spec = None
         if self.sphere is not None:
             spec = plan.cross_spectra(y * plan.taper[:, None] if s.o.limiter else yt, band)
@@ -802,6 +810,11 @@ def _fuse(pair_delays_s: NDArray) -> tuple[NDArray, float]:
         return dsp.fuse_complete_pairs(pair_delays_s)
     fused = dsp.fuse_pair_delays(pair_delays_s)
     return fused.delays_s, float(fused.residual_rms_s)
+
+
+def _window_power(y: NDArray) -> float:
+    """A window's mean power per sample, summed over the channels (each about its own mean)."""
+    return float(dsp.block_energy(y, y.shape[0])[0]) / y.shape[0]
 
 
 def _window_of(blk: tuple, start: int) -> NDArray:

@@ -568,7 +568,7 @@ class SphereRefiner:
         u0 = solver.direction_vector(math.radians(est.azimuth_deg), math.radians(est.elevation_deg))
         fit = solver.refine_direction(spectra.matrices, None, self.model(use, spectra.freqs_hz), None, u0,
                                       independence=spectra.independence)
-        flags = [f for f in est.flags if f not in ("near_field", "inconsistent")]
+        flags = [f for f in est.flags if f not in ("near_field", "near_twin", "inconsistent")]
         if not (np.all(np.isfinite(fit.direction)) and math.isfinite(fit.azimuth_std)
                 and math.isfinite(fit.consistency)):
             est.flags = [*flags, "sphere_fit_failed"]
