@@ -292,7 +292,7 @@ def _out_arrays(out: object, method: str, r: NDArray[np.float64], single: bool) 
         raise InputError(f"out holds a {out.method!r} solution and cannot take the outputs of method {method!r}: "
                          f"pass an out solved with method={method!r}")
     n = r.shape[0]
-    arrays = {}
+    arrays: dict[str, NDArray] = {}
     for name, (tail, dtype) in _WRITTEN[method].items():
         a = getattr(out, name)
         if not (isinstance(a, np.ndarray) and a.shape == (n, *tail) and a.dtype == dtype
