@@ -212,6 +212,17 @@ def _pick(kernels, nrows: int, parallel: bool | None):
     return kernels[1] if use else kernels[0]
 
 
+#: The outputs each method's kernel writes, every one for every row (so new ones need no initial
+#: values, and ``solve(..., out=)`` may pass used ones): name -> (trailing shape, dtype).
+_WRITTEN: dict[str, dict[str, tuple[tuple[int, ...], type]]] = {
+    "farfield": {"direction": ((3,), np.float64), "azimuth": ((), np.float64), "elevation": ((), np.float64),
+                 "consistency": ((), np.float64), "flags": ((), np.uint16)},
+}
+_WRITTEN["simplex"] = {**_WRITTEN["farfield"], "up_vertex": ((), np.int8), "face_elevation": ((), np.float64)}
+_WRITTEN["exact"] = {**_WRITTEN["farfield"], "range_m": ((), np.float64), "alt_direction": ((3,), np.float64),
+                     "alt_range_m": ((), np.float64)}
+
+
 def _run(
     r: NDArray[np.float64],
     geometry: ArrayGeometry,
@@ -232,18 +243,8 @@ def _run(
     up_none, nan_rows, nan_dirs = _absent(n)
     out: dict[str, NDArray] = dict(up_vertex=up_none, face_elevation=nan_rows, range_m=nan_rows,
                                    alt_direction=nan_dirs, alt_range_m=nan_rows)
-    if into is not None:
-        out.update(into)
-    else:
-        out.update(direction=np.empty((n, 3)), azimuth=np.empty(n), elevation=np.empty(n),
-                   consistency=np.empty(n), flags=np.zeros(n, dtype=np.uint16))
-        if method == "simplex":
-            out["up_vertex"] = np.full(n, -1, dtype=np.int8)
-            out["face_elevation"] = np.empty(n)
-        elif method == "exact":
-            out["range_m"] = np.empty(n)
-            out["alt_direction"] = np.empty((n, 3))
-            out["alt_range_m"] = np.empty(n)
+    out.update(into if into is not None else
+               {name: np.empty((n, *tail), dtype=dtype) for name, (tail, dtype) in _WRITTEN[method].items()})
     if n == 0:
         return out
     simd = m == 4 and n >= SIMD_MIN_ROWS
@@ -269,16 +270,6 @@ def _run(
             out["alt_direction"], out["alt_range_m"],
         )
     return out
-
-
-#: The outputs each method's kernel writes (for ``solve(..., out=)``): name -> (trailing shape, dtype).
-_WRITTEN: dict[str, dict[str, tuple[tuple[int, ...], type]]] = {
-    "farfield": {"direction": ((3,), np.float64), "azimuth": ((), np.float64), "elevation": ((), np.float64),
-                 "consistency": ((), np.float64), "flags": ((), np.uint16)},
-}
-_WRITTEN["simplex"] = {**_WRITTEN["farfield"], "up_vertex": ((), np.int8), "face_elevation": ((), np.float64)}
-_WRITTEN["exact"] = {**_WRITTEN["farfield"], "range_m": ((), np.float64), "alt_direction": ((3,), np.float64),
-                     "alt_range_m": ((), np.float64)}
 
 
 def _out_arrays(out: object, method: str, r: NDArray[np.float64], single: bool) -> dict[str, NDArray]:
