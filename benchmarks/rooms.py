@@ -648,6 +648,11 @@ def impulsive(seeds, cells, duration_s, fs=FS):
     return out
 
 
+#: The cells (RT60 s, edge m, distance m) of the full run, and of ``--quick``.
+CELLS = [(rt, e, d) for rt in RT60_S for e in EDGE_M for d in DIST_M]
+QUICK_CELLS = [(0.2, 0.1, 1.0), (0.4, 0.2, 2.0), (0.8, 0.1, 2.0), (0.8, 0.05, 4.0)]
+
+
 #: An honest std fails the per-cell test (RMS error/std within 0.5-2 on azimuth and on elevation)
 #: by chance in this fraction of cells where each scene's blocks share one error (a room's
 #: reflections and the curvature bias are the scene's, not the block's): RMS z^2 is then the mean of
@@ -667,14 +672,14 @@ def std_honesty(n_scenes=10, kinds=SOURCES, cells=None, duration_s=3.0, log=prin
     RMS error/std of azimuth and elevation over every located evaluated block of the cell's scenes
     (seeds as :func:`run`'s, which uses the first two). Per scene the blocks share most of their
     error, so a cell's figure is worth about ``n_scenes`` draws per angle (:func:`chance_failure`)."""
-    cells = cells or [(rt, e, d) for rt in RT60_S for e in EDGE_M for d in DIST_M]
+    cells = cells or CELLS
     t_start = time.perf_counter()
     out = {"n_scenes": n_scenes, "duration_s": duration_s, "chance_failure": chance_failure(n_scenes),
            "chance_failure_2_scenes": chance_failure(2), "tables": {}}
     for kind in kinds:
         rows = []
         for rt, edge, dist in cells:
-            ci = RT60_S.index(rt) * 9 + EDGE_M.index(edge) * 3 + DIST_M.index(dist)
+            ci = CELLS.index((rt, edge, dist))  # the full run's cell index, as its seeds use
             za, ze, drr = [], [], []
             for s in range(n_scenes):
                 sc = scene(1000 * ci + s, rt, edge, dist, kind, duration_s=duration_s)
@@ -704,10 +709,10 @@ def std_honesty(n_scenes=10, kinds=SOURCES, cells=None, duration_s=3.0, log=prin
 
 def run(quick=False, log=print):
     if quick:
-        cells = [(0.2, 0.1, 1.0), (0.4, 0.2, 2.0), (0.8, 0.1, 2.0), (0.8, 0.05, 4.0)]
+        cells = QUICK_CELLS
         n_scenes, duration_s, peer_blocks, grid_deg = 1, 2.0, 5, 4.0
     else:
-        cells = [(rt, e, d) for rt in RT60_S for e in EDGE_M for d in DIST_M]
+        cells = CELLS
         n_scenes, duration_s, peer_blocks, grid_deg = 2, 3.0, 8, 4.0
     t_start = time.perf_counter()
     # compile (or load from numba's cache) tetraloc's kernels before anything runs
@@ -752,8 +757,8 @@ def main(argv=None):
     a = ap.parse_args(argv)
     log = lambda s: print(s, flush=True)  # noqa: E731
     if a.std_scenes:
-        cells = [(0.2, 0.1, 1.0), (0.4, 0.2, 2.0), (0.8, 0.1, 2.0), (0.8, 0.05, 4.0)] if a.quick else None
-        out = std_honesty(a.std_scenes, cells=cells, duration_s=2.0 if a.quick else 3.0, log=log)
+        out = std_honesty(a.std_scenes, cells=QUICK_CELLS if a.quick else None,
+                          duration_s=2.0 if a.quick else 3.0, log=log)
     else:
         out = run(a.quick, log=log)
     if a.json:
