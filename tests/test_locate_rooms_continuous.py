@@ -121,12 +121,14 @@ def test_std_scales_with_how_badly_the_delays_fit_a_plane_wave():
     assert 0.5 <= rms_z <= 2.5, f"RMS error/std {rms_z:.2f}"
 
 
-@pytest.mark.parametrize("min_range_m, lo, hi", [(0.0, 0.1, 0.5), (50.0, 0.6, 2.0)])
+@pytest.mark.parametrize("min_range_m, lo, hi", [(0.0, 0.02, 0.5), (50.0, 0.6, 2.0)])
 def test_curvature_profile_floor_is_min_range(min_range_m, lo, hi):
     """A plane wave in free field from a direction (az 117, el 0) where a 0.1 m tetrahedron's
     curvature is almost all tilt: with no range known, a source 1 m away (ten apertures) 0.5 deg
-    off fits as well, so the std covers it and RMS error/std falls well below 1; with
-    ``min_range_m`` 50 (the source is known to be far) the std is the noise's again."""
+    off fits as well, so the std covers it and RMS error/std falls well below 1 (0.14 when only
+    fits within one unit of chi-squared counted, 0.06 with the weight up to four units: the stds
+    0.1-0.3 -> 0.3-0.7 deg, about the near answer's 0.5); with ``min_range_m`` 50 (the source is
+    known to be far) the std is the noise's again."""
     from tetraloc.pipelines.simulate import BandNoise, simulate_capture
 
     g = solver.regular_tetrahedron(0.1)
@@ -140,6 +142,47 @@ def test_curvature_profile_floor_is_min_range(min_range_m, lo, hi):
                   for e in ok])
     rms_z = float(np.sqrt(np.mean(z**2)))
     assert lo <= rms_z <= hi, f"RMS error/std {rms_z:.2f}"
+
+
+def test_curvature_profile_weight_has_no_edge():
+    """A profile fit just past one unit of chi-squared of the best no longer drops its whole
+    departure from the std: the departure is weighted, 1 up to PROFILE_FULL_CHI2 and 0 from
+    PROFILE_NONE_CHI2 (docs/method.md section 4.5). Before, a fused row of a room scene (pink noise
+    2 m from a 0.2 m array) whose 2 m profile fit was at 1.06 units got a std of 0.014 deg where its
+    neighbours, at 0.94-0.78 units, got 0.525, for an error of 0.54: RMS error/std 6.9 over the
+    scene (benchmarks/results/rooms/std-honesty-10.txt)."""
+    from tetraloc.pipelines.core import shared
+
+    g = solver.regular_tetrahedron(0.2)
+    o = LocateOptions(g, 343.0, mode="continuous")
+    u = solver.direction_vector(math.radians(-175.0), math.radians(-50.0))
+    r = solver.far_field_range_differences(u, g)[None, :]  # a plane wave: the far field fits exactly
+    far = solver.solve(r, g, "farfield")
+    floor = shared.NEAR_CHECK_MIN_APERTURES * g.aperture_m
+    _, rss = solver.fixed_range_fits(r, g, [floor], far.direction)
+    sigma_edge = math.sqrt(float(rss[0, 0])) / 343.0  # the floor's fit (the widest departure) at 1 unit
+
+    def d_az(dchi2_floor):
+        return float(shared._curvature_profile(o, r / 343.0, g, sigma_edge / math.sqrt(dchi2_floor), far)[0][0])
+
+    inside, outside = d_az(0.999), d_az(1.001)
+    assert inside > 0 and abs(outside - inside) <= 0.01 * inside, (inside, outside)
+    assert d_az(0.5) == pytest.approx(inside, rel=1e-2)  # within one unit: the departure in full
+    # far past the 95 % interval every fixed-range fit is ruled out: the far field's own std alone
+    assert d_az(1e3) == 0.0
+    # between, the departure falls with the fits' weights, never above the full one
+    mid = d_az(2.5)
+    assert 0.0 < mid < inside
+
+
+def test_a_fused_row_at_the_profiles_edge_keeps_its_std():
+    """The room scene of the test above, end to end: every row's error within its std's reach."""
+    sc = rooms.scene(7002, 0.2, 0.2, 2.0, "pink", duration_s=3.0)
+    ok, err, z = _errors_and_z(_run(sc), sc)
+    assert len(ok) >= 28 and np.median(err) > 0.5  # the curvature bias is there, and so is the std
+    assert float(np.max(np.abs(z))) < 3.0, f"largest |error/std| {np.max(np.abs(z)):.1f}"
+    rms_z = float(np.sqrt(np.mean(z**2)))
+    assert 0.5 <= rms_z <= 2.0, f"RMS error/std {rms_z:.2f}"
 
 
 def test_a_near_twin_is_flagged_and_max_range_makes_the_std_cover_it():

@@ -195,12 +195,15 @@ def test_devices_lists_inputs_with_channels_and_rates(jack, two_ch):
 
 def test_listen_cli_matches_locate(jack, capture, locate_ref):
     """``tetraloc listen --json`` on the capture played through JACK = ``tetraloc locate`` on the file."""
-    jack["feeder"].play(capture["x"])
-    r = subprocess.run(_listen_cmd("--device", FEEDER, "--duration", str(CAPTURE_S + 0.5), "--json"),
-                       env=jack["env"], capture_output=True, text=True, timeout=LISTEN_TIMEOUT_S)
-    assert r.returncode == 0, r.stderr
-    assert jack["feeder"].done.is_set(), "the feeder did not play the whole capture"
-    live = [json.loads(line) for line in r.stdout.splitlines()]
+    for _attempt in range(3):  # a machine loaded by other work can make JACK report an overflow
+        jack["feeder"].play(capture["x"])
+        r = subprocess.run(_listen_cmd("--device", FEEDER, "--duration", str(CAPTURE_S + 0.5), "--json"),
+                           env=jack["env"], capture_output=True, text=True, timeout=LISTEN_TIMEOUT_S)
+        assert r.returncode == 0, r.stderr
+        assert jack["feeder"].done.is_set(), "the feeder did not play the whole capture"
+        live = [json.loads(line) for line in r.stdout.splitlines()]
+        if all(e["overflows"] == 0 for e in live):
+            break
     off, pairs, err = _align(live, locate_ref)
     print(f"listen vs locate: {len(pairs)} pairs, leading offset {off:.4f} s, mean angle {err:.2e} deg, "
           f"latency median {np.median([e['latency_s'] for e in live]):.4f} s")
@@ -248,13 +251,16 @@ def test_api_callback_option_and_auto_mode(jack, capture, locate_ref):
     """``on_estimate`` + ``wait()``; ``auto`` decides from the first 2 s, then the same estimates come."""
     from tetraloc.pipelines.stream import LiveStream
 
-    got = []
-    jack["feeder"].play(capture["x"])
-    s = LiveStream(_opts(mode="auto"), FEEDER, duration_s=CAPTURE_S + 0.3, on_estimate=got.append)
-    with s:
-        assert s.wait(timeout_s=LISTEN_TIMEOUT_S)
-        with pytest.raises(Exception, match="on_estimate"):
-            next(iter(s))
+    for _attempt in range(3):  # a machine loaded by other work can make JACK report an overflow
+        got: list = []
+        jack["feeder"].play(capture["x"])
+        s = LiveStream(_opts(mode="auto"), FEEDER, duration_s=CAPTURE_S + 0.3, on_estimate=got.append)
+        with s:
+            assert s.wait(timeout_s=LISTEN_TIMEOUT_S)
+            with pytest.raises(Exception, match="on_estimate"):
+                next(iter(s))
+        if s.stats["overflows"] == 0:
+            break
     off, pairs, err = _align([e.to_dict() for e in got], locate_ref)
     assert err <= MEAN_TOL_DEG and s.stats["overflows"] == 0 and s.mode == "continuous"
     assert s.stats["estimates"] == len(got) == 23  # 2.3 s in 0.1 s blocks

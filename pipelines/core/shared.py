@@ -231,6 +231,12 @@ def solve_full(setup: CoreSetup, delays_s: NDArray, use: NDArray, sigma_s):
 
 #: Fixed ranges of the curvature profile, evenly spaced in inverse range (docs/method.md section 4.5).
 PROFILE_POINTS = 8
+#: A profile fit within this much chi-squared of the best counts in full (the 68 % interval of one
+#: parameter), one this far or more not at all (95 %), and one between with a weight falling linearly:
+#: a fit just past the interval's edge no longer drops its whole departure from the std
+#: (docs/method.md section 4.5).
+PROFILE_FULL_CHI2 = 1.0
+PROFILE_NONE_CHI2 = 4.0
 #: The near-field check looks no nearer than this many apertures (nearer, four sensors admit spurious
 #: near solutions a few array sizes away for far sources; docs/method.md section 4.5).
 NEAR_CHECK_MIN_APERTURES = 10.0
@@ -293,9 +299,11 @@ def _near_twin(o: LocateOptions, g, test) -> NDArray:
 def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s, far) -> tuple[NDArray, NDArray, NDArray]:
     """Per row, how far (azimuth and elevation apart, radians) from the far-field direction the
     exact model's fits lie at fixed ranges from :data:`NEAR_CHECK_MIN_APERTURES` apertures out
-    to the far field that fit the delays within one unit of chi-squared of the best (a profile
-    likelihood over the curvature; docs/method.md section 4.5; 0 where none does); and the
-    Birge ratio ``sqrt(max(1, chi2))`` of the far-field fit (one degree of freedom; section 7.3)."""
+    to the far field that fit the delays about as well as the best (a profile likelihood over the
+    curvature; docs/method.md section 4.5; 0 where none does): the largest departure, each weighted
+    by how well its fit does (1 within :data:`PROFILE_FULL_CHI2` of the best chi-squared, 0 from
+    :data:`PROFILE_NONE_CHI2`, linear between); and the Birge ratio ``sqrt(max(1, chi2))`` of the
+    far-field fit (one degree of freedom; section 7.3)."""
     n = d.shape[0]
     c = o.speed_m_s
     sig = np.broadcast_to(np.asarray(sigma_s, dtype=np.float64), (n,))
@@ -324,10 +332,12 @@ def _curvature_profile(o: LocateOptions, d: NDArray, g, sigma_s, far) -> tuple[N
         az = np.arctan2(u[:, :, 1], u[:, :, 0])
         el = np.arcsin(np.clip(u[:, :, 2], -1.0, 1.0))
         best = np.minimum(best, np.min(x2, axis=1))
-        keep = ok_far[:, None] & (x2 <= best[:, None] + 1.0)
-        d_az = np.maximum(d_az, np.max(np.where(
-            keep, np.abs((az - az_far[:, None] + np.pi) % (2 * np.pi) - np.pi), 0.0), axis=1))
-        d_el = np.maximum(d_el, np.max(np.where(keep, np.abs(el - el_far[:, None]), 0.0), axis=1))
+        with np.errstate(invalid="ignore"):  # inf - inf where no fit is finite: weight 0
+            w = np.clip((PROFILE_NONE_CHI2 - (x2 - best[:, None])) / (PROFILE_NONE_CHI2 - PROFILE_FULL_CHI2),
+                        0.0, 1.0)
+        w = np.where(ok_far[:, None] & np.isfinite(x2), w, 0.0)
+        d_az = np.max(np.where(w > 0, w * np.abs((az - az_far[:, None] + np.pi) % (2 * np.pi) - np.pi), 0.0), axis=1)
+        d_el = np.max(np.where(w > 0, w * np.abs(el - el_far[:, None]), 0.0), axis=1)
     return d_az, d_el, np.sqrt(np.maximum(1.0, np.where(ok_far, chi_far, 1.0)))
 
 
