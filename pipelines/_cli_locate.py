@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import math
 import re
+import statistics
 import sys
 from typing import TYPE_CHECKING, cast
 
@@ -344,6 +345,9 @@ def _sensor_names(n: int) -> str:
 
 #: The share of located estimates flagged ``near_twin`` from which the run warns.
 NEAR_TWIN_WARN_SHARE = 0.25
+#: The share of located estimates flagged ``near_field`` from which the run warns (as the summary's
+#: capture scale names a near source from half of them).
+NEAR_FIELD_WARN_SHARE = 0.5
 
 
 def run_warnings(estimates: list[Estimate], speed_m_s: float, aperture_m: float | None = None) -> list[str]:
@@ -377,6 +381,18 @@ def run_warnings(estimates: list[Estimate], speed_m_s: float, aperture_m: float 
                         f"{speed_m_s / math.sqrt(med):.0f} m/s)")
         msg += "; check --speed-m-s, the array's size (--array) and its channel order (--channels)"
         out.append(msg)
+    near = [e for e in ok if "near_field" in e.flags and e.near_check_shift_deg is not None]
+    # delays that fit no direction (the warning above) are a wrong speed or array, not a near source
+    if ok and len(near) >= NEAR_FIELD_WARN_SHARE * len(ok) and not 2 * len(bad) > len(ok):
+        shift = statistics.median(e.near_check_shift_deg for e in near)
+        ranges = [e.near_check_range_m for e in near if e.near_check_range_m is not None]
+        where = (f" about {statistics.median(ranges):.2g} m away (the exact check's median)" if ranges
+                 else " near the array")
+        out.append(f"{len(near)} of {len(ok)} located estimates are flagged near_field: their delays curve as a source"
+                   f"{where} makes them. Either the source is that near, and the far-field directions reported carry "
+                   f"its wavefront's curvature, a median {shift:.2g} deg (their std includes it): with the speed of "
+                   "sound known, --method exact gives the near answer and its range; or --speed-m-s is off, which "
+                   "makes a far source look near (the capture scale in the summary; docs/method.md section 4.5)")
     twins = [e for e in ok if "near_twin" in e.flags]
     if ok and len(twins) >= NEAR_TWIN_WARN_SHARE * len(ok):
         where = ""

@@ -216,6 +216,32 @@ def test_a_near_twin_is_said_in_the_warnings(capsys, tmp_path):
     assert code == 0 and "near_twin" not in err
 
 
+def test_a_near_source_is_said_in_the_warnings(capsys):
+    """The default far-field solve of a source 1 m from a 0.5 m array carries its curvature: the run
+    warns with the exact check's range and the directions' departure, which are the exact solver's
+    (the same rows with --method exact), and names --method exact; with it, no such warning."""
+    from tetraloc import solver
+    from tetraloc.pipelines import LocateOptions, locate_file
+
+    near = str(ROOT / "data" / "near_source.flac")
+    args = ["--array", "tetra:0.5", "--speed-m-s", "343", "--no-progress"]
+    code, out, err = _run(capsys, "locate", near, *args)
+    warn = [w for w in err.splitlines() if "flagged near_field:" in w]
+    assert code == 0 and len(warn) == 1 and warn[0].startswith("tetraloc: warning: 5 of 5 located")
+    assert "about 1 m away" in warn[0] and "--method exact" in warn[0] and "--speed-m-s is off" in warn[0]
+    g = solver.regular_tetrahedron(0.5)
+    far = list(locate_file(near, LocateOptions(geometry=g, speed_m_s=343.0, mode="continuous")))
+    exact = list(locate_file(near, LocateOptions(geometry=g, speed_m_s=343.0, mode="continuous", method="exact")))
+    for f, x in zip(far, exact, strict=True):
+        assert "near_field" in f.flags and abs(f.near_check_range_m - x.range_m) < 1e-9
+        u, v = (solver.direction_vector(np.radians(e.azimuth_deg), np.radians(e.elevation_deg)) for e in (f, x))
+        shift = np.degrees(np.arccos(np.clip(u @ v, -1.0, 1.0)))  # a few degrees: arccos is exact enough
+        assert 2.0 < f.near_check_shift_deg < 5.0 and abs(f.near_check_shift_deg - shift) < 1e-6
+        assert abs(x.range_m - 1.0) < 0.01 and f.azimuth_std_deg > f.near_check_shift_deg / 2
+    code, out, err = _run(capsys, "locate", near, *args, "--method", "exact")
+    assert code == 0 and "near_field" not in err
+
+
 # -- formats -------------------------------------------------------------------------------
 def test_csv_and_jsonl_carry_the_same_numbers(capsys):
     _, js, _ = _run(capsys, "locate", AIR, *LOC, "--json")

@@ -268,6 +268,11 @@ class Estimate:
     #: statistic over a run's estimates counts ``n / blocks_fused`` independent ones. Not in
     #: :meth:`to_dict`.
     blocks_fused: int = field(default=1, compare=False)
+    #: For a far-field row flagged ``near_field``: the exact check's range (m) and how far its
+    #: direction lies from the row's (degrees), which the row's std includes; None otherwise.
+    #: What a run's warning about a near source reports. Not in :meth:`to_dict`.
+    near_check_range_m: float | None = field(default=None, compare=False)
+    near_check_shift_deg: float | None = field(default=None, compare=False)
 
     def to_dict(self) -> dict:
         d = {

@@ -386,10 +386,10 @@ def batch_rows(s, near=None):
     if near is None:
         return rows, None
     if isinstance(near, NearCheck):
-        test = _RowLists(near.test, ("ok", "flags", "azimuth", "elevation"))
+        test = _RowLists(near.test, ("ok", "flags", "azimuth", "elevation", "range_m"))
         return rows, NearCheck(test, _listed(near.d_az), _listed(near.d_el), _listed(near.birge),  # type: ignore[arg-type]
                                _listed(near.twin_m))
-    return rows, _RowLists(near, ("ok", "flags", "azimuth", "elevation"))
+    return rows, _RowLists(near, ("ok", "flags", "azimuth", "elevation", "range_m"))
 
 
 def fill_full(est: Estimate, method: str, s, i: int | None, near=None) -> Estimate:
@@ -431,6 +431,10 @@ def fill_full(est: Estimate, method: str, s, i: int | None, near=None) -> Estima
         d_el = math.degrees(float(at(test.elevation))) - est.elevation_deg
         if d_az or d_el:
             est.flags = [*flags, "near_field"]
+            est.near_check_range_m = num(at(test.range_m))
+            est.near_check_shift_deg = _angle_between_deg(est.azimuth_deg, est.elevation_deg,
+                                                          math.degrees(float(at(test.azimuth))),
+                                                          math.degrees(float(at(test.elevation))))
     if isinstance(near, NearCheck):  # curvature too weak for the test but above the noise
         d_az = max(abs(d_az), math.degrees(float(at(near.d_az))))
         d_el = max(abs(d_el), math.degrees(float(at(near.d_el))))
@@ -439,6 +443,15 @@ def fill_full(est: Estimate, method: str, s, i: int | None, near=None) -> Estima
     est.azimuth_std_deg = math.hypot(est.azimuth_std_deg, d_az)
     est.elevation_std_deg = math.hypot(est.elevation_std_deg, d_el)
     return est
+
+
+def _angle_between_deg(az1: float, el1: float, az2: float, el2: float) -> float:
+    """The angle between two directions (azimuth, elevation in degrees; docs/conventions.md), degrees."""
+    a1, e1, a2, e2 = (math.radians(v) for v in (az1, el1, az2, el2))
+    u = (math.cos(e1) * math.cos(a1), math.cos(e1) * math.sin(a1), math.sin(e1))
+    v = (math.cos(e2) * math.cos(a2), math.cos(e2) * math.sin(a2), math.sin(e2))
+    cross = math.hypot(u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+    return math.degrees(math.atan2(cross, u[0] * v[0] + u[1] * v[1] + u[2] * v[2]))
 
 
 def fill_height_range(estimates: list[Estimate], height_m: float | None) -> list[Estimate]:
