@@ -480,6 +480,41 @@ def test_fusion_lets_go_of_a_source_that_jumps():
     assert np.all(np.abs(az[10:] - 140.0) < 1.0), az[10:]
     assert "fused" not in est[10].flags and all("fused" in e.flags for e in est[11:])
     assert [e.blocks_fused for e in est[10:15]] == [1, 2, 3, 4, 5]
+    # the first block of the new direction agrees with none before it: one block cannot tell a new
+    # source from a wrong peak, so its std covers the old direction (section 8.15); the next fuse
+    assert "unconfirmed" in est[10].flags and est[10].azimuth_std_deg > 35.0
+    assert not any("unconfirmed" in e.flags for e in est[:10] + est[11:])
+    assert all(e.azimuth_std_deg < 2.0 for e in est[:10] + est[11:])
+
+
+def test_a_lone_block_far_from_the_fused_ones_says_it_is_unconfirmed():
+    """One block from another direction amid a steady source's (a wrong peak, a reflection that won
+    one block): flagged ``unconfirmed``, its std widened to cover the fused direction before it, so its
+    error / std is below 1 where it would be tens; the blocks after it fuse with the earlier ones.
+    In a room (the bench's speech-like source, RT60 0.8 s, 0.05 m array 2 m away, DRR -6 dB) such a
+    block is 49 deg off in azimuth with a std of 1.8 deg (error / std 27); flagged, its std is 49 deg."""
+    g, a = _steady(seed=5, snr_db=10, azimuth_deg=100.0, duration_s=1.0)
+    _, b = _steady(seed=6, snr_db=10, azimuth_deg=160.0, duration_s=0.1)
+    _, c = _steady(seed=7, snr_db=10, azimuth_deg=100.0, duration_s=0.5)
+    est = _blocks(g, np.concatenate([a, b, c]))
+    assert len(est) == 16 and all(e.status == "ok" for e in est)
+    lone = est[10]
+    assert abs(lone.azimuth_deg - 160.0) < 1.0 and lone.flags == ["unconfirmed"]
+    assert 0.5 < 60.0 / lone.azimuth_std_deg < 1.05  # the std: hypot(its own, 60 deg of azimuth)
+    assert all("fused" in e.flags and "unconfirmed" not in e.flags for e in est[11:])
+    assert all(abs(e.azimuth_deg - 100.0) < 1.0 and e.azimuth_std_deg < 2.0 for e in est[11:])
+    assert est[11].blocks_fused == 4  # the blocks of a within 0.5 s (three) and itself; not the lone one
+    # without fusion there is nothing to confirm against: no flag
+    assert not any("unconfirmed" in e.flags for e in _blocks(g, np.concatenate([a, b, c]), fuse_s=None))
+
+    cell = (0.8, 0.05, 2.0)
+    sc = rooms.scene(1000 * rooms.CELLS.index(cell) + 5, *cell, "speechlike", duration_s=3.0)  # the bench's
+    est = _located(sc.x[:int(1.2 * sc.fs)], sc.geometry, sc.fs)  # its first 1.2 s (the core is causal)
+    ok = [e for e in est if e.status == "ok"]
+    err = [rooms._wrap(e.azimuth_deg - sc.azimuth_deg) for e in ok]
+    bad = [(e, d) for e, d in zip(ok, err, strict=True) if abs(d) > 10.0]
+    assert len(bad) == 1 and bad[0][0].flags == ["unconfirmed"], [(e.time_s, d, e.flags) for e, d in bad]
+    assert abs(bad[0][1]) > 40.0 and abs(bad[0][1]) / bad[0][0].azimuth_std_deg < 1.2
 
 
 def test_fusion_is_off_with_integration_and_checked():

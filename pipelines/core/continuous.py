@@ -27,6 +27,7 @@ from .squelch import BlockSquelch
 from .shared import (
     CoreSetup,
     SphereRefiner,
+    angle_between_deg,
     assess_channels,
     batch_rows,
     condition,
@@ -107,6 +108,12 @@ TAIL_SIGMAS = 5.0
 TAIL_MIN_DEG = 3.0
 #: How the reason of such a block begins.
 REVERBERANT_TAIL = "reverberant tail"
+#: Flag of a block from its own window that agrees with none of the earlier blocks of the last
+#: ``fuse_s`` while the latest fused (confirmed) estimate within it lies more than
+#: :data:`TAIL_SIGMAS` combined stds and :data:`TAIL_MIN_DEG` away: a wrong peak or a new source,
+#: which one block cannot tell; its std is widened to cover the earlier direction
+#: (docs/method.md section 8.15).
+UNCONFIRMED = "unconfirmed"
 
 
 @functools.lru_cache(maxsize=64)
@@ -171,6 +178,10 @@ class ContinuousEstimator:
         ta = setup.o.tail_s
         self.tail_n = 0 if ta is None else int(round(ta * setup.fs))
         self._tail_history: list[tuple[int, float, tuple[float, float, float], float]] = []
+        #: unconfirmed blocks: this batch's estimates whose delays agreed with none of the earlier
+        #: blocks', and the latest fused estimate's (end sample, azimuth, elevation, std in degrees)
+        self._lone: list[Estimate] = []
+        self._last_fused: tuple[int, float, float, float] | None = None
         #: the power of each window that reached the solver in this batch, by (start, length): taken
         #: while its samples are in cache, for the tail test (the same value as taken there)
         self._window_power: dict[tuple[int, int], float] = {}
@@ -362,7 +373,34 @@ class ContinuousEstimator:
                 est.flags = [*est.flags, "onset"]
         if self.tail_n:
             self._tails(out, blocks)
+        if self.fuse_n:
+            self._unconfirmed(out)
         return out
+
+    def _unconfirmed(self, out: list[Estimate]) -> None:
+        """Widen the std of the located blocks of ``out`` whose delays agreed with none of the earlier
+        blocks' where the latest fused estimate within ``fuse_s`` lies far away (:data:`UNCONFIRMED`;
+        docs/method.md section 8.15), in block order."""
+        lone, self._lone = self._lone, []
+        lone_ids = {id(e) for e in lone}  # (``lone`` keeps them alive: no id is reused)
+        for est in out:
+            if est.status != "ok" or est.mode != "full" or est.azimuth_deg is None or est.elevation_deg is None:
+                continue
+            end = int(est.samples[1])
+            last = self._last_fused
+            if id(est) in lone_ids and last is not None and end - self.fuse_n < last[0] < end:
+                az, el = est.azimuth_deg, est.elevation_deg
+                sd = math.hypot((est.azimuth_std_deg or 0.0) * math.cos(math.radians(el)), est.elevation_std_deg or 0.0)
+                sep = angle_between_deg(az, el, last[1], last[2])
+                if sep > max(TAIL_SIGMAS * math.hypot(sd, last[3]), TAIL_MIN_DEG):
+                    d_az = (last[1] - az + 180.0) % 360.0 - 180.0
+                    est.azimuth_std_deg = math.hypot(est.azimuth_std_deg or 0.0, d_az)
+                    est.elevation_std_deg = math.hypot(est.elevation_std_deg or 0.0, last[2] - el)
+                    est.flags = [*est.flags, UNCONFIRMED]
+            if FUSED in est.flags:
+                sd = math.hypot((est.azimuth_std_deg or 0.0) * math.cos(math.radians(est.elevation_deg)),
+                                est.elevation_std_deg or 0.0)
+                self._last_fused = (end, est.azimuth_deg, est.elevation_deg, sd)
 
     def _tails(self, out: list[Estimate], blocks: list[tuple]) -> None:
         """Mark "no source" the located blocks of ``out`` that are a louder earlier sound's reverberant
@@ -482,6 +520,8 @@ class ContinuousEstimator:
                     ds.append(dj)
                     ws.append(1.0 / (sj * sj))
         if len(ds) == 1:
+            if any(k == key for _, k, _, _ in hist):  # earlier blocks, none of them agreeing
+                self._lone.append(est)
             return r
         w_sum = math.fsum(ws)
         mean = []

@@ -432,7 +432,7 @@ def fill_full(est: Estimate, method: str, s, i: int | None, near=None) -> Estima
         if d_az or d_el:
             est.flags = [*flags, "near_field"]
             est.near_check_range_m = num(at(test.range_m))
-            est.near_check_shift_deg = _angle_between_deg(est.azimuth_deg, est.elevation_deg,
+            est.near_check_shift_deg = angle_between_deg(est.azimuth_deg, est.elevation_deg,
                                                           math.degrees(float(at(test.azimuth))),
                                                           math.degrees(float(at(test.elevation))))
     if isinstance(near, NearCheck):  # curvature too weak for the test but above the noise
@@ -445,7 +445,7 @@ def fill_full(est: Estimate, method: str, s, i: int | None, near=None) -> Estima
     return est
 
 
-def _angle_between_deg(az1: float, el1: float, az2: float, el2: float) -> float:
+def angle_between_deg(az1: float, el1: float, az2: float, el2: float) -> float:
     """The angle between two directions (azimuth, elevation in degrees; docs/conventions.md), degrees."""
     a1, e1, a2, e2 = (math.radians(v) for v in (az1, el1, az2, el2))
     u = (math.cos(e1) * math.cos(a1), math.cos(e1) * math.sin(a1), math.sin(e1))
