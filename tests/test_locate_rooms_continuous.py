@@ -505,7 +505,19 @@ def test_a_lone_block_far_from_the_fused_ones_says_it_is_unconfirmed():
     assert all(abs(e.azimuth_deg - 100.0) < 1.0 and e.azimuth_std_deg < 2.0 for e in est[11:])
     assert est[11].blocks_fused == 4  # the blocks of a within 0.5 s (three) and itself; not the lone one
     # without fusion there is nothing to confirm against: no flag
-    assert not any("unconfirmed" in e.flags for e in _blocks(g, np.concatenate([a, b, c]), fuse_s=None))
+    x = np.concatenate([a, b, c])
+    assert not any("unconfirmed" in e.flags for e in _blocks(g, x, fuse_s=None))
+    # fed in uneven pieces (one block at a time, or several), the same rows
+    core = BlockCore(LocateOptions(g, 343.0, mode="continuous"), 48000, 4, "continuous")
+    cuts = np.cumsum(np.random.default_rng(2).integers(1, 12000, 100))
+    got = []
+    for lo, hi in zip(np.r_[0, cuts[cuts < len(x)]], np.r_[cuts[cuts < len(x)], len(x)], strict=True):
+        got += core.feed(x[lo:hi])
+    got += core.flush()
+    def rows(es):
+        return [(e.flags, round(e.azimuth_std_deg, 9)) for e in es]
+
+    assert rows(got) == rows(est)
 
     cell = (0.8, 0.05, 2.0)
     sc = rooms.scene(1000 * rooms.CELLS.index(cell) + 5, *cell, "speechlike", duration_s=3.0)  # the bench's
