@@ -504,11 +504,14 @@ def evaluate(sc: Scene, peer_blocks=8, grid_deg=4.0, modes=("auto", "continuous"
         sel = ok & evalm
         za = _wrap(v[sel, 0] - sc.azimuth_deg) / v[sel, 2]
         ze = (v[sel, 1] - sc.elevation_deg) / v[sel, 3]
+        # the reported std as an angle on the sphere, beside the error
+        sd = np.hypot(v[sel, 2] * np.cos(np.radians(v[sel, 1])), v[sel, 3])
         res["tetraloc"][mode] = {
             "resolved": resolved, "n_located": int(sel.sum()),
             "availability": float(sel.sum() / max(1, evalm.sum())),
             "longest_gap_s": longest_gap_s(ok, holds), "errors": err[sel].tolist(),
             "z_az": za[np.isfinite(za)].tolist(), "z_el": ze[np.isfinite(ze)].tolist(),
+            "std_deg": sd.tolist(),
         }
         err_t[mode] = (ok, err)
     idx = np.flatnonzero(evalm)
@@ -658,6 +661,11 @@ QUICK_CELLS = [(0.2, 0.1, 1.0), (0.4, 0.2, 2.0), (0.8, 0.1, 2.0), (0.8, 0.05, 4.
 #: reflections and the curvature bias are the scene's, not the block's): RMS z^2 is then the mean of
 #: n_scenes chi-square(1) per angle. With the main run's 2 scenes, P(0.25 <= chi2(2) / 2 <= 4) =
 #: e^-0.25 - e^-4 = 0.760 per angle, 0.58 for both: 42 % of cells fail with a perfect std.
+#: A gross error, degrees, and how many of its reported stds (as an angle) cover it (:func:`std_honesty`).
+GROSS_DEG = 10.0
+GROSS_SIGMAS = 3.0
+
+
 def chance_failure(n_scenes: int, draws: int = 200_000, seed: int = 0) -> float:
     """Fraction of cells failing the 0.5-2 test with an exact std when each of ``n_scenes`` scenes
     contributes one shared Gaussian error per angle (Monte Carlo, seeded)."""
@@ -675,7 +683,8 @@ def std_honesty(n_scenes=10, kinds=SOURCES, cells=None, duration_s=3.0, log=prin
     cells = cells or CELLS
     t_start = time.perf_counter()
     out = {"n_scenes": n_scenes, "duration_s": duration_s, "chance_failure": chance_failure(n_scenes),
-           "chance_failure_2_scenes": chance_failure(2), "tables": {}}
+           "chance_failure_2_scenes": chance_failure(2), "tables": {}, "gross": {}}
+    gross = {k: [0, 0, 0] for k in kinds}  # per source: located rows, more than GROSS_DEG off, of them covered
     for kind in kinds:
         rows = []
         for rt, edge, dist in cells:
@@ -687,6 +696,11 @@ def std_honesty(n_scenes=10, kinds=SOURCES, cells=None, duration_s=3.0, log=prin
                 za += res["z_az"]
                 ze += res["z_el"]
                 drr.append(sc.drr_db)
+                for e, sd in zip(res["errors"], res["std_deg"], strict=True):
+                    gross[kind][0] += 1
+                    if e > GROSS_DEG:
+                        gross[kind][1] += 1
+                        gross[kind][2] += bool(sd > e / GROSS_SIGMAS)
             zaz = float(np.sqrt(np.mean(np.square(za)))) if za else math.nan
             zel = float(np.sqrt(np.mean(np.square(ze)))) if ze else math.nan
             rows.append({"rt60_s": rt, "edge_m": edge, "dist_m": dist, "drr_db": float(np.mean(drr)),
@@ -700,6 +714,10 @@ def std_honesty(n_scenes=10, kinds=SOURCES, cells=None, duration_s=3.0, log=prin
             log(f"{r['rt60_s']:4.1f} {r['edge_m']:4.2f} {r['dist_m']:4.1f} {r['drr_db']:6.1f} {r['n_located']:5d} "
                 f"{_fmt(r['rms_z_az']):>5s} {_fmt(r['rms_z_el']):>5s}{'' if r['honest'] else '  <-'}")
         log(f"  honest in {n_ok} of {len(rows)} cells ({time.perf_counter() - t_start:.0f} s)")
+        n, n_gross, n_cov = gross[kind]
+        out["gross"][kind] = {"located": n, "gross": n_gross, "gross_within_std": n_cov}
+        log(f"  {n_gross} of {n} located rows more than {GROSS_DEG:g} deg off ({100 * n_gross / max(1, n):.2f} %); "
+            f"of them {n_cov} within {GROSS_SIGMAS:g} of their reported std (the rest: confidently wrong)")
     log(f"\nan exact std fails the per-cell test by chance in {100 * out['chance_failure']:.0f} % of cells with "
         f"{n_scenes} scenes each ({100 * out['chance_failure_2_scenes']:.0f} % with 2), where a scene's blocks share "
         "one error")

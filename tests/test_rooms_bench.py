@@ -114,3 +114,6 @@ def test_std_honesty_table_of_one_cell():
     assert row["n_located"] >= 5 and math.isfinite(row["rms_z_az"]) and math.isfinite(row["drr_db"])
     assert row["honest"] == (0.5 <= row["rms_z_az"] <= 2 and 0.5 <= row["rms_z_el"] <= 2)
     assert any("honest in" in s for s in lines)
+    g = out["gross"]["white"]
+    assert g["located"] == row["n_located"] and 0 <= g["gross_within_std"] <= g["gross"] <= g["located"]
+    assert any("deg off" in s and "confidently wrong" in s for s in lines)

@@ -110,10 +110,11 @@ TAIL_MIN_DEG = 3.0
 REVERBERANT_TAIL = "reverberant tail"
 #: Flag of a block from its own window that agrees with none of the earlier blocks of the last
 #: ``fuse_s`` while the latest fused (confirmed) estimate within it lies more than
-#: :data:`TAIL_SIGMAS` combined stds and :data:`TAIL_MIN_DEG` away: a wrong peak or a new source,
-#: which one block cannot tell; its std is widened to cover the earlier direction
+#: :data:`UNCONFIRMED_SIGMAS` combined stds and :data:`TAIL_MIN_DEG` away: a wrong peak or a new
+#: source, which one block cannot tell; its std is widened to cover the earlier direction
 #: (docs/method.md section 8.15).
 UNCONFIRMED = "unconfirmed"
+UNCONFIRMED_SIGMAS = 3.0
 
 
 @functools.lru_cache(maxsize=64)
@@ -392,7 +393,7 @@ class ContinuousEstimator:
                 az, el = est.azimuth_deg, est.elevation_deg
                 sd = math.hypot((est.azimuth_std_deg or 0.0) * math.cos(math.radians(el)), est.elevation_std_deg or 0.0)
                 sep = angle_between_deg(az, el, last[1], last[2])
-                if sep > max(TAIL_SIGMAS * math.hypot(sd, last[3]), TAIL_MIN_DEG):
+                if sep > max(UNCONFIRMED_SIGMAS * math.hypot(sd, last[3]), TAIL_MIN_DEG):
                     d_az = (last[1] - az + 180.0) % 360.0 - 180.0
                     est.azimuth_std_deg = math.hypot(est.azimuth_std_deg or 0.0, d_az)
                     est.elevation_std_deg = math.hypot(est.elevation_std_deg or 0.0, last[2] - el)
