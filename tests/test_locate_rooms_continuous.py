@@ -527,6 +527,16 @@ def test_a_lone_block_far_from_the_fused_ones_says_it_is_unconfirmed():
     bad = [(e, d) for e, d in zip(ok, err, strict=True) if abs(d) > 10.0]
     assert len(bad) == 1 and bad[0][0].flags == ["unconfirmed"], [(e.time_s, d, e.flags) for e, d in bad]
     assert abs(bad[0][1]) > 40.0 and abs(bad[0][1]) / bad[0][0].azimuth_std_deg < 1.2
+    # a fallback window's answer is never fused, so nothing confirms it: compared the same way (the
+    # speech-like source 4 m from a 0.05 m array, DRR -8 dB: 79 deg off at 1.0 s)
+    cell = (0.8, 0.05, 4.0)
+    sc = rooms.scene(1000 * rooms.CELLS.index(cell) + 5, *cell, "speechlike", duration_s=3.0)
+    est = _located(sc.x[:int(1.2 * sc.fs)], sc.geometry, sc.fs)
+    ok = [e for e in est if e.status == "ok"]
+    err = [rooms.angle_deg(e.azimuth_deg, e.elevation_deg, sc.azimuth_deg, sc.elevation_deg) for e in ok]
+    flagged = [(e, d) for e, d in zip(ok, err, strict=True) if "unconfirmed" in e.flags]
+    assert flagged and all("integrated" in e.flags and d > 40.0 for e, d in flagged), [d for _, d in flagged]
+    assert all(d < 10.0 for e, d in zip(ok, err, strict=True) if "unconfirmed" not in e.flags)
 
 
 def test_fusion_is_off_with_integration_and_checked():

@@ -109,10 +109,10 @@ TAIL_MIN_DEG = 3.0
 #: How the reason of such a block begins.
 REVERBERANT_TAIL = "reverberant tail"
 #: Flag of a block from its own window that agrees with none of the earlier blocks of the last
-#: ``fuse_s`` while the latest fused (confirmed) estimate within it lies more than
-#: :data:`UNCONFIRMED_SIGMAS` combined stds and :data:`TAIL_MIN_DEG` away: a wrong peak or a new
-#: source, which one block cannot tell; its std is widened to cover the earlier direction
-#: (docs/method.md section 8.15).
+#: ``fuse_s`` (or answered from a fallback window, which fusion never confirms) while the latest
+#: fused (confirmed) estimate within it lies more than :data:`UNCONFIRMED_SIGMAS` combined stds
+#: and :data:`TAIL_MIN_DEG` away: a wrong peak or a new source, which one block cannot tell; its
+#: std is widened to cover the earlier direction (docs/method.md section 8.15).
 UNCONFIRMED = "unconfirmed"
 UNCONFIRMED_SIGMAS = 3.0
 
@@ -380,8 +380,9 @@ class ContinuousEstimator:
 
     def _unconfirmed(self, out: list[Estimate]) -> None:
         """Widen the std of the located blocks of ``out`` whose delays agreed with none of the earlier
-        blocks' where the latest fused estimate within ``fuse_s`` lies far away (:data:`UNCONFIRMED`;
-        docs/method.md section 8.15), in block order."""
+        blocks' (and of those answered from a fallback window) where the latest fused estimate within
+        ``fuse_s`` lies far away (:data:`UNCONFIRMED`; docs/method.md section 8.15), in block order.
+        A sound's onset window is direct sound: never flagged."""
         lone, self._lone = self._lone, []
         lone_ids = {id(e) for e in lone}  # (``lone`` keeps them alive: no id is reused)
         for est in out:
@@ -389,7 +390,8 @@ class ContinuousEstimator:
                 continue
             end = int(est.samples[1])
             last = self._last_fused
-            if id(est) in lone_ids and last is not None and end - self.fuse_n < last[0] < end:
+            if (id(est) in lone_ids or "integrated" in est.flags) and last is not None \
+                    and end - self.fuse_n < last[0] < end:
                 az, el = est.azimuth_deg, est.elevation_deg
                 sd = math.hypot((est.azimuth_std_deg or 0.0) * math.cos(math.radians(el)), est.elevation_std_deg or 0.0)
                 sep = angle_between_deg(az, el, last[1], last[2])
