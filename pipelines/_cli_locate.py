@@ -531,6 +531,10 @@ def _run_locate(args, source: str | RadioCapture, fs: float, n_channels: int, ra
                + (" (the speed of light)" if args.speed_m_s == SPEED_OF_LIGHT_M_S else "") + "; " + msg)
     if not estimates:
         msg += ": " + _why_none(summary, opts)
+    lone = sum(e.status == "ok" and "unconfirmed" in e.flags for e in estimates)
+    if lone:
+        msg += (f" ({lone} flagged unconfirmed: far from the direction the blocks before gave, their std "
+                "covers both; docs/method.md section 8.15)")
     if summary.get("skipped_nonfinite"):
         msg += f"; {summary['skipped_nonfinite']} skipped for NaN/inf samples"
     if summary.get("frames_read", 0) < summary.get("frames_expected", 0):

@@ -242,6 +242,28 @@ def test_a_near_source_is_said_in_the_warnings(capsys):
     assert code == 0 and "near_field" not in err
 
 
+def test_unconfirmed_rows_are_counted_in_the_summary(capsys, tmp_path):
+    """One block from another direction amid a steady source's: the summary counts it."""
+    import math
+
+    from tetraloc import solver
+    from tetraloc.pipelines.simulate import BandNoise, simulate_capture
+
+    g = solver.regular_tetrahedron(0.1)
+    parts = [simulate_capture(g, 343.0, BandNoise(), azimuth=math.radians(az), elevation=math.radians(25),
+                              duration_s=d, snr_db=10, seed=seed).samples
+             for az, d, seed in ((100.0, 1.0, 5), (160.0, 0.1, 6), (100.0, 0.5, 7))]
+    x = np.concatenate(parts)
+    p = str(tmp_path / "lone.wav")
+    sf.write(p, 0.5 * x / np.max(np.abs(x)), 48000, subtype="FLOAT")
+    code, out, err = _run(capsys, "locate", p, *LOC, "--mode", "continuous")
+    summary = [ln for ln in err.splitlines() if "estimates located" in ln]
+    assert code == 0 and len(summary) == 1 and "16 of 16 estimates located (1 flagged unconfirmed" in summary[0]
+    assert "section 8.15" in summary[0] and out.count("unconfirmed") == 1
+    code, out, err = _run(capsys, "locate", AIR, *LOC)
+    assert code == 0 and "unconfirmed" not in err
+
+
 # -- formats -------------------------------------------------------------------------------
 def test_csv_and_jsonl_carry_the_same_numbers(capsys):
     _, js, _ = _run(capsys, "locate", AIR, *LOC, "--json")
