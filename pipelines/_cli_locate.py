@@ -381,12 +381,13 @@ def run_warnings(estimates: list[Estimate], speed_m_s: float, aperture_m: float 
                         f"{speed_m_s / math.sqrt(med):.0f} m/s)")
         msg += "; check --speed-m-s, the array's size (--array) and its channel order (--channels)"
         out.append(msg)
-    shifts = [e.near_check_shift_deg for e in ok if "near_field" in e.flags and e.near_check_shift_deg is not None]
-    near = [e for e in ok if "near_field" in e.flags and e.near_check_shift_deg is not None]
+    # (the exact check's departure and range) of the rows flagged near_field
+    near = [(e.near_check_shift_deg, e.near_check_range_m) for e in ok
+            if "near_field" in e.flags and e.near_check_shift_deg is not None]
     # delays that fit no direction (the warning above) are a wrong speed or array, not a near source
     if ok and len(near) >= NEAR_FIELD_WARN_SHARE * len(ok) and not 2 * len(bad) > len(ok):
-        shift = statistics.median(shifts)
-        ranges = [e.near_check_range_m for e in near if e.near_check_range_m is not None]
+        shift = statistics.median(s for s, _ in near)
+        ranges = [r for _, r in near if r is not None]
         where = (f" about {statistics.median(ranges):.2g} m away (the exact check's median)" if ranges
                  else " near the array")
         out.append(f"{len(near)} of {len(ok)} located estimates are flagged near_field: their delays curve as a source"

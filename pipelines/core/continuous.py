@@ -393,17 +393,14 @@ class ContinuousEstimator:
             if (id(est) in lone_ids or "integrated" in est.flags) and last is not None \
                     and end - self.fuse_n < last[0] < end:
                 az, el = est.azimuth_deg, est.elevation_deg
-                sd = math.hypot((est.azimuth_std_deg or 0.0) * math.cos(math.radians(el)), est.elevation_std_deg or 0.0)
                 sep = angle_between_deg(az, el, last[1], last[2])
-                if sep > max(UNCONFIRMED_SIGMAS * math.hypot(sd, last[3]), TAIL_MIN_DEG):
+                if sep > max(UNCONFIRMED_SIGMAS * math.hypot(_sphere_std_deg(est), last[3]), TAIL_MIN_DEG):
                     d_az = (last[1] - az + 180.0) % 360.0 - 180.0
                     est.azimuth_std_deg = math.hypot(est.azimuth_std_deg or 0.0, d_az)
                     est.elevation_std_deg = math.hypot(est.elevation_std_deg or 0.0, last[2] - el)
                     est.flags = [*est.flags, UNCONFIRMED]
             if FUSED in est.flags:
-                sd = math.hypot((est.azimuth_std_deg or 0.0) * math.cos(math.radians(est.elevation_deg)),
-                                est.elevation_std_deg or 0.0)
-                self._last_fused = (end, est.azimuth_deg, est.elevation_deg, sd)
+                self._last_fused = (end, est.azimuth_deg, est.elevation_deg, _sphere_std_deg(est))
 
     def _tails(self, out: list[Estimate], blocks: list[tuple]) -> None:
         """Mark "no source" the located blocks of ``out`` that are a louder earlier sound's reverberant
@@ -426,7 +423,7 @@ class ContinuousEstimator:
                 power = _window_power(y)
             az, el = math.radians(est.azimuth_deg), math.radians(est.elevation_deg)
             u = (math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el))
-            sd = math.radians(math.hypot((est.azimuth_std_deg or 0.0) * math.cos(el), est.elevation_std_deg or 0.0))
+            sd = math.radians(_sphere_std_deg(est))
             if "onset" not in est.flags:
                 louder = power * 10.0 ** (TAIL_DB / 10.0)
                 for h_end, h_power, h_u, h_sd in reversed(self._tail_history):  # the latest first
@@ -853,6 +850,12 @@ def _fuse(pair_delays_s: NDArray) -> tuple[NDArray, float]:
         return dsp.fuse_complete_pairs(pair_delays_s)
     fused = dsp.fuse_pair_delays(pair_delays_s)
     return fused.delays_s, float(fused.residual_rms_s)
+
+
+def _sphere_std_deg(est: Estimate) -> float:
+    """A located estimate's std as an angle on the sphere, degrees: ``hypot(az_std cos el, el_std)``."""
+    return math.hypot((est.azimuth_std_deg or 0.0) * math.cos(math.radians(est.elevation_deg or 0.0)),
+                      est.elevation_std_deg or 0.0)
 
 
 def _window_power(y: NDArray) -> float:
